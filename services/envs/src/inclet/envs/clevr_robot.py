@@ -1,0 +1,241 @@
+"""CLEVR-Robot on the ``mujoco`` bindings: five balls on a walled table, pushed by a point agent (SPEC §3)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from inclet.envs import instructions as ins
+
+N_BALLS = 5
+BALL_RADIUS = 0.13
+# Centres a ball can take without entering a wall (walls at x = +-0.6, y = -0.3 and 0.7).
+BOX_LOW = (-0.47, -0.17)
+BOX_HIGH = (0.47, 0.57)
+SUCCESS_DISTANCE = 0.39
+TARGET_OFFSET = 0.195
+PUSH_OFFSET = 0.15
+SUBSTEPS = 40
+DIRECTIONS = np.array(
+    [[1, 0], [0, 1], [-1, 0], [0, -1], [0.8, 0.8], [-0.8, 0.8], [-0.8, -0.8], [0.8, -0.8]], dtype=np.float64
+)
+SUCCESS_BONUS = 100.0
+TIMEOUT_PENALTY = -10.0
+REWARD_SCALE = 10.0
+
+_RGBA = {
+    "red": "0.9 0.1 0.1 1",
+    "blue": "0.1 0.2 0.9 1",
+    "green": "0.1 0.7 0.2 1",
+    "purple": "0.6 0.2 0.8 1",
+    "cyan": "0.1 0.8 0.8 1",
+}
+
+
+def scene_xml() -> str:
+    """MJCF of the scene. Collision bits: table/walls 1, agent 2, balls 1|2, so the agent only meets balls."""
+    balls = "\n".join(
+        f"""    <body name="ball_{c}" pos="0 0 {BALL_RADIUS}">
+      <joint name="ball_{c}" type="free" damping="0.75"/>
+      <geom type="sphere" size="{BALL_RADIUS}" density="1" rgba="{_RGBA[c]}" contype="3" conaffinity="3"/>
+    </body>"""
+        for c in ins.clevr_colours()
+    )
+    return f"""<mujoco model="clevr_robot">
+  <option timestep="0.01" integrator="Euler" iterations="20" gravity="0 0 -9.81"/>
+  <default>
+    <joint armature="0.04" damping="1"/>
+    <geom friction="0.8 0.005 0.0001" margin="0.002" contype="1" conaffinity="1"/>
+  </default>
+  <worldbody>
+    <geom name="table" type="plane" size="1 1 0.1" rgba="0.8 0.8 0.8 1"/>
+    <geom name="wall_right" type="box" pos="0.65 0.2 0.15" size="0.05 0.6 0.15"/>
+    <geom name="wall_left" type="box" pos="-0.65 0.2 0.15" size="0.05 0.6 0.15"/>
+    <geom name="wall_front" type="box" pos="0 -0.35 0.15" size="0.7 0.05 0.15"/>
+    <geom name="wall_back" type="box" pos="0 0.75 0.15" size="0.7 0.05 0.15"/>
+{balls}
+    <body name="agent" pos="0 0 {BALL_RADIUS}">
+      <joint name="agent_x" type="slide" axis="1 0 0" damping="0.5"/>
+      <joint name="agent_y" type="slide" axis="0 1 0" damping="0.5"/>
+      <geom type="sphere" size="0.05" rgba="0.2 0.2 0.2 1" contype="2" conaffinity="2"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="agent_x" ctrlrange="-2 2" ctrllimited="true"/>
+    <motor joint="agent_y" ctrlrange="-2 2" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def relation_holds(first_xy: Sequence[float], second_xy: Sequence[float], direction: Sequence[float]) -> bool:
+    """Whether ``first`` lies in the 90-degree sector of ``second`` along ``direction`` and near enough."""
+    dx, dy = first_xy[0] - second_xy[0], first_xy[1] - second_xy[1]
+    along = dx * direction[0] + dy * direction[1]
+    across = dy * direction[0] - dx * direction[1]
+    return along > abs(across) and math.hypot(dx, dy) < SUCCESS_DISTANCE
+
+
+class ClevrRobotEnv(gym.Env):
+    """Five balls, one instruction per episode; reward 10 x progress toward the goal's target point.
+
+    Action ``a`` pushes ball ``a // 8`` in direction ``DIRECTIONS[a % 8]``. The observation is the ball
+    centres ``(x0, y0, ..., x4, y4)``. ``info`` has ``task_id``, ``task_index``, ``goal``, ``instruction``,
+    ``split`` and ``is_success``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, split: ins.Split = "train", tasks: Sequence[str] | None = None, max_steps: int = 50):
+        if split not in ins.SPLITS:
+            raise ValueError(f"unknown split {split!r}; expected one of {ins.SPLITS}")
+        all_tasks = {t.id: t for t in ins.tasks(ins.CLEVR_ROBOT)}
+        unknown = set(tasks or ()) - all_tasks.keys()
+        if unknown:
+            raise ValueError(f"unknown CLEVR-Robot tasks {sorted(unknown)}")
+        self.split = split
+        self.tasks = [all_tasks[t] for t in tasks] if tasks else list(all_tasks.values())
+        self.max_steps = max_steps
+        colours = ins.clevr_colours()
+        relations = ins.clevr_relations()
+        # task id -> (moved ball, relation direction, reference ball)
+        self._goal_of = {
+            t.id: (colours.index(a), relations[rel], colours.index(b))
+            for t in self.tasks
+            for a, rel, b in [t.goal]
+        }
+
+        self.model = mujoco.MjModel.from_xml_string(scene_xml())
+        self.data = mujoco.MjData(self.model)
+        # qpos: 7 per free ball (x, y, z, quaternion), then the agent's two slides.
+        self._ball_xy = np.array([[7 * i, 7 * i + 1] for i in range(N_BALLS)]).ravel()
+        self._agent_qpos = 7 * N_BALLS
+        self._agent_qvel = 6 * N_BALLS
+
+        self.action_space = spaces.Discrete(N_BALLS * len(DIRECTIONS))
+        self.observation_space = spaces.Box(-1.0, 1.0, shape=(2 * N_BALLS,), dtype=np.float32)
+
+        self._task: ins.Task = self.tasks[0]
+        self._instruction: ins.Instruction = ins.instructions(ins.CLEVR_ROBOT, "all", self._task.id)[0]
+        self._steps = 0
+        self._distance = 0.0
+
+    # --- state ---------------------------------------------------------------------------------------
+
+    def ball_positions(self) -> np.ndarray:
+        """Ball centres as a (5, 2) array."""
+        return self.data.qpos[self._ball_xy].reshape(N_BALLS, 2).copy()
+
+    def set_ball_positions(self, xy: np.ndarray) -> np.ndarray:
+        """Place the balls at rest at ``xy`` (shape (5, 2)); returns the observation. For tests and demos."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(N_BALLS, 2)
+        mujoco.mj_resetData(self.model, self.data)
+        qpos = self.data.qpos
+        for i in range(N_BALLS):
+            qpos[7 * i : 7 * i + 7] = (xy[i, 0], xy[i, 1], BALL_RADIUS, 1.0, 0.0, 0.0, 0.0)
+        # Park the agent outside the walls, where it touches nothing until the first push.
+        qpos[self._agent_qpos : self._agent_qpos + 2] = (0.0, -1.0)
+        mujoco.mj_forward(self.model, self.data)
+        self._distance = self._target_distance()
+        return self._obs()
+
+    def is_success(self) -> bool:
+        """Whether the current task's relation holds now."""
+        first, direction, second = self._goal_of[self._task.id]
+        xy = self.data.qpos[self._ball_xy]
+        return relation_holds(xy[2 * first : 2 * first + 2], xy[2 * second : 2 * second + 2], direction)
+
+    def _target_distance(self) -> float:
+        first, direction, second = self._goal_of[self._task.id]
+        xy = self.data.qpos[self._ball_xy]
+        tx = xy[2 * second] + TARGET_OFFSET * direction[0]
+        ty = xy[2 * second + 1] + TARGET_OFFSET * direction[1]
+        return math.hypot(xy[2 * first] - tx, xy[2 * first + 1] - ty)
+
+    def _obs(self) -> np.ndarray:
+        return self.data.qpos[self._ball_xy].astype(np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "task_id": self._task.id,
+            "task_index": self._task.index,
+            "goal": self._task.goal,
+            "instruction": self._instruction.text,
+            "split": self._instruction.split,
+            "is_success": self.is_success(),
+        }
+
+    # --- gym API -------------------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode. ``options`` may fix ``task_id``, ``instruction`` (any split) or ``split``."""
+        super().reset(seed=seed)
+        self._task, self._instruction = self._choose(options or {})
+        self._steps = 0
+        while True:
+            obs = self.set_ball_positions(self._sample_start())
+            if not self.is_success():
+                return obs, self._info()
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        ball, direction = divmod(int(action), len(DIRECTIONS))
+        dx, dy = DIRECTIONS[direction]
+        data = self.data
+        a = self._agent_qpos
+        data.qpos[a] = data.qpos[7 * ball] - PUSH_OFFSET * dx
+        data.qpos[a + 1] = data.qpos[7 * ball + 1] - PUSH_OFFSET * dy
+        data.qvel[self._agent_qvel : self._agent_qvel + 2] = 0.0
+        data.ctrl[0] = dx
+        data.ctrl[1] = dy
+        mujoco.mj_step(self.model, data, SUBSTEPS)
+        self._steps += 1
+
+        distance = self._target_distance()
+        reward = REWARD_SCALE * (self._distance - distance)
+        self._distance = distance
+        success = self.is_success()
+        truncated = not success and self._steps >= self.max_steps
+        if success:
+            reward += SUCCESS_BONUS
+        elif truncated:
+            reward += TIMEOUT_PENALTY
+        info = self._info()
+        info["is_success"] = success
+        return self._obs(), reward, success, truncated, info
+
+    # --- sampling ------------------------------------------------------------------------------------
+
+    def _choose(self, options: dict[str, Any]) -> tuple[ins.Task, ins.Instruction]:
+        text = options.get("instruction")
+        if text is not None:
+            match = [s for s in ins.instructions(ins.CLEVR_ROBOT, "all") if s.text == text]
+            if not match or match[0].task_id not in self._goal_of:
+                raise ValueError(f"instruction {text!r} is not one of this env's tasks")
+            return ins.task(ins.CLEVR_ROBOT, match[0].task_id), match[0]
+        if "task_id" in options:
+            if options["task_id"] not in self._goal_of:
+                raise ValueError(f"task {options['task_id']!r} is not one of this env's tasks")
+            task = ins.task(ins.CLEVR_ROBOT, options["task_id"])
+        else:
+            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
+        pool = ins.instructions(ins.CLEVR_ROBOT, options.get("split", self.split), task.id)
+        return task, pool[int(self.np_random.integers(len(pool)))]
+
+    def _sample_start(self) -> np.ndarray:
+        """Uniform ball centres inside the reachable box, pairwise at least one diameter apart."""
+        low, high = np.array(BOX_LOW), np.array(BOX_HIGH)
+        xy = np.empty((N_BALLS, 2))
+        i = 0
+        while i < N_BALLS:
+            xy[i] = self.np_random.uniform(low, high)
+            if i == 0 or np.min(np.hypot(*(xy[:i] - xy[i]).T)) >= 2 * BALL_RADIUS:
+                i += 1
+        return xy

@@ -1,0 +1,111 @@
+"""The paper's tasks and natural-language instructions (App. A.1), with their train/test splits.
+
+The sentences live verbatim in ``data/*.json``; this module only indexes them. Orders are stable: a task's
+``index`` and the position of a sentence in :func:`instruction_texts` can be used as one-hot positions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from typing import Literal
+
+CLEVR_ROBOT = "clevr_robot"
+FRANKA_KITCHEN = "franka_kitchen"
+ENVS = (CLEVR_ROBOT, FRANKA_KITCHEN)
+SPLITS = ("train", "test", "all")
+
+Split = Literal["train", "test", "all"]
+
+
+@dataclass(frozen=True)
+class Task:
+    """One goal of an environment.
+
+    ``goal`` is ``(first colour, relation phrase, second colour)`` for CLEVR-Robot and
+    ``(gymnasium-robotics task name,)`` for FrankaKitchen.
+    """
+
+    env: str
+    index: int
+    id: str
+    goal: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Instruction:
+    """One sentence that asks for one task; ``split`` is ``"train"`` or ``"test"``."""
+
+    text: str
+    task_id: str
+    task_index: int
+    split: str
+
+
+def _load(env: str) -> dict:
+    if env not in ENVS:
+        raise ValueError(f"unknown env {env!r}; expected one of {ENVS}")
+    text = resources.files("inclet.envs").joinpath("data", f"{env}.json").read_text(encoding="utf-8")
+    return json.loads(text)
+
+
+@cache
+def _catalogue(env: str) -> tuple[tuple[Task, ...], tuple[Instruction, ...]]:
+    data = _load(env)
+    tasks: list[Task] = []
+    sentences: list[Instruction] = []
+    if env == CLEVR_ROBOT:
+        for i, g in enumerate(data["goals"]):
+            tasks.append(Task(env, i, g["id"], (g["first"], g["relation"], g["second"])))
+            for t in data["templates"]:
+                text = t["template"].format(first=g["first"], relation=g["relation"], second=g["second"])
+                sentences.append(Instruction(text, g["id"], i, t["split"]))
+    else:
+        for i, t in enumerate(data["tasks"]):
+            tasks.append(Task(env, i, t["id"], (t["element"],)))
+            for split in ("train", "test"):
+                sentences.extend(Instruction(text, t["id"], i, split) for text in t[split])
+    return tuple(tasks), tuple(sentences)
+
+
+def clevr_relations() -> dict[str, tuple[float, float]]:
+    """Unit direction of each CLEVR relation phrase (behind = +y, left of = -x, SPEC §3)."""
+    return {k: (float(v[0]), float(v[1])) for k, v in _load(CLEVR_ROBOT)["relations"].items()}
+
+
+def clevr_colours() -> list[str]:
+    """Ball colours in ball order (ball i has colour i, and the observation follows this order)."""
+    return list(_load(CLEVR_ROBOT)["colours"])
+
+
+def tasks(env: str) -> list[Task]:
+    """The tasks of ``env`` in index order."""
+    return list(_catalogue(env)[0])
+
+
+def task(env: str, task_id: str) -> Task:
+    """The task of ``env`` named ``task_id``."""
+    for t in _catalogue(env)[0]:
+        if t.id == task_id:
+            return t
+    raise KeyError(f"{env} has no task {task_id!r}")
+
+
+def instructions(env: str, split: Split = "all", task_id: str | None = None) -> list[Instruction]:
+    """Instructions of ``env`` in ``split``, ordered by task index, then as the paper lists them."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+    if task_id is not None:
+        task(env, task_id)  # raises on an unknown id rather than silently returning nothing
+    return [
+        s
+        for s in _catalogue(env)[1]
+        if (split == "all" or s.split == split) and (task_id is None or s.task_id == task_id)
+    ]
+
+
+def instruction_texts(env: str) -> list[str]:
+    """Every distinct instruction string of ``env``, in the stable order of ``instructions(env, "all")``."""
+    return list(dict.fromkeys(s.text for s in _catalogue(env)[1]))
