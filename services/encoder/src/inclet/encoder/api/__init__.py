@@ -1,0 +1,1 @@
+"""HTTP layer: routes and dependencies. Knows the core, never a model."""

@@ -1,0 +1,124 @@
+"""Routes of the encoder service. They translate HTTP to the core and back; no model code here."""
+
+import time
+
+from fastapi import APIRouter, HTTPException, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from inclet.encoder.api.deps import EncoderDep
+from inclet.encoder.core.encoder import EncodeOptions, UnparsableDemos
+from inclet.encoder.core.prompts import PROMPT_VERSION
+from inclet.shared import schemas
+from inclet.shared.schemas import Demo, EncodeRequest, EncodeResponse, EncodeResult, StageTimings
+
+health = APIRouter(tags=["health"])
+api = APIRouter()
+
+_UNPROCESSABLE = {422: {"model": schemas.ErrorResponse, "description": "Invalid request; `detail` says why."}}
+
+
+@api.post("/encode", response_model=EncodeResponse, responses=_UNPROCESSABLE, tags=["encode"])
+async def encode(request: EncodeRequest, encoder: EncoderDep) -> EncodeResponse:
+    """Turn one instruction or a batch into task vectors (cached)."""
+    start = time.perf_counter()
+    metrics = encoder.metrics
+    if request.k > encoder.lm.hidden_size:
+        metrics.requests.labels(request.method, "422").inc()
+        raise _field_error("k", f"k must be at most the model's hidden size {encoder.lm.hidden_size}", request.k)
+    options = EncodeOptions(request.method, request.n, request.k, request.seed, request.projection_seed)
+    texts = request.texts
+    try:
+        results, timings = await encoder.encode(texts, options, require_parsed=request.require_parsed)
+    except UnparsableDemos as exc:
+        metrics.requests.labels(request.method, "422").inc()
+        raise HTTPException(422, str(exc)) from None
+    except Exception:
+        metrics.requests.labels(request.method, "500").inc()
+        raise
+    total = time.perf_counter() - start
+    for stage, seconds in (
+        ("cache", timings.cache_s),
+        ("generate", timings.generate_s),
+        ("extract", timings.extract_s),
+        ("project", timings.project_s),
+        ("total", total),
+    ):
+        metrics.stage_seconds.labels(stage).observe(seconds)
+    metrics.requests.labels(request.method, "200").inc()
+    return EncodeResponse(
+        model=encoder.lm.name,
+        revision=encoder.lm.revision,
+        method=request.method,
+        dim=len(results[0][0].vector),
+        results=[
+            EncodeResult(
+                instruction=text,
+                vector=encoded.vector.tolist(),
+                cached=cached,
+                demos_parsed=encoded.demos_parsed,
+                demos_resampled=encoded.demos_resampled,
+                demos_fallback=encoded.demos_fallback,
+                demos=[Demo(initial=d.initial, terminal=d.terminal, parsed=d.parsed) for d in encoded.demos]
+                if request.return_demos
+                else None,
+            )
+            for text, (encoded, cached) in zip(texts, results, strict=True)
+        ],
+        timings=StageTimings(
+            cache_ms=timings.cache_s * 1e3,
+            generate_ms=timings.generate_s * 1e3,
+            extract_ms=timings.extract_s * 1e3,
+            project_ms=timings.project_s * 1e3,
+            total_ms=total * 1e3,
+        ),
+    )
+
+
+@api.get("/info", response_model=schemas.InfoResponse, tags=["info"])
+def info(encoder: EncoderDep) -> schemas.InfoResponse:
+    """The model, its hidden size, the defaults and the prompt-template version."""
+    return schemas.InfoResponse(
+        model=encoder.lm.name,
+        revision=encoder.lm.revision,
+        backend=encoder.lm.backend,
+        hidden_size=encoder.lm.hidden_size,
+        k=schemas.DEFAULT_K,
+        n=schemas.DEFAULT_N,
+        seed=schemas.DEFAULT_SEED,
+        projection_seed=schemas.DEFAULT_PROJECTION_SEED,
+        prompt_version=PROMPT_VERSION,
+        methods=list(schemas.ENCODER_METHODS),
+        max_batch=schemas.MAX_BATCH,
+    )
+
+
+@api.get("/metrics", response_class=Response, tags=["info"])
+def metrics(encoder: EncoderDep) -> Response:
+    """Prometheus metrics: requests, per-stage latency, cache hits/misses, tokens, parse failures."""
+    healthy, _ = encoder.cache.status()
+    encoder.metrics.cache_degraded.set(0 if healthy else 1)
+    return Response(generate_latest(encoder.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+@health.get("/healthz", tags=["health"])
+def healthz() -> dict[str, str]:
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@health.get("/readyz", response_model=schemas.ReadyResponse, tags=["health"])
+def readyz(encoder: EncoderDep) -> schemas.ReadyResponse:
+    """Readiness: the model is loaded; the cache is reachable or the service runs degraded (uncached)."""
+    healthy, reason = encoder.cache.status()
+    encoder.metrics.cache_degraded.set(0 if healthy else 1)
+    return schemas.ReadyResponse(
+        ready=True,
+        model_loaded=True,
+        cache=encoder.cache.kind,
+        cache_status="ok" if healthy else "degraded",
+        detail=reason,
+    )
+
+
+def _field_error(field: str, message: str, value: object) -> HTTPException:
+    return HTTPException(422, [{"type": "value_error", "loc": ["body", field], "msg": message, "input": value}])

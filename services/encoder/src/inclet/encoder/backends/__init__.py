@@ -1,0 +1,1 @@
+"""Model backends. They know models, never HTTP: see `base.py` for the interface."""

@@ -1,0 +1,69 @@
+"""The backend interface: what the core needs from a language model, and nothing about HTTP or prompts."""
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Generation:
+    text: str
+    n_tokens: int
+
+
+class LanguageModel(Protocol):
+    """A frozen causal LM that can sample text and expose final-layer hidden states.
+
+    Adding a backend (llama.cpp, vLLM, a remote OpenAI-compatible generator paired with a local model for
+    hidden states, ...) means implementing this and registering it in `backends.registry`.
+    """
+
+    name: str
+    revision: str
+    hidden_size: int
+    backend: str
+
+    def generate(
+        self,
+        prompts: Sequence[str],
+        seeds: Sequence[int],
+        *,
+        max_new_tokens: int,
+        temperature: float,
+        stop: Callable[[str], bool],
+        response_prefix: str = "",
+    ) -> list[Generation]:
+        """Sample one completion per prompt (a user message; the backend applies any chat template).
+
+        `response_prefix` is written as the start of the model's answer; returned texts include it.
+
+        Row i must depend only on (prompts[i], seeds[i]), never on the other rows. A row stops at end of
+        sequence, at max_new_tokens, or once `stop(text_so_far)` is true.
+        """
+        ...
+
+    def hidden_states_at(self, text: str, char_ends: Sequence[int]) -> np.ndarray:
+        """Final-layer hidden states, shape (len(char_ends), hidden_size), float32.
+
+        Row j is the state at the token that ends exactly at character offset char_ends[j]; a token that
+        straddles that offset is an error (`TokenBoundaryError`), never silently another position.
+        """
+        ...
+
+
+class TextEmbedder(Protocol):
+    """A sentence encoder (the `sentence` method)."""
+
+    name: str
+    revision: str
+    dim: int
+
+    def embed(self, texts: Sequence[str]) -> np.ndarray:
+        """Shape (len(texts), dim), float32."""
+        ...
+
+
+class TokenBoundaryError(ValueError):
+    """A requested character offset falls inside a token."""

@@ -1,0 +1,193 @@
+"""Hugging Face transformers backend: any causal LM given as a model id, a local directory or a GGUF file.
+
+Generation is our own sampling loop rather than `generate()`, for three reasons: every row samples from its own
+seeded generator (a row's text never depends on its batch), rows leave the batch as soon as they stop, and the
+prompt prefix that all rows share (chat header and the template up to the instruction) is run once and reused.
+"""
+
+import copy
+import logging
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from transformers import PreTrainedModel
+from transformers.cache_utils import DynamicCache
+
+from inclet.encoder.backends.base import Generation, TokenBoundaryError
+from inclet.encoder.backends.sources import LoadedModel
+
+log = logging.getLogger(__name__)
+
+
+class TransformersLM:
+    """`LanguageModel` over a transformers causal LM."""
+
+    backend = "transformers"
+
+    def __init__(self, loaded: LoadedModel, *, max_batch_rows: int = 64) -> None:
+        self.model: PreTrainedModel = loaded.model.eval()
+        self.tokenizer = loaded.tokenizer
+        self.name = loaded.name
+        self.revision = loaded.revision
+        self.hidden_size = int(self.model.config.get_text_config().hidden_size)
+        self.max_batch_rows = max_batch_rows
+        self._pad_id = self.tokenizer.pad_token_id
+        if self._pad_id is None:
+            self._pad_id = self.tokenizer.eos_token_id or 0
+        self._eos_ids = _eos_ids(self.model, self.tokenizer)
+        self._prefix: tuple[tuple[int, ...], DynamicCache] | None = None
+
+    # --- generation -----------------------------------------------------------------------------------------
+
+    def _prompt_ids(self, prompt: str, response_prefix: str) -> list[int]:
+        if self.tokenizer.chat_template:
+            text = self.tokenizer.apply_chat_template(
+                [{"role": "user", "content": prompt}], tokenize=False, add_generation_prompt=True
+            )
+            return self.tokenizer(text + response_prefix, add_special_tokens=False).input_ids
+        return self.tokenizer(prompt + "\n" + response_prefix).input_ids
+
+    @torch.inference_mode()
+    def generate(
+        self,
+        prompts: Sequence[str],
+        seeds: Sequence[int],
+        *,
+        max_new_tokens: int,
+        temperature: float,
+        stop: Callable[[str], bool],
+        response_prefix: str = "",
+    ) -> list[Generation]:
+        prompt_ids = [self._prompt_ids(p, response_prefix) for p in prompts]
+        results: list[Generation] = []
+        for start in range(0, len(prompt_ids), self.max_batch_rows):
+            chunk = slice(start, start + self.max_batch_rows)
+            results += self._generate_rows(
+                prompt_ids[chunk], seeds[chunk], max_new_tokens, temperature, lambda t: stop(response_prefix + t)
+            )
+        results = [Generation(response_prefix + g.text, g.n_tokens) for g in results]
+        return results
+
+    def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
+        """KV cache of the shared prefix, computed once per distinct prefix and copied per use."""
+        if self._prefix is None or self._prefix[0] != prefix:
+            out = self.model(input_ids=torch.tensor([prefix]), use_cache=True, logits_to_keep=1)
+            self._prefix = (prefix, out.cache)
+        return copy.deepcopy(self._prefix[1])
+
+    def _generate_rows(
+        self,
+        prompt_ids: list[list[int]],
+        seeds: Sequence[int],
+        max_new_tokens: int,
+        temperature: float,
+        stop: Callable[[str], bool],
+    ) -> list[Generation]:
+        rows = len(prompt_ids)
+        # Shared prefix, leaving every row at least one token of its own to prefill.
+        prefix_len = _common_prefix_len(prompt_ids, limit=min(len(p) for p in prompt_ids) - 1)
+        prefix = tuple(prompt_ids[0][:prefix_len])
+        suffixes = [p[prefix_len:] for p in prompt_ids]
+
+        # Rows asking for the same prompt (the n demos of one instruction) share one prefill.
+        distinct: dict[tuple[int, ...], int] = {}
+        row_to_distinct = [distinct.setdefault(tuple(s), len(distinct)) for s in suffixes]
+        uniq = list(distinct)
+        width = max(len(s) for s in uniq)
+        # Pad between the prefix and each suffix, so that every row's last token is its real last token.
+        input_ids = torch.tensor([[self._pad_id] * (width - len(s)) + list(s) for s in uniq])
+        suffix_mask = torch.tensor([[0] * (width - len(s)) + [1] * len(s) for s in uniq])
+        position_ids = (prefix_len + suffix_mask.cumsum(1) - 1).clamp(min=prefix_len)
+        attention_mask = torch.cat([torch.ones(len(uniq), prefix_len, dtype=torch.long), suffix_mask], 1)
+
+        cache = None
+        if prefix_len:
+            cache = self._prefix_cache(prefix)
+            cache.batch_repeat_interleave(len(uniq))
+        out = self.model(
+            input_ids=input_ids,
+            attention_mask=attention_mask,
+            position_ids=position_ids,
+            cache=cache,
+            use_cache=True,
+            logits_to_keep=1,
+        )
+        index = torch.tensor(row_to_distinct)
+        cache = out.cache
+        cache.batch_select_indices(index)
+        logits = out.logits[index, -1]
+        attention_mask = attention_mask[index]
+        positions = position_ids[index, -1]
+
+        generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        tokens: list[list[int]] = [[] for _ in range(rows)]
+        texts = [""] * rows
+        active = list(range(rows))  # original row ids still generating, in batch order
+        for step in range(max_new_tokens):
+            probs = torch.softmax(logits.float() / temperature, dim=-1)
+            next_ids = [int(torch.multinomial(probs[i], 1, generator=generators[r])) for i, r in enumerate(active)]
+            keep = []
+            for i, (r, tok) in enumerate(zip(active, next_ids, strict=True)):
+                if tok in self._eos_ids:
+                    continue
+                tokens[r].append(tok)
+                texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
+                if not stop(texts[r]):
+                    keep.append(i)
+            if not keep or step == max_new_tokens - 1:
+                break
+            if len(keep) < len(active):
+                select = torch.tensor(keep)
+                cache.batch_select_indices(select)
+                attention_mask = attention_mask[select]
+                positions = positions[select]
+                next_ids = [next_ids[i] for i in keep]
+                active = [active[i] for i in keep]
+            attention_mask = torch.cat([attention_mask, torch.ones(len(active), 1, dtype=torch.long)], 1)
+            positions = positions + 1
+            out = self.model(
+                input_ids=torch.tensor(next_ids).unsqueeze(1),
+                attention_mask=attention_mask,
+                position_ids=positions.unsqueeze(1),
+                cache=cache,
+                use_cache=True,
+            )
+            cache = out.cache
+            logits = out.logits[:, -1]
+        return [Generation(texts[r], len(tokens[r])) for r in range(rows)]
+
+    # --- extraction -----------------------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def hidden_states_at(self, text: str, char_ends: Sequence[int]) -> np.ndarray:
+        enc = self.tokenizer(text, return_offsets_mapping=True)
+        offsets = enc["offset_mapping"]
+        positions = [_token_ending_at(offsets, end, text) for end in char_ends]
+        # The backbone alone: its last state is the final layer's (after the final norm); no LM head needed.
+        hidden = self.model.base_model(input_ids=torch.tensor([enc["input_ids"]])).last_hidden_state[0]
+        return hidden[positions].float().numpy()
+
+
+def _token_ending_at(offsets: Sequence[tuple[int, int]], char_end: int, text: str) -> int:
+    for index, (start, end) in enumerate(offsets):
+        if end == char_end and end > start:
+            return index
+        if start < char_end < end:
+            raise TokenBoundaryError(f"offset {char_end} falls inside token {text[start:end]!r} (chars {start}..{end})")
+    raise TokenBoundaryError(f"no token ends at offset {char_end}")
+
+
+def _common_prefix_len(sequences: list[list[int]], limit: int) -> int:
+    first = sequences[0]
+    length = 0
+    while length < limit and all(seq[length] == first[length] for seq in sequences):
+        length += 1
+    return length
+
+
+def _eos_ids(model: PreTrainedModel, tokenizer) -> frozenset[int]:
+    ids = {tokenizer.eos_token_id}
+    configured = getattr(model.generation_config, "eos_token_id", None)
+    ids.update(configured if isinstance(configured, list) else [configured])
+    return frozenset(i for i in ids if i is not None)

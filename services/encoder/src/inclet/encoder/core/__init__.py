@@ -1,0 +1,1 @@
+"""Model-agnostic core of the encoder: prompts, demo parsing, fusion, projection, caching."""

@@ -1,0 +1,108 @@
+"""The InCLET prompt templates (paper App. A.3) and the parsing of imagined demonstrations."""
+
+import re
+from dataclasses import dataclass
+
+# Bump whenever a template or the demo format changes: it is part of every cache key.
+PROMPT_VERSION = "inclet-a3-v1"
+
+GENERATION_TEMPLATE = (
+    "I'll provide you with a task description. Please help me imagine a scenario and create both the initial "
+    "state and terminal state for the task. Please help me generate 1 pair of initial state and terminal state "
+    "for the task using the following format:\n"
+    "Initial state: [your imagined initial state]\n"
+    "Terminal state: [your imagined terminal state].\n"
+    "The task is: {instruction}\n"
+    "Please provide only one example in your response."
+)
+
+EXTRACTION_PREFIX = (
+    "There is a task: {instruction}. Based on the given examples, generate the corresponding terminal states "
+    "for this task."
+)
+
+ARROW = "->"
+
+# Tolerates markdown emphasis and case ("**Initial State:**"), as small models often add them.
+_LABEL = r"[*_#\s]*{name}\s+state[*_\s]*:[*_\s]*"
+_INITIAL = re.compile(_LABEL.format(name="initial"), re.IGNORECASE)
+_TERMINAL = re.compile(_LABEL.format(name="terminal"), re.IGNORECASE)
+
+
+@dataclass(frozen=True)
+class DemoText:
+    initial: str
+    terminal: str
+    parsed: bool
+
+
+def generation_prompt(instruction: str) -> str:
+    return GENERATION_TEMPLATE.format(instruction=instruction)
+
+
+def _clean(text: str) -> str:
+    """One line: demos are written one per line in the extraction prompt, so line breaks and arrows go."""
+    text = text.replace(ARROW, "to").strip().strip("*_ ")
+    return " ".join(text.split())
+
+
+# The answer starts with this, written for the model, so that samples keep to the format instead of preambles.
+RESPONSE_PREFIX = "Initial state:"
+
+
+def generation_finished(completion: str) -> bool:
+    """Stop rule: the terminal line is complete, or a paragraph ended without one (it will never parse)."""
+    match = _TERMINAL.search(completion)
+    if match is None:
+        body = completion.lstrip()
+        return "\n\n" in body[body.find(":") + 1 :].strip(" ")
+    line, newline, _ = completion[match.end() :].lstrip().partition("\n")
+    return bool(newline) and bool(line.strip())
+
+
+def parse_demo(completion: str) -> DemoText | None:
+    """(initial, terminal) from a completion that follows the format, else None."""
+    initial = _INITIAL.search(completion)
+    if initial is None:
+        return None
+    terminal = _TERMINAL.search(completion, initial.end())
+    if terminal is None:
+        return None
+    init_text = _clean(completion[initial.end() : terminal.start()])
+    terminal_text = _clean(completion[terminal.end() :].strip().split("\n", 1)[0])
+    # Empty or template placeholders echoed back ("[your imagined initial state]") are not demonstrations.
+    if not init_text or not terminal_text or "[your" in (init_text + terminal_text).lower():
+        return None
+    return DemoText(init_text, terminal_text, parsed=True)
+
+
+def fallback_demo(completion: str) -> DemoText:
+    """A demo from a completion that never parsed: its first sentence as the initial state, the rest terminal."""
+    label = _INITIAL.match(completion)
+    text = _clean(completion[label.end() :] if label else completion) or "nothing"
+    parts = re.split(r"(?<=[.!?])\s+", text, maxsplit=1)
+    initial = parts[0]
+    terminal = parts[1] if len(parts) > 1 else parts[0]
+    return DemoText(initial, terminal, parsed=False)
+
+
+@dataclass(frozen=True)
+class ExtractionText:
+    """The extraction prompt and the character offset just past each demo's arrow."""
+
+    text: str
+    arrow_ends: list[int]
+
+
+def extraction_text(instruction: str, demos: list[DemoText]) -> ExtractionText:
+    """Task prefix first, then one `init->terminal` line per demo.
+
+    The prefix comes first so that the first arrow already sees the task (paper §3.2).
+    """
+    text = EXTRACTION_PREFIX.format(instruction=instruction)
+    arrow_ends = []
+    for demo in demos:
+        text += "\n" + demo.initial + ARROW
+        arrow_ends.append(len(text))
+        text += demo.terminal
+    return ExtractionText(text, arrow_ends)

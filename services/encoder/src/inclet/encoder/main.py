@@ -1,0 +1,58 @@
+"""The encoder application: settings -> backend + cache -> core -> routes."""
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import Depends, FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from inclet.encoder.api.routes import api, health
+from inclet.encoder.backends.base import LanguageModel
+from inclet.encoder.backends.registry import load_language_model, load_sentence_embedder
+from inclet.encoder.core.cache import Cache, MemoryCache, RedisCache
+from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder
+from inclet.encoder.settings import EncoderSettings
+from inclet.shared.http import BodySizeLimit, token_guard
+
+log = logging.getLogger("inclet.encoder")
+
+
+def build_cache(settings: EncoderSettings) -> Cache:
+    if settings.redis_url:
+        return RedisCache(settings.redis_url, ttl_s=settings.cache_ttl_s)
+    return MemoryCache(settings.memory_cache_items)
+
+
+def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) -> FastAPI:
+    """The app; the model is loaded at start-up (once per process) unless one is given."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        model = lm if lm is not None else load_language_model(settings)
+        log.info("model %s (%s) loaded, hidden size %d", model.name, model.revision, model.hidden_size)
+        generation = GenerationConfig(
+            max_new_tokens=settings.max_new_tokens,
+            samples_per_demo=settings.samples_per_demo,
+            oversample=settings.oversample,
+        )
+        app.state.encoder = InstructionEncoder(
+            model, build_cache(settings), embedder_factory=load_sentence_embedder, generation=generation
+        )
+        yield
+        app.state.encoder.close()
+
+    app = FastAPI(
+        title="InCLET encoder",
+        version="0.1.0",
+        description="Natural-language instruction -> InCLET task representation (in-context learning embedding).",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    token = settings.api_token.get_secret_value() if settings.api_token else None
+    app.include_router(health)
+    app.include_router(api, dependencies=[Depends(token_guard(token))])
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    return app

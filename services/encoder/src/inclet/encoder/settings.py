@@ -1,0 +1,42 @@
+"""Encoder service configuration, read from INCLET_ENCODER_* environment variables."""
+
+import os
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def _available_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+class EncoderSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="INCLET_ENCODER_", extra="ignore")
+
+    model: str = Field(
+        "smollm2",
+        description="LLM: `smollm2`, `gemma3-270m`, `tiny-random`, a .gguf file, a model directory or a HF id.",
+    )
+    backend: Literal["transformers"] = Field("transformers", description="Backend that runs the LLM.")
+    dtype: Literal["float32", "bfloat16", "float16"] = Field("float32", description="Weights/compute dtype.")
+    torch_threads: int = Field(
+        default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."
+    )
+    redis_url: str | None = Field(
+        None, description="Redis URL for the shared cache, e.g. redis://localhost:6379/0; unset: in-process."
+    )
+    cache_ttl_s: int | None = Field(None, ge=1, description="Expiry of Redis cache entries; unset: never.")
+    memory_cache_items: int = Field(100_000, ge=1, description="Capacity of the in-process cache.")
+    max_new_tokens: int = Field(96, ge=8, le=2048, description="Token budget of one imagined demonstration.")
+    samples_per_demo: int = Field(
+        3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
+    )
+    oversample: float = Field(0.5, ge=0, le=4, description="Extra samples drawn up front per missing demo.")
+    batch_rows: int = Field(64, ge=1, le=1024, description="Most sequences decoded together.")
+    api_token: SecretStr | None = Field(None, description="Shared bearer token; unset: no authentication.")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest accepted request body (413 above).")
+    cors_origins: list[str] = Field(default_factory=list, description="Allowed CORS origins; empty: CORS off.")
+    host: str = Field("127.0.0.1", description="Bind address of `inclet-encoder serve`.")
+    port: int = Field(8000, ge=1, le=65535, description="Port of `inclet-encoder serve`.")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")

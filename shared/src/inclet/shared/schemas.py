@@ -1,0 +1,162 @@
+"""Wire schemas of the encoder service, used by the service itself and by every client."""
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from inclet.shared.text import MAX_INSTRUCTION_CHARS, normalise_instruction
+
+Method = Literal["inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence"]
+ENCODER_METHODS: tuple[str, ...] = Method.__args__  # type: ignore[attr-defined]
+# Methods whose vectors come from imagined demonstrations (so n and seed matter).
+DEMO_METHODS = frozenset({"inclet", "inclet-last", "inclet-norp"})
+# Methods that end with the random projection (so k and projection_seed matter).
+PROJECTED_METHODS = frozenset({"inclet", "inclet-last", "llm-rp"})
+
+MAX_BATCH = 64
+MAX_DEMOS = 16
+DEFAULT_N = 5
+DEFAULT_K = 16
+DEFAULT_SEED = 0
+DEFAULT_PROJECTION_SEED = 0
+
+
+class EncodeRequest(BaseModel):
+    """One instruction (`instruction`) or a batch (`instructions`) to turn into task vectors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    instruction: str | None = Field(
+        None, description="A single natural-language instruction. Give this or `instructions`, not both."
+    )
+    instructions: list[str] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_BATCH,
+        description=f"A batch of 1..{MAX_BATCH} instructions; results come back in the same order.",
+    )
+    method: Method = Field(
+        "inclet",
+        description=(
+            "Representation: `inclet` (mean of arrow states, projected), `inclet-last` (last arrow state, "
+            "projected), `inclet-norp` (mean, unprojected, hidden-size dims), `llm` (final-layer state of the "
+            "instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding)."
+        ),
+    )
+    n: int = Field(DEFAULT_N, ge=1, le=MAX_DEMOS, description="Imagined demonstrations per instruction (demo methods).")
+    k: int = Field(
+        DEFAULT_K,
+        ge=1,
+        description="Projected dimension, 1..the model's hidden size (projected methods; see GET /info).",
+    )
+    seed: int = Field(
+        DEFAULT_SEED,
+        ge=0,
+        le=2**63 - 1,
+        description="Generation seed: the same instruction and seed always give the same demonstrations.",
+    )
+    projection_seed: int = Field(
+        DEFAULT_PROJECTION_SEED,
+        ge=0,
+        le=2**32 - 1,
+        description="Seed of the fixed Gaussian projection matrix, shared by every instruction and caller.",
+    )
+    return_demos: bool = Field(False, description="Include the demonstrations used in each result.")
+    require_parsed: bool = Field(
+        False,
+        description=(
+            "Fail with 422 when a demonstration still does not parse after the re-sampling bound, "
+            "instead of falling back to its raw text."
+        ),
+    )
+
+    @field_validator("instruction")
+    @classmethod
+    def _check_instruction(cls, value: str | None) -> str | None:
+        return None if value is None else _check_text(value)
+
+    @field_validator("instructions")
+    @classmethod
+    def _check_instructions(cls, value: list[str] | None) -> list[str] | None:
+        return None if value is None else [_check_text(v) for v in value]
+
+    @model_validator(mode="after")
+    def _exactly_one_input(self) -> "EncodeRequest":
+        if (self.instruction is None) == (self.instructions is None):
+            raise ValueError("give exactly one of `instruction` or `instructions`")
+        return self
+
+    @property
+    def texts(self) -> list[str]:
+        """The normalised instructions, in request order."""
+        raw = [self.instruction] if self.instruction is not None else self.instructions
+        return [normalise_instruction(t) for t in raw or []]
+
+
+def _check_text(value: str) -> str:
+    if not value.strip():
+        raise ValueError("instruction is empty or whitespace only")
+    if len(value) > MAX_INSTRUCTION_CHARS:
+        raise ValueError(f"instruction is {len(value)} characters long; the limit is {MAX_INSTRUCTION_CHARS}")
+    return value
+
+
+class Demo(BaseModel):
+    initial: str = Field(description="Imagined initial state (T_init).")
+    terminal: str = Field(description="Imagined terminal state (T_terminal).")
+    parsed: bool = Field(description="False when the text is the raw-completion fallback, not a parsed demo.")
+
+
+class EncodeResult(BaseModel):
+    instruction: str = Field(description="The instruction as normalised and encoded.")
+    vector: list[float] = Field(description="The task representation.")
+    cached: bool = Field(description="Served from the cache rather than computed for this request.")
+    demos_parsed: int = Field(0, description="Demonstrations that parsed (of n); 0 for methods without demos.")
+    demos_resampled: int = Field(0, description="Extra samples drawn because a demonstration did not parse.")
+    demos_fallback: int = Field(0, description="Demonstrations that never parsed and used their raw text.")
+    demos: list[Demo] | None = Field(None, description="The demonstrations, when `return_demos` was set.")
+
+
+class StageTimings(BaseModel):
+    cache_ms: float = Field(description="Cache look-up and store.")
+    generate_ms: float = Field(description="Demonstration generation (0 when nothing was generated).")
+    extract_ms: float = Field(description="Hidden-state extraction forward passes.")
+    project_ms: float = Field(description="Fusion and random projection.")
+    total_ms: float = Field(description="Whole request inside the service.")
+
+
+class EncodeResponse(BaseModel):
+    model: str = Field(description="The model that produced the vectors.")
+    revision: str = Field(description="Revision (content hash) of that model.")
+    method: Method
+    dim: int = Field(description="Length of each vector.")
+    results: list[EncodeResult] = Field(description="One result per instruction, in request order.")
+    timings: StageTimings
+
+
+class InfoResponse(BaseModel):
+    model: str
+    revision: str
+    backend: str = Field(description="Backend that runs the model, e.g. `transformers`.")
+    hidden_size: int = Field(description="Hidden size d of the model: the upper bound of k.")
+    k: int = Field(description="Default projected dimension.")
+    n: int = Field(description="Default number of demonstrations.")
+    seed: int = Field(description="Default generation seed.")
+    projection_seed: int = Field(description="Default projection seed.")
+    prompt_version: str = Field(description="Version of the generation and extraction prompt templates.")
+    methods: list[str]
+    max_batch: int
+
+
+class ReadyResponse(BaseModel):
+    ready: bool = Field(description="The model is loaded and requests will be served.")
+    model_loaded: bool
+    cache: Literal["redis", "memory"] = Field(description="Which cache is configured.")
+    cache_status: Literal["ok", "degraded"] = Field(
+        description="`degraded`: Redis is configured but unreachable; requests are served uncached."
+    )
+    detail: str | None = Field(None, description="Why the cache is degraded, when it is.")
+
+
+class ErrorResponse(BaseModel):
+    detail: str | list[dict] = Field(description="What is wrong; for validation errors, one entry per field.")
