@@ -1,1 +1,20 @@
-"""envs"""
+"""Gymnasium environments of InCLET: CLEVR-Robot and FrankaKitchen, with the paper's instruction sets.
+
+Importing this package registers ``inclet/ClevrRobot-v0`` and ``inclet/FrankaKitchen-v0``. Entry points are
+strings, so MuJoCo scenes and gymnasium-robotics load only when an environment is made. The instruction
+sets are in :mod:`inclet.envs.instructions`.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+CLEVR_ROBOT_ID = "inclet/ClevrRobot-v0"
+FRANKA_KITCHEN_ID = "inclet/FrankaKitchen-v0"
+# Gymnasium id -> instruction-set name (the ``env`` argument of inclet.envs.instructions).
+ENV_OF_ID = {CLEVR_ROBOT_ID: "clevr_robot", FRANKA_KITCHEN_ID: "franka_kitchen"}
+
+if CLEVR_ROBOT_ID not in registry:  # re-importing (e.g. importlib.reload) must not warn about re-registration
+    register(id=CLEVR_ROBOT_ID, entry_point="inclet.envs.clevr_robot:ClevrRobotEnv")
+if FRANKA_KITCHEN_ID not in registry:
+    register(id=FRANKA_KITCHEN_ID, entry_point="inclet.envs.franka_kitchen:FrankaKitchenEnv")
+
+__all__ = ["CLEVR_ROBOT_ID", "ENV_OF_ID", "FRANKA_KITCHEN_ID"]

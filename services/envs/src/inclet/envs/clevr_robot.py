@@ -79,7 +79,7 @@ def relation_holds(first_xy: Sequence[float], second_xy: Sequence[float], direct
     dx, dy = first_xy[0] - second_xy[0], first_xy[1] - second_xy[1]
     along = dx * direction[0] + dy * direction[1]
     across = dy * direction[0] - dx * direction[1]
-    return along > abs(across) and math.hypot(dx, dy) < SUCCESS_DISTANCE
+    return bool(along > abs(across) and math.hypot(dx, dy) < SUCCESS_DISTANCE)
 
 
 class ClevrRobotEnv(gym.Env):
@@ -95,20 +95,14 @@ class ClevrRobotEnv(gym.Env):
     def __init__(self, split: ins.Split = "train", tasks: Sequence[str] | None = None, max_steps: int = 50):
         if split not in ins.SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {ins.SPLITS}")
-        all_tasks = {t.id: t for t in ins.tasks(ins.CLEVR_ROBOT)}
-        unknown = set(tasks or ()) - all_tasks.keys()
-        if unknown:
-            raise ValueError(f"unknown CLEVR-Robot tasks {sorted(unknown)}")
         self.split = split
-        self.tasks = [all_tasks[t] for t in tasks] if tasks else list(all_tasks.values())
+        self.tasks = ins.select_tasks(ins.CLEVR_ROBOT, tasks)
         self.max_steps = max_steps
         colours = ins.clevr_colours()
         relations = ins.clevr_relations()
         # task id -> (moved ball, relation direction, reference ball)
         self._goal_of = {
-            t.id: (colours.index(a), relations[rel], colours.index(b))
-            for t in self.tasks
-            for a, rel, b in [t.goal]
+            t.id: (colours.index(t.goal[0]), relations[t.goal[1]], colours.index(t.goal[2])) for t in self.tasks
         }
 
         self.model = mujoco.MjModel.from_xml_string(scene_xml())
@@ -161,14 +155,14 @@ class ClevrRobotEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return self.data.qpos[self._ball_xy].astype(np.float32)
 
-    def _info(self) -> dict[str, Any]:
+    def _info(self, success: bool) -> dict[str, Any]:
         return {
             "task_id": self._task.id,
             "task_index": self._task.index,
             "goal": self._task.goal,
             "instruction": self._instruction.text,
             "split": self._instruction.split,
-            "is_success": self.is_success(),
+            "is_success": success,
         }
 
     # --- gym API -------------------------------------------------------------------------------------
@@ -178,12 +172,12 @@ class ClevrRobotEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode. ``options`` may fix ``task_id``, ``instruction`` (any split) or ``split``."""
         super().reset(seed=seed)
-        self._task, self._instruction = self._choose(options or {})
+        self._task, self._instruction = ins.pick(ins.CLEVR_ROBOT, self.tasks, self.split, self.np_random, options or {})
         self._steps = 0
         while True:
             obs = self.set_ball_positions(self._sample_start())
             if not self.is_success():
-                return obs, self._info()
+                return obs, self._info(False)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         ball, direction = divmod(int(action), len(DIRECTIONS))
@@ -207,27 +201,9 @@ class ClevrRobotEnv(gym.Env):
             reward += SUCCESS_BONUS
         elif truncated:
             reward += TIMEOUT_PENALTY
-        info = self._info()
-        info["is_success"] = success
-        return self._obs(), reward, success, truncated, info
+        return self._obs(), reward, success, truncated, self._info(success)
 
     # --- sampling ------------------------------------------------------------------------------------
-
-    def _choose(self, options: dict[str, Any]) -> tuple[ins.Task, ins.Instruction]:
-        text = options.get("instruction")
-        if text is not None:
-            match = [s for s in ins.instructions(ins.CLEVR_ROBOT, "all") if s.text == text]
-            if not match or match[0].task_id not in self._goal_of:
-                raise ValueError(f"instruction {text!r} is not one of this env's tasks")
-            return ins.task(ins.CLEVR_ROBOT, match[0].task_id), match[0]
-        if "task_id" in options:
-            if options["task_id"] not in self._goal_of:
-                raise ValueError(f"task {options['task_id']!r} is not one of this env's tasks")
-            task = ins.task(ins.CLEVR_ROBOT, options["task_id"])
-        else:
-            task = self.tasks[int(self.np_random.integers(len(self.tasks)))]
-        pool = ins.instructions(ins.CLEVR_ROBOT, options.get("split", self.split), task.id)
-        return task, pool[int(self.np_random.integers(len(pool)))]
 
     def _sample_start(self) -> np.ndarray:
         """Uniform ball centres inside the reachable box, pairwise at least one diameter apart."""

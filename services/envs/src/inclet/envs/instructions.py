@@ -7,10 +7,13 @@ The sentences live verbatim in ``data/*.json``; this module only indexes them. O
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
-from typing import Literal
+from typing import Any, Literal
+
+import numpy as np
 
 CLEVR_ROBOT = "clevr_robot"
 FRANKA_KITCHEN = "franka_kitchen"
@@ -109,3 +112,34 @@ def instructions(env: str, split: Split = "all", task_id: str | None = None) -> 
 def instruction_texts(env: str) -> list[str]:
     """Every distinct instruction string of ``env``, in the stable order of ``instructions(env, "all")``."""
     return list(dict.fromkeys(s.text for s in _catalogue(env)[1]))
+
+
+def select_tasks(env: str, task_ids: Sequence[str] | None = None) -> list[Task]:
+    """The tasks named ``task_ids`` (all of ``env`` when None), checked to exist."""
+    if not task_ids:
+        return tasks(env)
+    return [task(env, t) for t in task_ids]
+
+
+def pick(
+    env: str, pool: Sequence[Task], split: Split, rng: np.random.Generator, options: dict[str, Any]
+) -> tuple[Task, Instruction]:
+    """Choose an episode's task (uniform over ``pool``) and instruction (uniform over its ``split``).
+
+    ``options`` may fix ``instruction`` (a sentence of any split), ``task_id`` or ``split``.
+    """
+    ids = {t.id for t in pool}
+    text = options.get("instruction")
+    if text is not None:
+        match = [s for s in _catalogue(env)[1] if s.text == text and s.task_id in ids]
+        if not match:
+            raise ValueError(f"instruction {text!r} is not one of this env's tasks")
+        return task(env, match[0].task_id), match[0]
+    if "task_id" in options:
+        if options["task_id"] not in ids:
+            raise ValueError(f"task {options['task_id']!r} is not one of this env's tasks")
+        chosen = task(env, options["task_id"])
+    else:
+        chosen = pool[int(rng.integers(len(pool)))]
+    sentences = instructions(env, options.get("split", split), chosen.id)
+    return chosen, sentences[int(rng.integers(len(sentences)))]

@@ -1,0 +1,127 @@
+"""FrankaKitchen (gymnasium-robotics ``FrankaKitchen-v1``): one subtask and one instruction per episode."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium_robotics.envs.franka_kitchen.kitchen_env import (
+    BONUS_THRESH,
+    OBS_ELEMENT_GOALS,
+    OBS_ELEMENT_INDICES,
+    KitchenEnv,
+)
+
+from inclet.envs import instructions as ins
+
+N_ROBOT_JOINTS = 9
+# The inner observation is robot qpos (9), robot qvel (9), object qpos (21), object qvel (20).
+_ROBOT_QPOS = slice(0, N_ROBOT_JOINTS)
+_OBJECT_QPOS = slice(2 * N_ROBOT_JOINTS, 2 * N_ROBOT_JOINTS + 21)
+SUCCESS_BONUS = 1.0
+
+
+class FrankaKitchenEnv(gym.Env):
+    """One of the four subtasks per episode; observation R^30 = robot qpos + object qpos, action R^9.
+
+    Reward is the decrease of the distance of the task's object to its goal posture, +1 on success
+    (distance < gymnasium-robotics' threshold, 0.3), which ends the episode. ``info`` has ``task_id``,
+    ``task_index``, ``goal``, ``instruction``, ``split``, ``is_success`` and ``distance``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        split: ins.Split = "train",
+        tasks: Sequence[str] | None = None,
+        max_steps: int = 280,
+        **kitchen_kwargs: Any,
+    ):
+        if split not in ins.SPLITS:
+            raise ValueError(f"unknown split {split!r}; expected one of {ins.SPLITS}")
+        self.split = split
+        self.tasks = ins.select_tasks(ins.FRANKA_KITCHEN, tasks)
+        self.max_steps = max_steps
+        # One inner env tracks every subtask, so switching task per episode needs no model rebuild; its own
+        # termination and task bookkeeping are switched off and success is judged here for one task.
+        self.kitchen = KitchenEnv(
+            tasks_to_complete=[t.goal[0] for t in ins.tasks(ins.FRANKA_KITCHEN)],
+            terminate_on_tasks_completed=False,
+            remove_task_when_completed=False,
+            **kitchen_kwargs,
+        )
+        self.action_space = self.kitchen.action_space
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(30,), dtype=np.float32)
+
+        self._task: ins.Task = self.tasks[0]
+        self._instruction: ins.Instruction = ins.instructions(ins.FRANKA_KITCHEN, "all", self._task.id)[0]
+        self._steps = 0
+        self._distance = 0.0
+
+    # --- state ---------------------------------------------------------------------------------------
+
+    def distance(self) -> float:
+        """Distance of the current task's object to its goal posture (noise-free joint positions)."""
+        element = self._task.goal[0]
+        qpos = self.kitchen.data.qpos[OBS_ELEMENT_INDICES[element]]
+        return float(np.linalg.norm(qpos - OBS_ELEMENT_GOALS[element]))
+
+    def set_object_qpos(self, task_id: str, qpos: Sequence[float]) -> None:
+        """Put the object of ``task_id`` at joint positions ``qpos``, at rest. For tests and demos."""
+        indices = OBS_ELEMENT_INDICES[ins.task(ins.FRANKA_KITCHEN, task_id).goal[0]]
+        data = self.kitchen.data
+        data.qpos[indices] = qpos
+        data.qvel[:] = 0.0
+        mujoco.mj_forward(self.kitchen.model, data)
+        self._distance = self.distance()
+
+    def _info(self, distance: float) -> dict[str, Any]:
+        return {
+            "task_id": self._task.id,
+            "task_index": self._task.index,
+            "goal": self._task.goal,
+            "instruction": self._instruction.text,
+            "split": self._instruction.split,
+            "is_success": distance < BONUS_THRESH,
+            "distance": distance,
+        }
+
+    @staticmethod
+    def _flatten(obs: dict[str, Any]) -> np.ndarray:
+        inner = obs["observation"]
+        return np.concatenate((inner[_ROBOT_QPOS], inner[_OBJECT_QPOS])).astype(np.float32)
+
+    # --- gym API -------------------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode. ``options`` may fix ``task_id``, ``instruction`` (any split) or ``split``."""
+        super().reset(seed=seed)
+        self._task, self._instruction = ins.pick(
+            ins.FRANKA_KITCHEN, self.tasks, self.split, self.np_random, options or {}
+        )
+        obs, _ = self.kitchen.reset(seed=seed)
+        self._steps = 0
+        self._distance = self.distance()
+        return self._flatten(obs), self._info(self._distance)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, _, _, _, _ = self.kitchen.step(action)
+        self._steps += 1
+        distance = self.distance()
+        reward = self._distance - distance
+        self._distance = distance
+        success = distance < BONUS_THRESH
+        if success:
+            reward += SUCCESS_BONUS
+        truncated = not success and self._steps >= self.max_steps
+        return self._flatten(obs), float(reward), success, truncated, self._info(distance)
+
+    def close(self) -> None:
+        self.kitchen.close()
