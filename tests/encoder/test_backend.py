@@ -1,0 +1,65 @@
+"""The transformers backend: seeded per-row sampling, prefix sharing, stop rule, hidden states at an offset."""
+
+import numpy as np
+import pytest
+
+from inclet.encoder.backends.base import TokenBoundaryError
+from inclet.encoder.backends.hf import _token_ending_at
+
+PROMPTS = ["Push the red ball behind the blue ball", "Please turn on the lights", "Open the sliding cabinet door"]
+
+
+def _generate(lm, prompts, seeds, **kw):
+    options = dict(max_new_tokens=16, temperature=1.0, stop=lambda text: False)
+    return lm.generate(prompts, seeds, **{**options, **kw})
+
+
+def test_a_row_depends_only_on_its_prompt_and_seed(tiny_lm):
+    batch = _generate(tiny_lm, PROMPTS * 2, [1, 2, 3, 4, 5, 6])
+    alone = [_generate(tiny_lm, [p], [s])[0] for p, s in zip(PROMPTS * 2, [1, 2, 3, 4, 5, 6], strict=True)]
+    assert [g.text for g in batch] == [g.text for g in alone]
+    reordered = _generate(tiny_lm, [PROMPTS[2], PROMPTS[0]], [6, 1])
+    assert [g.text for g in reordered] == [batch[5].text, batch[0].text]
+
+
+def test_different_seeds_give_different_samples(tiny_lm):
+    texts = {g.text for g in _generate(tiny_lm, [PROMPTS[0]] * 4, [0, 1, 2, 3])}
+    assert len(texts) == 4
+
+
+def test_rows_stop_on_their_own_and_keep_the_response_prefix(tiny_lm):
+    generations = _generate(tiny_lm, PROMPTS, [7, 8, 9], stop=lambda text: len(text) >= 6, response_prefix="Ab")
+    for g in generations:
+        assert g.text.startswith("Ab")
+        assert g.n_tokens <= 4  # the byte tokenizer: the prefix's 2 chars + at most 4 more bytes
+    full = _generate(tiny_lm, PROMPTS, [7, 8, 9], response_prefix="Ab")
+    for short, long in zip(generations, full, strict=True):
+        assert long.text.startswith(short.text)
+
+
+def test_micro_batches_give_the_same_rows(tiny_lm):
+    tiny_lm.max_batch_rows, saved = 2, tiny_lm.max_batch_rows
+    try:
+        chunked = _generate(tiny_lm, PROMPTS, [1, 2, 3])
+    finally:
+        tiny_lm.max_batch_rows = saved
+    assert [g.text for g in chunked] == [g.text for g in _generate(tiny_lm, PROMPTS, [1, 2, 3])]
+
+
+def test_hidden_states_at_offsets_are_the_final_layer_states(tiny_lm):
+    text = "abc->def"
+    states = tiny_lm.hidden_states_at(text, [5, len(text)])
+    assert states.shape == (2, tiny_lm.hidden_size) and states.dtype == np.float32
+    # Causal: the state at the arrow ignores what follows it.
+    np.testing.assert_allclose(tiny_lm.hidden_states_at("abc->xyz!", [5])[0], states[0], atol=1e-5)
+    assert not np.allclose(states[0], states[1])
+
+
+def test_token_boundary_is_checked():
+    offsets = [(0, 0), (0, 5), (5, 7), (7, 8), (8, 11)]  # BOS, 'state', '.-', '>', 'The'
+    text = "state.->The"
+    assert _token_ending_at(offsets, 8, text) == 3
+    with pytest.raises(TokenBoundaryError, match="inside token"):
+        _token_ending_at(offsets, 6, text)
+    with pytest.raises(TokenBoundaryError):
+        _token_ending_at(offsets, 20, text)

@@ -1,0 +1,133 @@
+"""The encoding pipeline on the tiny random Llama: determinism, batching, de-duplication, unparsable demos."""
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from inclet.encoder.backends.base import Generation
+from inclet.encoder.core.cache import MemoryCache
+from inclet.encoder.core.encoder import EncodeOptions, GenerationConfig, InstructionEncoder, UnparsableDemos
+from inclet.encoder.core.projection import project
+
+INSTRUCTIONS = [
+    "Push the red ball behind the blue ball",
+    "Can you move the blue ball to the left of the green ball",
+    "Please turn on the lights",
+    "Could you slide the cabinet door open?",
+]
+INCLET = EncodeOptions("inclet", n=3, k=16, seed=0, projection_seed=0)
+
+
+class CountingLM:
+    """The real tiny model, with its generate calls counted (and optionally scripted completions)."""
+
+    def __init__(self, lm, scripted: list[str] | None = None):
+        self.lm, self.scripted, self.calls, self.rows = lm, scripted, 0, 0
+        self.name, self.revision, self.hidden_size, self.backend = lm.name, lm.revision, lm.hidden_size, lm.backend
+
+    def generate(self, prompts, seeds, **kwargs):
+        self.calls += 1
+        self.rows += len(prompts)
+        if self.scripted is not None:
+            return [Generation(self.scripted[(s >> 3) % len(self.scripted)], 5) for s in seeds]
+        return self.lm.generate(prompts, seeds, **kwargs)
+
+    def hidden_states_at(self, text, char_ends):
+        return self.lm.hidden_states_at(text, char_ends)
+
+
+def make_encoder(lm, **generation) -> InstructionEncoder:
+    config = GenerationConfig(max_new_tokens=12, **generation)
+    return InstructionEncoder(lm, MemoryCache(), embedder_factory=lambda: None, generation=config)
+
+
+def encode(encoder, texts, options=INCLET, **kw):
+    return asyncio.run(encoder.encode(texts, options, **kw))
+
+
+def vectors(results):
+    return np.stack([e.vector for e, _ in results])
+
+
+def test_same_request_same_vector_and_second_time_cached(tiny_lm):
+    encoder = make_encoder(tiny_lm)
+    first, _ = encode(encoder, INSTRUCTIONS[:1])
+    again, _ = encode(encoder, INSTRUCTIONS[:1])
+    assert not first[0][1] and again[0][1]
+    np.testing.assert_array_equal(vectors(first), vectors(again))
+    fresh, _ = encode(make_encoder(tiny_lm), INSTRUCTIONS[:1])  # a new process state, no cache
+    np.testing.assert_array_equal(vectors(first), vectors(fresh))
+
+
+def test_a_batch_gives_the_same_vectors_as_single_calls(tiny_lm):
+    batch, _ = encode(make_encoder(tiny_lm), INSTRUCTIONS)
+    singles = [encode(make_encoder(tiny_lm), [t])[0][0] for t in INSTRUCTIONS]
+    np.testing.assert_allclose(vectors(batch), vectors(singles), atol=1e-5)
+
+
+def test_seed_and_projection_seed_change_the_vector(tiny_lm):
+    encoder = make_encoder(tiny_lm)
+    base = vectors(encode(encoder, INSTRUCTIONS[:1])[0])
+    other_seed = EncodeOptions("inclet", n=3, k=16, seed=1, projection_seed=0)
+    other_projection = EncodeOptions("inclet", n=3, k=16, seed=0, projection_seed=1)
+    assert not np.allclose(base, vectors(encode(encoder, INSTRUCTIONS[:1], other_seed)[0]))
+    assert not np.allclose(base, vectors(encode(encoder, INSTRUCTIONS[:1], other_projection)[0]))
+
+
+def test_methods_fuse_and_project_as_specified(tiny_lm):
+    encoder = make_encoder(tiny_lm)
+    text = INSTRUCTIONS[:1]
+    norp = vectors(encode(encoder, text, EncodeOptions("inclet-norp", 3, 16, 0, 0))[0])
+    inclet = vectors(encode(encoder, text, INCLET)[0])
+    last = vectors(encode(encoder, text, EncodeOptions("inclet-last", 3, 16, 0, 0))[0])
+    assert norp.shape == (1, tiny_lm.hidden_size) and inclet.shape == last.shape == (1, 16)
+    np.testing.assert_allclose(inclet, project(norp, 16, 0), atol=1e-5)  # same demos, mean, then projection
+    assert not np.allclose(inclet, last)
+    llm = vectors(encode(encoder, text, EncodeOptions("llm", 3, 16, 0, 0))[0])
+    llm_rp = vectors(encode(encoder, text, EncodeOptions("llm-rp", 3, 8, 0, 0))[0])
+    np.testing.assert_allclose(llm[0], tiny_lm.hidden_states_at(text[0], [len(text[0])])[0], atol=1e-6)
+    np.testing.assert_allclose(llm_rp, project(llm, 8, 0), atol=1e-5)
+
+
+def test_duplicates_and_concurrent_identical_misses_are_computed_once(tiny_lm):
+    counting = CountingLM(tiny_lm)
+    encoder = make_encoder(counting)
+
+    async def both():
+        return await asyncio.gather(
+            encoder.encode([INSTRUCTIONS[0], INSTRUCTIONS[0]], INCLET), encoder.encode([INSTRUCTIONS[0]], INCLET)
+        )
+
+    (first, _), (second, _) = asyncio.run(both())
+    rows_for_one = counting.rows
+    np.testing.assert_array_equal(vectors(first)[0], vectors(first)[1])
+    np.testing.assert_array_equal(vectors(first)[0], vectors(second)[0])
+    single = CountingLM(tiny_lm)
+    encode(make_encoder(single), INSTRUCTIONS[:1])
+    assert rows_for_one == single.rows  # the second request waited for the first, nothing recomputed
+
+
+def test_never_parsing_demos_fall_back_after_the_bound(tiny_lm):
+    counting = CountingLM(tiny_lm)  # random weights: nothing ever parses
+    encoder = make_encoder(counting, samples_per_demo=2, oversample=0.0)
+    ((result, _),) = encode(encoder, INSTRUCTIONS[:1])[0]
+    assert (result.demos_parsed, result.demos_resampled, result.demos_fallback) == (0, 3, 3)
+    assert counting.rows == 6  # the bound: samples_per_demo * n samples, no more
+    assert len(result.demos) == 3 and not any(d.parsed for d in result.demos)
+    with pytest.raises(UnparsableDemos, match="never parsed within 6 samples"):
+        encode(encoder, INSTRUCTIONS[:1], require_parsed=True)
+
+
+def test_demos_are_the_first_that_parse_in_sample_order(tiny_lm):
+    good = "Initial state: the lights are off\nTerminal state: the lights are on\n"
+    counting = CountingLM(tiny_lm, scripted=[good, "rambling without format", good])
+    encoder = make_encoder(counting, samples_per_demo=3)
+    ((result, _),) = encode(encoder, INSTRUCTIONS[2:3], EncodeOptions("inclet", 4, 16, 0, 0))[0]
+    assert result.demos_parsed + result.demos_fallback == 4
+    assert all(d.initial == "the lights are off" for d in result.demos if d.parsed)
+    # Oversampling is speed only: drawing one sample at a time gives the same demos and vector.
+    slow = make_encoder(CountingLM(tiny_lm, scripted=counting.scripted), samples_per_demo=3, oversample=0.0)
+    ((again, _),) = encode(slow, INSTRUCTIONS[2:3], EncodeOptions("inclet", 4, 16, 0, 0))[0]
+    assert again.demos == result.demos and again.demos_resampled == result.demos_resampled
+    np.testing.assert_array_equal(again.vector, result.vector)

@@ -1,0 +1,58 @@
+from inclet.encoder.core import prompts
+
+
+def test_generation_prompt_carries_the_instruction_and_format():
+    text = prompts.generation_prompt("Push the red ball behind the blue ball")
+    assert "The task is: Push the red ball behind the blue ball\n" in text
+    assert "Initial state: [your imagined initial state]\nTerminal state: [your imagined terminal state]." in text
+    assert text.endswith("Please provide only one example in your response.")
+
+
+def test_parse_plain_demo():
+    demo = prompts.parse_demo("Initial state: The red ball is in front.\nTerminal state: The red ball is behind.\n")
+    assert demo == prompts.DemoText("The red ball is in front.", "The red ball is behind.", parsed=True)
+
+
+def test_parse_markdown_and_multiline_demo():
+    completion = "**Initial State:**\nThe lights are off\nand the room is dark.\n\n**Terminal State:** The lights on."
+    demo = prompts.parse_demo(completion)
+    assert demo is not None
+    assert demo.initial == "The lights are off and the room is dark."
+    assert demo.terminal == "The lights on."
+
+
+def test_parse_rejects_incomplete_or_placeholder_demos():
+    assert prompts.parse_demo("Initial state: the ball is left.") is None
+    assert prompts.parse_demo("Terminal state: done") is None
+    assert prompts.parse_demo("Initial state: \nTerminal state: on") is None
+    assert prompts.parse_demo("Initial state: [your imagined initial state]\nTerminal state: on") is None
+
+
+def test_arrows_inside_states_cannot_break_the_format():
+    demo = prompts.parse_demo("Initial state: a->b\nTerminal state: c -> d")
+    assert demo is not None and "->" not in demo.initial + demo.terminal
+
+
+def test_generation_stops_after_the_terminal_line_or_a_stray_paragraph():
+    assert not prompts.generation_finished("Initial state: off")
+    assert not prompts.generation_finished("Initial state: off\nTerminal state: on")
+    assert prompts.generation_finished("Initial state: off\nTerminal state: on\n")
+    assert not prompts.generation_finished("Initial state: off\nTerminal state:\n")
+    assert prompts.generation_finished("Initial state: off\n\nHere is another idea")
+
+
+def test_fallback_demo_splits_raw_text_and_is_marked_unparsed():
+    demo = prompts.fallback_demo("Initial state: The oven is off. Then it is on\nsomehow.")
+    assert demo == prompts.DemoText("The oven is off.", "Then it is on somehow.", parsed=False)
+    single = prompts.fallback_demo("garbage")
+    assert single.initial == single.terminal == "garbage" and not single.parsed
+
+
+def test_extraction_text_puts_the_task_first_and_marks_each_arrow():
+    demos = [prompts.DemoText("off", "on", True), prompts.DemoText("dark room.", "bright room.", True)]
+    extraction = prompts.extraction_text("Turn on the lights", demos)
+    assert extraction.text.startswith("There is a task: Turn on the lights. Based on the given examples")
+    assert extraction.text.endswith("\noff->on\ndark room.->bright room.")
+    for end in extraction.arrow_ends:
+        assert extraction.text[end - 2 : end] == "->"
+    assert len(extraction.arrow_ends) == 2
