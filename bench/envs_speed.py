@@ -42,7 +42,8 @@ def vectorised(env_id: str, workers: int, steps: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    raw = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=raw)
     parser.add_argument("--clevr-steps", type=int, default=20_000)
     parser.add_argument("--kitchen-steps", type=int, default=6_000)
     parser.add_argument("--rounds", type=int, default=12, help="kitchen: alternations of bare and wrapper")
@@ -67,7 +68,8 @@ def main() -> None:
         bare = max(bare, single(bare_env, args.kitchen_steps // args.rounds))
         ours = max(ours, single(our_env, args.kitchen_steps // args.rounds))
     print(f"FrankaKitchen-v1 (bare), 1 process:   {bare:8.0f} steps/s")
-    print(f"inclet/FrankaKitchen-v0, 1 process:   {ours:8.0f} steps/s ({100 * (ours / bare - 1):+.1f}% vs bare)")
+    gap = 100 * (ours / bare - 1)
+    print(f"inclet/FrankaKitchen-v0, 1 process:   {ours:8.0f} steps/s ({gap:+.1f}% vs bare)")
 
 
 if __name__ == "__main__":

@@ -141,7 +141,8 @@ def test_reset_options_and_splits():
     for seed in range(40):
         _, info = env.reset(seed=seed)
         assert info["split"] == "test"
-        assert info["instruction"] in {s.text for s in ins.instructions("clevr_robot", "test", info["task_id"])}
+        texts = {s.text for s in ins.instructions("clevr_robot", "test", info["task_id"])}
+        assert info["instruction"] in texts
         seen.add(info["task_id"])
     assert seen == {"green_behind_blue", "blue_right_of_red"}
     _, info = env.reset(options={"task_id": "blue_right_of_red", "split": "train"})

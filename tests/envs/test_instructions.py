@@ -85,7 +85,8 @@ def test_kitchen_sentences_verbatim_and_split_by_position():
     assert switch[0].text == "Please turn on the lights"
     assert [s.split for s in switch] == ["train"] * 10 + ["test"] * 5
     assert switch[10].text == "Can you switch on the lights in here, please?"
-    assert ins.instructions("franka_kitchen", "test", "bottom_burner")[1].text == "The bottom burner is activated."
+    burner = ins.instructions("franka_kitchen", "test", "bottom_burner")
+    assert burner[1].text == "The bottom burner is activated."
 
 
 def test_pick_is_seeded_and_honours_options():

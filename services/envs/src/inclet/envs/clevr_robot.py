@@ -101,9 +101,10 @@ class ClevrRobotEnv(gym.Env):
         colours = ins.clevr_colours()
         relations = ins.clevr_relations()
         # task id -> (moved ball, relation direction, reference ball)
-        self._goal_of = {
-            t.id: (colours.index(t.goal[0]), relations[t.goal[1]], colours.index(t.goal[2])) for t in self.tasks
-        }
+        self._goal_of = {}
+        for t in self.tasks:
+            first, relation, second = t.goal
+            self._goal_of[t.id] = (colours.index(first), relations[relation], colours.index(second))
 
         self.model = mujoco.MjModel.from_xml_string(scene_xml())
         self.data = mujoco.MjData(self.model)
@@ -172,7 +173,8 @@ class ClevrRobotEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode. ``options`` may fix ``task_id``, ``instruction`` (any split) or ``split``."""
         super().reset(seed=seed)
-        self._task, self._instruction = ins.pick(ins.CLEVR_ROBOT, self.tasks, self.split, self.np_random, options or {})
+        task, sentence = ins.pick(ins.CLEVR_ROBOT, self.tasks, self.split, self.np_random, options or {})
+        self._task, self._instruction = task, sentence
         self._steps = 0
         while True:
             obs = self.set_ball_positions(self._sample_start())
