@@ -1,10 +1,10 @@
 """A scripted CLEVR-Robot policy that reads only the observation and the goal: a sanity check and a demo.
 
-Each step it plans on a grid of ball-centre positions: the goal region is where the moved ball X would sit
-inside the relation's sector close to the reference ball Y, the other balls are obstacles, and X is pushed
-in the one of the 8 directions that most shortens its path there. So X is routed around Y (and the others)
-instead of pushed into them. When no path exists it makes room first: Y is pushed off the wall on the goal
-side, or the ball blocking the goal region (or X) is pushed out of the way.
+Each step it plans on a grid of ball-centre positions. The goal region is where the moved ball X would sit
+inside the relation's sector, close to the reference ball Y. Y and the walls are hard obstacles; the other
+balls are soft ones (X may push them along, at a cost). X is pushed in the one of the 8 directions that most
+shortens its path to the region, so it is routed around Y instead of into it. When a wall leaves no room
+on Y's goal side, Y is first pushed away from that wall. A push that moved nothing is not repeated.
 """
 
 from __future__ import annotations
