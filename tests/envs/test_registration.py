@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import pytest
@@ -32,7 +33,9 @@ def test_import_is_light():
 def test_checkers_pass(env_id):
     env = gym.make(env_id)
     gym_check_env(env.unwrapped, skip_render_check=True)
-    sb3_check_env(env.unwrapped, warn=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # SB3 warns on spaces it handles poorly (e.g. float64 actions)
+        sb3_check_env(env.unwrapped, warn=True)
     env.close()
 
 

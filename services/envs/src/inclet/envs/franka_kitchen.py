@@ -55,7 +55,9 @@ class FrankaKitchenEnv(gym.Env):
             remove_task_when_completed=False,
             **kitchen_kwargs,
         )
-        self.action_space = self.kitchen.action_space
+        # float32 as SB3 prefers (the inner space is float64); the bounds are the inner env's.
+        low, high = self.kitchen.action_space.low, self.kitchen.action_space.high
+        self.action_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(30,), dtype=np.float32)
 
         self._task: ins.Task = self.tasks[0]
