@@ -1,0 +1,171 @@
+"""Instruction conditioning: a vector per instruction, and the wrapper that appends it to the state.
+
+Vector tables are filled in the run's main process (one batched encoder call per split) and travel to the env
+worker processes inside the wrapper's provider, so the rollout loop never waits on the network; a worker that
+meets an instruction outside its table fetches it once itself. Never a zero or stale vector: a provider returns
+the encoder's answer or raises.
+"""
+
+import logging
+import os
+import time
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from inclet.envs import instructions as ins
+from inclet.shared.client import EncoderClient
+from inclet.trainer.config import RAW_METHODS, RunConfig
+
+log = logging.getLogger("inclet.trainer")
+
+
+class VectorProvider(Protocol):
+    """Maps an episode's instruction to its task vector."""
+
+    dim: int
+    raw: bool  # a raw high-dimensional embedding: the policy puts a trainable linear layer on it
+
+    def prefetch(self, texts: Sequence[str]) -> None: ...
+
+    def vector(self, text: str, task_index: int) -> np.ndarray: ...
+
+
+class OracleVectors:
+    """One-hot of the ground-truth goal (the task index): the upper bound, no language involved."""
+
+    raw = False
+
+    def __init__(self, env: str) -> None:
+        self.dim = len(ins.tasks(env))
+
+    def prefetch(self, texts: Sequence[str]) -> None:
+        pass
+
+    def vector(self, text: str, task_index: int) -> np.ndarray:
+        return np.eye(self.dim, dtype=np.float32)[task_index]
+
+
+class OneHotVectors:
+    """One-hot of the instruction among every distinct instruction string of the env (train and test)."""
+
+    raw = False
+
+    def __init__(self, env: str) -> None:
+        self._index = {text: i for i, text in enumerate(ins.instruction_texts(env))}
+        self.dim = len(self._index)
+
+    def prefetch(self, texts: Sequence[str]) -> None:
+        pass
+
+    def vector(self, text: str, task_index: int) -> np.ndarray:
+        return np.eye(self.dim, dtype=np.float32)[self._index[text]]
+
+
+class EncoderVectors:
+    """Vectors from the encoder service over HTTP, each distinct instruction fetched once per process."""
+
+    def __init__(
+        self,
+        base_url: str,
+        options: dict[str, Any],
+        *,
+        token: str | None = None,
+        deadline_s: float = 300.0,
+        timeout_s: float = 600.0,
+    ) -> None:
+        self.base_url = base_url
+        self.options = options
+        self.raw = options["method"] in RAW_METHODS
+        self.dim = 0  # known after the first fetch
+        self._token = token
+        self._deadline_s = deadline_s
+        self._timeout_s = timeout_s
+        self._table: dict[str, np.ndarray] = {}
+        self._client: EncoderClient | None = None
+        self._client_pid = 0
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The HTTP client (sockets) stays behind; a worker that needs one makes its own.
+        return {**self.__dict__, "_client": None, "_client_pid": 0}
+
+    def _http(self) -> EncoderClient:
+        if self._client is None or self._client_pid != os.getpid():  # a forked worker must not share sockets
+            self._client = EncoderClient(
+                self.base_url, token=self._token, deadline_s=self._deadline_s, timeout_s=self._timeout_s
+            )
+            self._client_pid = os.getpid()
+        return self._client
+
+    def prefetch(self, texts: Sequence[str]) -> None:
+        """Fetch every instruction not yet in the table, batched (raises `EncoderError` after the deadline)."""
+        missing = [t for t in dict.fromkeys(texts) if t not in self._table]
+        if not missing:
+            return
+        start = time.perf_counter()
+        vectors = self._http().encode(missing, **self.options)
+        for text, vector in zip(missing, vectors, strict=True):
+            if not np.all(np.isfinite(vector)):
+                raise ValueError(f"encoder returned a non-finite vector for {text!r}")
+            self._table[text] = vector
+        self.dim = len(vectors[0])
+        log.info("fetched %d vectors (dim %d) in %.1fs", len(missing), self.dim, time.perf_counter() - start)
+
+    def vector(self, text: str, task_index: int) -> np.ndarray:
+        if text not in self._table:
+            self.prefetch([text])
+        return self._table[text]
+
+    @property
+    def table(self) -> dict[str, np.ndarray]:
+        return dict(self._table)
+
+
+def build_provider(config: RunConfig, *, token: str | None, deadline_s: float, timeout_s: float) -> VectorProvider:
+    """The provider of `config.method`; `config.encoder_url` must be resolved for encoder methods."""
+    if config.method == "oracle":
+        return OracleVectors(config.env)
+    if config.method == "onehot":
+        return OneHotVectors(config.env)
+    assert config.encoder_url, "encoder_url must be resolved before building an encoder provider"
+    return EncoderVectors(
+        config.encoder_url,
+        config.encoder_request_options(),
+        token=token,
+        deadline_s=deadline_s,
+        timeout_s=timeout_s,
+    )
+
+
+def split_texts(config: RunConfig, split: ins.Split) -> list[str]:
+    """Instructions of the run's tasks in `split`, in catalogue order."""
+    task_ids = {t.id for t in ins.select_tasks(config.env, config.tasks)}
+    return [s.text for s in ins.instructions(config.env, split) if s.task_id in task_ids]
+
+
+class InstructionConditioned(gym.Wrapper):
+    """Observation `[state, vector(instruction)]`, the vector chosen at each reset from the sampled instruction."""
+
+    def __init__(self, env: gym.Env, provider: VectorProvider) -> None:
+        super().__init__(env)
+        if provider.dim <= 0:
+            raise ValueError("the provider's dimension is unknown: prefetch its instructions first")
+        self.provider = provider
+        self.state_dim = int(np.prod(env.observation_space.shape))
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(self.state_dim + provider.dim,), dtype=np.float32)
+        self._vector = np.zeros(provider.dim, dtype=np.float32)  # replaced at every reset, never observed as is
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._vector = np.asarray(self.provider.vector(info["instruction"], info["task_index"]), dtype=np.float32)
+        return self._observe(obs), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._observe(obs), reward, terminated, truncated, info
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        return np.concatenate((np.asarray(obs, dtype=np.float32).ravel(), self._vector))

@@ -1,0 +1,124 @@
+"""The run configuration: what to train, with the paper's PPO hyper-parameters (Table 2, SPEC §5) as defaults."""
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID
+from inclet.envs import instructions as ins
+from inclet.shared.schemas import ENCODER_METHODS
+
+EnvName = Literal["clevr_robot", "franka_kitchen"]
+MethodName = Literal["inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"]
+METHODS: tuple[str, ...] = MethodName.__args__  # type: ignore[attr-defined]
+# Methods that need no LLM: their vectors come from the env's instruction catalogue.
+LOCAL_METHODS = frozenset({"onehot", "oracle"})
+# Methods whose vectors are raw hidden-size embeddings: the policy maps them with a trainable linear layer.
+RAW_METHODS = frozenset({"inclet-norp", "llm", "sentence"})
+GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID}
+# Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
+PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
+
+assert set(ENCODER_METHODS) | LOCAL_METHODS == set(METHODS), "method list out of step with the encoder's"
+
+
+class PPOConfig(BaseModel):
+    """SB3 PPO settings. One update uses `batch_size * n_minibatches` transitions summed over all envs."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    learning_rate: float = Field(3e-4, gt=0, description="Adam step size (policy and value share it, Table 2).")
+    batch_size: int = Field(128, ge=2, description="Minibatch size.")
+    n_minibatches: int = Field(160, ge=1, description="Minibatches per epoch; rollout = batch_size * this.")
+    n_epochs: int = Field(10, ge=1, description="Passes over each rollout (SB3 default; the paper is silent).")
+    gamma: float = Field(0.99, gt=0, le=1)
+    gae_lambda: float = Field(0.95, gt=0, le=1)
+    clip_range: float = Field(0.2, gt=0)
+    ent_coef: float = Field(0.1, ge=0, description="Entropy coefficient (Table 2).")
+    vf_coef: float = Field(0.5, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    pi_layers: list[int] = Field([32, 64, 64], min_length=1, description="Policy net, tanh (Table 2).")
+    vf_layers: list[int] = Field([32, 64, 64], min_length=1, description="Value net, tanh, separate (Table 2).")
+
+    @property
+    def rollout_size(self) -> int:
+        return self.batch_size * self.n_minibatches
+
+
+class EncoderOptions(BaseModel):
+    """Options sent with every encode request (see the encoder's `EncodeRequest`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    k: int = Field(16, ge=1, description="Projected dimension (projected methods).")
+    n: int = Field(5, ge=1, description="Imagined demonstrations per instruction (demo methods).")
+    seed: int = Field(0, ge=0, description="Generation seed.")
+    projection_seed: int = Field(0, ge=0, description="Seed of the fixed projection matrix.")
+
+
+class RunConfig(BaseModel):
+    """Everything that defines one training run; saved as `config.json` in the run folder."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    env: EnvName = Field(description="`clevr_robot` or `franka_kitchen` (Gymnasium ids are accepted too).")
+    method: MethodName = Field("inclet", description="Task representation: an encoder method, `onehot` or `oracle`.")
+    total_steps: int = Field(description="Environment steps to train for (rounded up to whole rollouts).", gt=0)
+    seed: int = Field(0, ge=0, description="Seed of PPO, the envs and the evaluation episodes.")
+    n_envs: int = Field(16, ge=1, le=256, description="Envs stepped in parallel (one process each).")
+    vec_env: Literal["subproc", "dummy"] = Field("subproc", description="`subproc`: one process per env.")
+    tasks: list[str] | None = Field(None, description="Task ids to train and evaluate on; unset: all.")
+    eval_every: int = Field(100_000, ge=0, description="Steps between evaluations; 0: final evaluation only.")
+    eval_episodes: int = Field(40, ge=1, description="Episodes per split and evaluation.")
+    eval_deterministic: bool = Field(True, description="Greedy actions during evaluation.")
+    checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
+    linear_dim: int = Field(16, ge=1, description="Output size of the trainable linear layer for raw embeddings.")
+    ppo: PPOConfig = Field(default_factory=PPOConfig)
+    encoder: EncoderOptions = Field(default_factory=EncoderOptions)
+    encoder_url: str | None = Field(
+        None, description="Encoder base URL; unset: the service's INCLET_TRAINER_ENCODER_URL."
+    )
+    encoder_deadline_s: float | None = Field(
+        None, gt=0, description="Retry deadline per encoder request; unset: the service's."
+    )
+
+    @field_validator("env", mode="before")
+    @classmethod
+    def _accept_gym_id(cls, value: Any) -> Any:
+        return ENV_OF_ID.get(value, value)
+
+    @model_validator(mode="after")
+    def _check(self) -> "RunConfig":
+        if self.ppo.rollout_size % self.n_envs:
+            raise ValueError(
+                f"n_envs={self.n_envs} must divide the rollout size batch_size*n_minibatches={self.ppo.rollout_size}"
+            )
+        if self.tasks is not None:
+            known = {t.id for t in ins.tasks(self.env)}
+            unknown = [t for t in self.tasks if t not in known]
+            if unknown or not self.tasks:
+                raise ValueError(f"unknown tasks {unknown} for {self.env}; known: {sorted(known)}")
+        return self
+
+    @property
+    def gym_id(self) -> str:
+        return GYM_ID[self.env]
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per env per rollout."""
+        return self.ppo.rollout_size // self.n_envs
+
+    def encoder_request_options(self) -> dict[str, Any]:
+        return {"method": self.method, **self.encoder.model_dump()}
+
+
+def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `overrides` applied; nested dicts (e.g. `ppo`) merge key by key."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge_overrides(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
