@@ -262,9 +262,9 @@ class RunCallback(BaseCallback):
         if self.trained_steps // every > previous // every:
             save_checkpoint(self.model, self.paths, self.trained_steps)
         every = self.config.eval_every
-        if every and (self.trained_steps == 0 or self.trained_steps // every > previous // every):
-            if not self.evaluator.done_at(self.trained_steps):
-                self.evaluator(self.model, self.trained_steps)
+        due = every and (self.trained_steps == 0 or self.trained_steps // every > previous // every)
+        if due and not self.evaluator.done_at(self.trained_steps):
+            self.evaluator(self.model, self.trained_steps)
         if self.trained_steps:
             self._log_rollout()
 

@@ -1,0 +1,1 @@
+"""HTTP layer of the trainer: routes and dependencies over the run manager."""

@@ -1,0 +1,134 @@
+"""Routes of the trainer service: create, list, inspect, stop and resume runs, read their logs."""
+
+from typing import Any
+
+import httpx
+from fastapi import APIRouter, HTTPException, Query, Response
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from inclet.trainer.api.deps import ManagerDep, SettingsDep
+from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides
+from inclet.trainer.runs import RunState
+from inclet.trainer.settings import TrainerSettings
+
+health = APIRouter(tags=["health"])
+api = APIRouter(tags=["runs"])
+
+
+class RunRequest(BaseModel):
+    """A training request: one run per seed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    env: EnvName = Field(description="`clevr_robot` or `franka_kitchen`.")
+    method: MethodName = Field("inclet", description="Task representation (an encoder method, `onehot`, `oracle`).")
+    budget: int = Field(gt=0, description="Environment steps per run.")
+    seeds: list[int] = Field([0], min_length=1, max_length=32, description="One run per seed.")
+    overrides: dict[str, Any] = Field(
+        default_factory=dict, description="Any `RunConfig` field, e.g. {'n_envs': 8, 'ppo': {'ent_coef': 0.05}}."
+    )
+    check_encoder: bool = Field(True, description="Refuse (422) when the encoder does not answer now.")
+
+
+class LogsResponse(BaseModel):
+    id: str
+    lines: list[str]
+
+
+def _config(request: RunRequest, seed: int, settings: TrainerSettings) -> RunConfig:
+    base = {"env": request.env, "method": request.method, "total_steps": request.budget, "seed": seed}
+    try:
+        config = RunConfig.model_validate(merge_overrides(base, request.overrides))
+    except ValidationError as exc:
+        errors = [{**e, "loc": ["body", "overrides", *e["loc"]]} for e in exc.errors(include_url=False)]
+        raise HTTPException(422, [{k: v for k, v in e.items() if k != "ctx"} for e in errors]) from None
+    if config.method not in LOCAL_METHODS and config.encoder_url is None:
+        config = config.model_copy(update={"encoder_url": settings.encoder_url})
+    if config.encoder_deadline_s is None:
+        config = config.model_copy(update={"encoder_deadline_s": settings.encoder_deadline_s})
+    return config
+
+
+def _check_encoder(url: str) -> None:
+    try:
+        httpx.get(url.rstrip("/") + "/healthz", timeout=5).raise_for_status()
+    except httpx.HTTPError as exc:
+        raise HTTPException(
+            422,
+            [
+                {
+                    "type": "encoder_unreachable",
+                    "loc": ["body", "overrides", "encoder_url"],
+                    "msg": f"encoder at {url} is unreachable: {type(exc).__name__}: {exc}",
+                    "input": url,
+                }
+            ],
+        ) from None
+
+
+@api.post("/runs", status_code=201, response_model=list[RunState])
+def create_runs(request: RunRequest, manager: ManagerDep, settings: SettingsDep) -> list[RunState]:
+    """Queue one run per seed; they train in worker processes, `max_concurrent_runs` at a time."""
+    configs = [_config(request, seed, settings) for seed in request.seeds]
+    if request.check_encoder:
+        for url in {c.encoder_url for c in configs if c.encoder_url}:
+            _check_encoder(url)
+    return [manager.submit(c) for c in configs]
+
+
+@api.get("/runs", response_model=list[RunState])
+def list_runs(manager: ManagerDep) -> list[RunState]:
+    """Every run in the runs folder, oldest first."""
+    return manager.store.all()
+
+
+def _get(manager: ManagerDep, run_id: str) -> RunState:
+    state = manager.store.get(run_id)
+    if state is None:
+        raise HTTPException(404, f"no run {run_id!r}")
+    return state
+
+
+@api.get("/runs/{run_id}", response_model=RunState)
+def get_run(run_id: str, manager: ManagerDep) -> RunState:
+    """Status, steps, steps/s, ETA and the latest evaluation of one run."""
+    return _get(manager, run_id)
+
+
+@api.post("/runs/{run_id}/stop", response_model=RunState, status_code=202)
+def stop_run(run_id: str, manager: ManagerDep) -> RunState:
+    """Stop a queued run now, or ask a running one to checkpoint and stop; stopping a finished run changes nothing."""
+    _get(manager, run_id)
+    return manager.stop(run_id)
+
+
+@api.post("/runs/{run_id}/resume", response_model=RunState, status_code=202)
+def resume_run(run_id: str, manager: ManagerDep) -> RunState:
+    """Queue a STOPPED or FAILED run again; it continues from its latest checkpoint."""
+    state = _get(manager, run_id)
+    if state.status not in ("STOPPED", "FAILED") or manager.is_active(run_id):
+        raise HTTPException(409, f"run {run_id} is {state.status}; only STOPPED or FAILED runs can be resumed")
+    return manager.resume(run_id)
+
+
+@api.get("/runs/{run_id}/logs", response_model=LogsResponse)
+def run_logs(run_id: str, manager: ManagerDep, tail: int = Query(200, ge=1, le=100_000)) -> LogsResponse:
+    """The last `tail` lines of the run's training log."""
+    _get(manager, run_id)
+    path = manager.store.dir(run_id) / "train.log"
+    lines = path.read_text(errors="replace").splitlines() if path.exists() else []
+    return LogsResponse(id=run_id, lines=lines[-tail:])
+
+
+@health.get("/healthz")
+def healthz() -> dict[str, str]:
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@health.get("/readyz")
+def readyz(manager: ManagerDep, response: Response) -> dict[str, Any]:
+    """Readiness: the runs folder is writable and the scheduler runs."""
+    ok = manager.store.root.is_dir()
+    response.status_code = 200 if ok else 503
+    return {"ready": ok, "runs_dir": str(manager.store.root.resolve())}

@@ -1,0 +1,99 @@
+"""`inclet-trainer serve | train | main`: the run service, one run from the command line, and the main job."""
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from inclet.shared.settings import load_settings
+from inclet.trainer.settings import TrainerSettings
+
+# The main job's budget: about 15 minutes on 2 cores, SmolLM2 encoding included (see README).
+MAIN_STEPS = 409_600
+MAIN_EVAL_EVERY = 81_920
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value  # a bare string
+    return key.split("."), parsed
+
+
+def _overrides(pairs: list[tuple[list[str], Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for keys, value in pairs:
+        node = out
+        for key in keys[:-1]:
+            node = node.setdefault(key, {})
+        node[keys[-1]] = value
+    return out
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
+    parser.add_argument("--runs-dir", type=Path, help="Folder of run folders (default: INCLET_TRAINER_RUNS_DIR).")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE",
+        help="Override a run-config field, e.g. --set n_envs=8 --set ppo.ent_coef=0.05 (JSON values).",
+    )  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="inclet-trainer", description="InCLET trainer.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    serve = commands.add_parser("serve", help="Run the HTTP run service (settings from INCLET_TRAINER_*).")
+    serve.add_argument("--host", help="Bind address (default: INCLET_TRAINER_HOST or 127.0.0.1).")
+    serve.add_argument("--port", type=int, help="Port (default: INCLET_TRAINER_PORT or 8100).")
+
+    train = commands.add_parser("train", help="Train one run in this process, with a progress bar.")
+    train.add_argument("--env", default="clevr_robot", help="clevr_robot or franka_kitchen.")
+    train.add_argument("--method", default="inclet", help="inclet, inclet-last, inclet-norp, llm, llm-rp, ...")
+    train.add_argument("--steps", type=int, help="Step budget (default: the paper's for the env).")
+    train.add_argument("--resume", metavar="RUN_DIR", type=Path, help="Continue the run in RUN_DIR.")
+    _add_run_arguments(train)
+
+    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (~15 min).")
+    main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
+    main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
+    main.add_argument("--method", default="inclet")
+    _add_run_arguments(main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    settings = load_settings(TrainerSettings)
+    if getattr(args, "runs_dir", None):
+        settings.runs_dir = args.runs_dir
+    if args.command == "serve":
+        _serve(settings, args)
+    elif args.command == "train":
+        from inclet.trainer.jobs import train_command
+
+        sys.exit(train_command(settings, args, _overrides(args.overrides)))
+    else:
+        from inclet.trainer.jobs import main_job
+
+        sys.exit(main_job(settings, args, _overrides(args.overrides)))
+
+
+def _serve(settings: TrainerSettings, args: argparse.Namespace) -> None:
+    import uvicorn
+
+    from inclet.trainer.main import create_app
+
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    uvicorn.run(
+        create_app(settings),
+        host=args.host or settings.host,
+        port=args.port or settings.port,
+        log_level=settings.log_level,
+    )

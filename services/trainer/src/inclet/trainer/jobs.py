@@ -1,0 +1,225 @@
+"""Command-line jobs: `inclet-trainer train` (one run, progress bar) and `inclet-trainer main` (the main job)."""
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import httpx
+from tqdm import tqdm
+
+from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
+from inclet.trainer.main import encoder_options
+from inclet.trainer.report import write_report
+from inclet.trainer.runs import RunStore, execute_run, request_stop
+from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.training import Hooks, read_json
+
+
+class ProgressBar(Hooks):
+    """A tqdm bar over environment steps; stages and evaluations are printed above it."""
+
+    def __init__(self, total: int, initial: int = 0) -> None:
+        self.bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True)
+        super().__init__(stage=self._stage, progress=self._progress, evaluation=self._evaluation)
+
+    def _stage(self, name: str) -> None:
+        self.bar.set_description(name)
+
+    def _progress(self, steps: int, total: int, steps_per_s: float) -> None:
+        self.bar.update(max(0, min(steps, total) - self.bar.n))
+
+    def _evaluation(self, record: dict[str, Any]) -> None:
+        train, test = record["train"], record["test"]
+        self.bar.write(
+            f"eval @ {record['steps']} steps: success on train instructions {train['success_rate']:.2f} "
+            f"[{train['ci_low']:.2f}, {train['ci_high']:.2f}], on test instructions {test['success_rate']:.2f} "
+            f"[{test['ci_low']:.2f}, {test['ci_high']:.2f}]"
+        )
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+@contextmanager
+def stop_on_interrupt(store: RunStore, run_id: str) -> Iterator[None]:
+    """Ctrl-C asks the run to checkpoint and stop (resumable), rather than killing it mid-update."""
+
+    def handler(signum: int, frame: object) -> None:
+        print("\nstopping after a checkpoint (Ctrl-C again to abort)", file=sys.stderr)
+        request_stop(store, run_id)
+        signal.signal(signal.SIGINT, previous)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def resolve(config: RunConfig, settings: TrainerSettings, encoder_url: str | None) -> RunConfig:
+    """Fill in the service-level encoder URL and deadline, so `config.json` says what was used."""
+    update: dict[str, Any] = {}
+    if config.method not in LOCAL_METHODS:
+        update["encoder_url"] = encoder_url or config.encoder_url or settings.encoder_url
+    if config.encoder_deadline_s is None:
+        update["encoder_deadline_s"] = settings.encoder_deadline_s
+    return config.model_copy(update=update)
+
+
+def run_with_progress(store: RunStore, run_id: str, settings: TrainerSettings) -> str:
+    state = store.get(run_id)
+    assert state is not None
+    bar = ProgressBar(state.total_steps, initial=state.steps)
+    try:
+        with stop_on_interrupt(store, run_id):
+            status = execute_run(store, run_id, encoder_options(settings), listener=bar)
+    finally:
+        bar.close()
+    state = store.get(run_id)
+    assert state is not None
+    print(f"run {run_id}: {status}" + (f" ({state.error})" if state.error else ""))
+    print(f"run folder: {store.dir(run_id).resolve()}")
+    return status
+
+
+def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """`inclet-trainer train`: one run in this process; exit status 0 unless it failed."""
+    if args.resume:
+        run_dir = args.resume.resolve()
+        store = RunStore(run_dir.parent)
+        config = RunConfig.model_validate(merge_overrides(read_json(run_dir / "config.json"), overrides))
+        (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
+        store.update(run_dir.name, status="PENDING", total_steps=config.total_steps)
+        run_id = run_dir.name
+    else:
+        base = {
+            "env": args.env,
+            "method": args.method,
+            "total_steps": args.steps or PAPER_STEPS.get(args.env, PAPER_STEPS["clevr_robot"]),
+            "seed": args.seed,
+        }
+        config = resolve(RunConfig.model_validate(merge_overrides(base, overrides)), settings, args.encoder_url)
+        store = RunStore(settings.runs_dir)
+        run_id = store.create(config).id
+    return 0 if run_with_progress(store, run_id, settings) != "FAILED" else 1
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextmanager
+def encoder_process(log_path: Path, timeout_s: float = 600.0) -> Iterator[str]:
+    """Start `inclet-encoder serve` (SmolLM2 unless INCLET_ENCODER_MODEL says otherwise) and wait until ready."""
+    port = _free_port()
+    command = [str(Path(sys.executable).parent / "inclet-encoder"), "serve", "--host", "127.0.0.1", "--port", str(port)]
+    url = f"http://127.0.0.1:{port}"
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(command, env=os.environ.copy(), stdout=log, stderr=subprocess.STDOUT)
+        try:
+            with tqdm(desc="starting the encoder (loading the LLM)", bar_format="{desc}: {elapsed}") as spinner:
+                deadline = time.monotonic() + timeout_s
+                while True:
+                    if process.poll() is not None:
+                        raise RuntimeError(f"the encoder exited with {process.returncode}; see {log_path}")
+                    try:
+                        if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                            break
+                    except httpx.HTTPError:
+                        pass
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"the encoder was not ready after {timeout_s:.0f}s; see {log_path}")
+                    time.sleep(0.5)
+                    spinner.update(0)
+            yield url
+        finally:
+            process.terminate()
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+
+
+def warm_encoder(config: RunConfig, settings: TrainerSettings) -> float:
+    """Encode every instruction of the run (train, then test) in chunks, with a progress bar.
+
+    Chunks of 12 instructions x 5 demos fill about one 64-row decode batch of the encoder, so chunking costs
+    no throughput; the run's own batched prefetch then hits the encoder's cache.
+    """
+    from inclet.shared.client import EncoderClient
+    from inclet.trainer.conditioning import split_texts
+
+    texts = split_texts(config, "train") + split_texts(config, "test")
+    token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
+    start = time.perf_counter()
+    assert config.encoder_url is not None
+    with (
+        EncoderClient(config.encoder_url, token=token, deadline_s=settings.encoder_deadline_s) as client,
+        tqdm(total=len(texts), desc="encoding instructions (train, then test)", unit="instr") as bar,
+    ):
+        for i in range(0, len(texts), 12):
+            chunk = texts[i : i + 12]
+            client.encode(chunk, **config.encoder_request_options())
+            bar.update(len(chunk))
+    return time.perf_counter() - start
+
+
+def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """Encoder up -> vectors -> PPO on CLEVR-Robot -> evaluation on train and test instructions -> report."""
+    started = time.perf_counter()
+    store = RunStore(settings.runs_dir)
+    base = {
+        "env": "clevr_robot",
+        "method": args.method,
+        "total_steps": args.steps,
+        "seed": args.seed,
+        "eval_every": args.eval_every,
+    }
+    config = RunConfig.model_validate(merge_overrides(base, overrides))
+    print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
+    with _maybe_encoder(args.encoder_url, store.root / "encoder.log", config.method) as url:
+        config = resolve(config, settings, url)
+        encode_s = 0.0
+        if config.method not in LOCAL_METHODS:
+            print("[2/4] task vectors for every instruction", flush=True)
+            encode_s = warm_encoder(config, settings)
+        run_id = store.create(config).id
+        print(f"[3/4] training {config.total_steps} steps, run {run_id}", flush=True)
+        train_start = time.perf_counter()
+        status = run_with_progress(store, run_id, settings)
+        train_s = time.perf_counter() - train_start
+    if status != "SUCCEEDED":
+        return 1
+    print("[4/4] report", flush=True)
+    state = store.get(run_id)
+    assert state is not None
+    report = write_report(
+        store.dir(run_id),
+        extra={
+            "encoder": config.encoder_url or "none (method needs no LLM)",
+            "time encoding instructions": f"{encode_s:.0f} s",
+            "time training and evaluating": f"{train_s:.0f} s",
+            "total time": f"{time.perf_counter() - started:.0f} s",
+        },
+    )
+    print(f"report: {report.resolve()}")
+    return 0
+
+
+@contextmanager
+def _maybe_encoder(url: str | None, log_path: Path, method: str) -> Iterator[str | None]:
+    if url or method in LOCAL_METHODS:
+        yield url
+        return
+    with encoder_process(log_path) as started:
+        yield started

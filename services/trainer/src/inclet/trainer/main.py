@@ -1,0 +1,47 @@
+"""The trainer application: settings -> run store + scheduler -> routes."""
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import Depends, FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from inclet.shared.http import BodySizeLimit, token_guard
+from inclet.trainer.api.routes import api, health
+from inclet.trainer.runs import RunManager, RunStore
+from inclet.trainer.settings import TrainerSettings
+
+
+def encoder_options(settings: TrainerSettings) -> dict[str, object]:
+    """How workers talk to the encoder (the token stays out of run folders)."""
+    return {
+        "encoder_token": settings.encoder_token.get_secret_value() if settings.encoder_token else None,
+        "encoder_timeout_s": settings.encoder_timeout_s,
+    }
+
+
+def create_app(settings: TrainerSettings) -> FastAPI:
+    """The app; the scheduler starts with it and, on shutdown, checkpoints and stops running runs."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.manager = RunManager(
+            RunStore(settings.runs_dir), max_concurrent=settings.max_concurrent_runs, encoder=encoder_options(settings)
+        )
+        yield
+        app.state.manager.close()
+
+    app = FastAPI(
+        title="InCLET trainer",
+        version="0.1.0",
+        description="Trains PPO instruction-following policies conditioned on encoder task vectors.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    token = settings.api_token.get_secret_value() if settings.api_token else None
+    app.include_router(health)
+    app.include_router(api, dependencies=[Depends(token_guard(token))])
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    return app

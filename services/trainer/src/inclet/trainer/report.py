@@ -1,0 +1,84 @@
+"""The run report: a markdown summary of the final evaluation and a learning-curve PNG (success vs steps)."""
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+
+from inclet.trainer.training import RunPaths, read_json  # noqa: E402
+
+SPLIT_LABEL = {"train": "train instructions (seen)", "test": "test instructions (unseen)"}
+
+
+def plot_learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    steps = [r["steps"] for r in records]
+    for split, colour in (("train", "tab:blue"), ("test", "tab:orange")):
+        rate = [r[split]["success_rate"] for r in records]
+        ax.plot(steps, rate, marker="o", color=colour, label=SPLIT_LABEL[split])
+        ax.fill_between(
+            steps,
+            [r[split]["ci_low"] for r in records],
+            [r[split]["ci_high"] for r in records],
+            color=colour,
+            alpha=0.15,
+        )
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _pct(result: dict[str, Any]) -> str:
+    return f"{100 * result['success_rate']:.1f}% [{100 * result['ci_low']:.1f}, {100 * result['ci_high']:.1f}]"
+
+
+def write_report(run_dir: Path, extra: dict[str, str] | None = None) -> Path:
+    """`report.md` and `learning_curve.png` in `run_dir`, from its config and evaluations."""
+    paths = RunPaths(run_dir)
+    config = read_json(paths.config)
+    records = read_json(paths.evaluations, [])
+    final = read_json(paths.final_evaluation) or (records[-1] if records else None)
+    title = f"{config['env']} / {config['method']} / seed {config['seed']}"
+    curve = run_dir / "learning_curve.png"
+    if records:
+        plot_learning_curve(records, curve, title)
+    lines = [f"# Training report: {title}", ""]
+    lines += [f"- {k}: {v}" for k, v in (extra or {}).items()]
+    lines += [
+        f"- steps: {final['steps'] if final else 0} of {config['total_steps']} "
+        f"({config['n_envs']} envs, rollout {config['ppo']['batch_size'] * config['ppo']['n_minibatches']})",
+        f"- PPO: lr {config['ppo']['learning_rate']}, minibatch {config['ppo']['batch_size']}, "
+        f"entropy {config['ppo']['ent_coef']}, nets {config['ppo']['pi_layers']} tanh",
+        "",
+    ]
+    if final:
+        n = final["train"]["episodes"]
+        lines += [
+            f"## Final evaluation ({n} episodes per split, 95% Wilson interval)",
+            "",
+            "| split | success rate | mean return |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in ("train", "test")]
+        lines += ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
+        for task_id, result in final["train"]["per_task"].items():
+            test = final["test"]["per_task"].get(task_id)
+            lines.append(f"| {task_id} | {_pct(result)} | {_pct(test) if test else '-'} |")
+        lines.append("")
+    if records:
+        lines += ["## Learning curve", "", f"![success rate vs steps]({curve.name})", ""]
+        lines += ["| steps | train success | test success |", "|---|---|---|"]
+        lines += [f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test'])} |" for r in records]
+        lines.append("")
+    report = run_dir / "report.md"
+    report.write_text("\n".join(lines))
+    return report
