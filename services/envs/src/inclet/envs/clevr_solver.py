@@ -22,7 +22,7 @@ _SECTOR_MARGIN = 0.02
 _ROOM = 2 * BALL_RADIUS + 0.04  # room Y needs toward the wall on the goal side
 _PROBES = (0.025, 0.05, 0.075, 0.1)  # points along a push, about one push long
 _PUSH_THROUGH_COST = 6.0  # per cell inside another ball's disc
-_STUCK = 0.01  # a push that moved its ball less than this failed
+_STUCK = 0.02  # a push that moved its ball less than this failed
 _NEIGHBOURS = [(dy, dx, float(np.hypot(dy, dx))) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
 
 
@@ -83,7 +83,7 @@ class ClevrSolver:
             action = self.first * len(DIRECTIONS) + int(k)
             if np.isfinite(scores[k]) and action not in self._banned:
                 return action
-        return self._push(self.second, -self.u)
+        return self._push(self.second, y - x)  # X is hemmed in: move Y out of its way
 
     def _distance_field(self, goal: np.ndarray, hard: np.ndarray, cost: np.ndarray) -> np.ndarray:
         """Cheapest path cost from each cell to the goal region, by 8-connected relaxation."""
