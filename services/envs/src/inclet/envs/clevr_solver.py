@@ -4,7 +4,8 @@ Each step it plans on a grid of ball-centre positions. The goal region is where 
 inside the relation's sector, close to the reference ball Y. Y and the walls are hard obstacles; the other
 balls are soft ones (X may push them along, at a cost). X is pushed in the one of the 8 directions that most
 shortens its path to the region, so it is routed around Y instead of into it. When a wall leaves no room
-on Y's goal side, Y is first pushed away from that wall. A push that moved nothing is not repeated.
+on Y's goal side, Y is first pushed away from that wall, and when X has no useful push left, Y is pushed
+away from X. A push that barely moved its ball is not repeated.
 """
 
 from __future__ import annotations
