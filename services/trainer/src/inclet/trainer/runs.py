@@ -23,7 +23,6 @@ from inclet.trainer.training import Hooks, RunPaths, read_json, train, write_jso
 log = logging.getLogger("inclet.trainer")
 
 Status = Literal["PENDING", "RUNNING", "SUCCEEDED", "FAILED", "STOPPED"]
-FINAL: frozenset[str] = frozenset({"SUCCEEDED", "FAILED", "STOPPED"})
 STOP_FILE = "STOP"
 
 
@@ -56,6 +55,10 @@ def now() -> str:
 def eval_summary(record: dict[str, Any]) -> dict[str, Any]:
     keep = ("episodes", "success_rate", "ci_low", "ci_high", "mean_return")
     return {"steps": record["steps"], **{s: {k: record[s][k] for k in keep} for s in ("train", "test")}}
+
+
+class RunBusy(Exception):
+    """The run cannot do that in its current state."""
 
 
 class RunStore:
@@ -241,23 +244,29 @@ class RunManager:
             return state
 
     def resume(self, run_id: str) -> RunState:
-        """Queue a stopped or failed run again; it continues from its latest checkpoint (from scratch if none)."""
+        """Queue a stopped or failed run again; it continues from its latest checkpoint (from scratch if none).
+
+        Raises `RunBusy` unless the run is STOPPED or FAILED and not queued. A worker that has just reported
+        STOPPED may still be exiting: the run starts again once it has.
+        """
         with self._lock:
+            state = self.store.get(run_id)
+            assert state is not None
+            if run_id in self._queue or state.status not in ("STOPPED", "FAILED"):
+                raise RunBusy(f"run {run_id} is {state.status}; only STOPPED or FAILED runs can be resumed")
             (self.store.dir(run_id) / STOP_FILE).unlink(missing_ok=True)
             state = self.store.update(run_id, status="PENDING", error=None, stage=None, finished_at=None)
             self._queue.append(run_id)
         return state
 
-    def is_active(self, run_id: str) -> bool:
-        with self._lock:
-            return run_id in self._queue or run_id in self._workers
-
     def _loop(self) -> None:
         while not self._closed.wait(0.2):
             with self._lock:
                 self._reap()
-                while self._queue and len(self._workers) < self.max_concurrent:
-                    self._start(self._queue.popleft())
+                ready = [r for r in self._queue if r not in self._workers]
+                for run_id in ready[: max(0, self.max_concurrent - len(self._workers))]:
+                    self._queue.remove(run_id)
+                    self._start(run_id)
 
     def _start(self, run_id: str) -> None:
         process = self._context.Process(
@@ -274,7 +283,7 @@ class RunManager:
             process.join()
             del self._workers[run_id]
             state = self.store.get(run_id)
-            if state is not None and state.status not in FINAL:  # the worker died without saying why
+            if state is not None and state.status == "RUNNING":  # the worker died without saying why
                 self.store.update(
                     run_id,
                     status="FAILED",

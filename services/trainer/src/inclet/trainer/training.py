@@ -336,6 +336,7 @@ def train(
     env = make_vec_env(config, provider)
     state_dim = int(np.prod(gym.make(config.gym_id).observation_space.shape))
     evaluator = Evaluator(config, provider, paths, hooks)
+    model: PPO | None = None
     try:
         checkpoint = paths.latest_checkpoint()
         if checkpoint is None:
@@ -371,4 +372,6 @@ def train(
         log.info("finished: %d steps, model saved to %s", steps, paths.model)
         return "SUCCEEDED"
     finally:
+        if model is not None and getattr(model, "_logger", None) is not None:
+            model.logger.close()  # flush TensorBoard events
         env.close()

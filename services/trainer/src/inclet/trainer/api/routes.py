@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
 from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides
-from inclet.trainer.runs import RunState
+from inclet.trainer.runs import RunBusy, RunState
 from inclet.trainer.settings import TrainerSettings
 
 health = APIRouter(tags=["health"])
@@ -105,10 +105,11 @@ def stop_run(run_id: str, manager: ManagerDep) -> RunState:
 @api.post("/runs/{run_id}/resume", response_model=RunState, status_code=202)
 def resume_run(run_id: str, manager: ManagerDep) -> RunState:
     """Queue a STOPPED or FAILED run again; it continues from its latest checkpoint."""
-    state = _get(manager, run_id)
-    if state.status not in ("STOPPED", "FAILED") or manager.is_active(run_id):
-        raise HTTPException(409, f"run {run_id} is {state.status}; only STOPPED or FAILED runs can be resumed")
-    return manager.resume(run_id)
+    _get(manager, run_id)
+    try:
+        return manager.resume(run_id)
+    except RunBusy as exc:
+        raise HTTPException(409, str(exc)) from None
 
 
 @api.get("/runs/{run_id}/logs", response_model=LogsResponse)

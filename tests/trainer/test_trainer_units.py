@@ -1,0 +1,105 @@
+"""Model-free pieces: config validation, vector providers, the conditioning wrapper, the features layer, CIs."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+
+import inclet.envs  # noqa: F401
+from inclet.envs import instructions as ins
+from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
+from inclet.trainer.config import METHODS, RunConfig, merge_overrides
+from inclet.trainer.evaluation import wilson_interval
+from inclet.trainer.policy import InstructionFeatures
+
+
+def test_config_defaults_are_the_papers_table_2() -> None:
+    config = RunConfig(env="inclet/ClevrRobot-v0", total_steps=1000)
+    assert config.env == "clevr_robot"
+    assert config.ppo.learning_rate == 3e-4
+    assert config.ppo.batch_size == 128
+    assert config.ppo.n_minibatches == 160
+    assert config.ppo.rollout_size == 20_480
+    assert config.ppo.ent_coef == 0.1
+    assert config.ppo.pi_layers == config.ppo.vf_layers == [32, 64, 64]
+    assert config.encoder.k == 16 and config.encoder.n == 5
+    assert config.eval_episodes == 40
+    assert config.n_steps * config.n_envs == 20_480
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"env": "atari"},
+        {"method": "gpt"},
+        {"total_steps": 0},
+        {"n_envs": 7},  # does not divide the rollout
+        {"tasks": ["red_behind_nothing"]},
+        {"ppo": {"typo": 1}},
+    ],
+)
+def test_config_rejects(bad: dict) -> None:
+    with pytest.raises(ValidationError):
+        RunConfig.model_validate(merge_overrides({"env": "clevr_robot", "total_steps": 100}, bad))
+
+
+def test_every_encoder_method_plus_onehot_and_oracle() -> None:
+    assert set(METHODS) == {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
+
+
+def test_merge_overrides_is_deep() -> None:
+    merged = merge_overrides({"a": 1, "ppo": {"x": 1, "y": 2}}, {"ppo": {"y": 3}, "b": 4})
+    assert merged == {"a": 1, "ppo": {"x": 1, "y": 3}, "b": 4}
+
+
+@pytest.mark.parametrize("env", ["clevr_robot", "franka_kitchen"])
+def test_onehot_indexes_every_distinct_instruction_and_oracle_the_task(env: str) -> None:
+    onehot, oracle = OneHotVectors(env), OracleVectors(env)
+    texts = ins.instruction_texts(env)
+    assert onehot.dim == len(texts)
+    assert oracle.dim == len(ins.tasks(env))
+    seen = {tuple(onehot.vector(t, 0)) for t in texts}
+    assert len(seen) == len(texts)
+    for sentence in ins.instructions(env, "all"):
+        assert oracle.vector(sentence.text, sentence.task_index).argmax() == sentence.task_index
+
+
+def test_split_texts_follow_the_task_subset() -> None:
+    config = RunConfig(env="clevr_robot", total_steps=10, tasks=["red_behind_blue"])
+    assert len(split_texts(config, "train")) == 9 and len(split_texts(config, "test")) == 9
+    assert set(split_texts(config, "train")).isdisjoint(split_texts(config, "test"))
+
+
+def test_wrapper_appends_the_episodes_instruction_vector() -> None:
+    env = InstructionConditioned(gym.make("inclet/ClevrRobot-v0", split="test"), OneHotVectors("clevr_robot"))
+    index = {t: i for i, t in enumerate(ins.instruction_texts("clevr_robot"))}
+    assert env.observation_space.shape == (10 + 144,)
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        assert obs.shape == env.observation_space.shape and obs.dtype == np.float32
+        assert info["split"] == "test"
+        assert obs[10:].argmax() == index[info["instruction"]] and obs[10:].sum() == 1
+        np.testing.assert_allclose(obs[:10], env.unwrapped.ball_positions().ravel(), atol=1e-6)
+        obs, *_ = env.step(env.action_space.sample())
+        assert obs[10:].argmax() == index[info["instruction"]]  # constant through the episode
+
+
+def test_raw_embeddings_go_through_a_trainable_linear_layer() -> None:
+    space = gym.spaces.Box(-np.inf, np.inf, shape=(10 + 576,), dtype=np.float32)
+    raw = InstructionFeatures(space, state_dim=10, linear_dim=16)
+    assert raw.features_dim == 26
+    obs = torch.randn(3, 586)
+    out = raw(obs)
+    assert out.shape == (3, 26)
+    torch.testing.assert_close(out[:, :10], obs[:, :10])  # the state passes through
+    assert raw.linear is not None and raw.linear.weight.requires_grad
+    projected = InstructionFeatures(gym.spaces.Box(-np.inf, np.inf, shape=(26,)), state_dim=10)
+    assert projected.features_dim == 26 and projected.linear is None
+
+
+def test_wilson_interval() -> None:
+    low, high = wilson_interval(20, 40)
+    assert low == pytest.approx(0.3520, abs=1e-3) and high == pytest.approx(0.6480, abs=1e-3)
+    assert wilson_interval(0, 40)[0] == 0.0 and 0 < wilson_interval(0, 40)[1] < 0.1
+    assert wilson_interval(40, 40)[1] == 1.0
