@@ -3,13 +3,29 @@
 import math
 from collections import defaultdict
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.base_class import BaseAlgorithm
 
 from inclet.envs import instructions as ins
+
+
+class Predictor(Protocol):
+    """What evaluation needs of a policy (an SB3 model has it)."""
+
+    def predict(self, observation: np.ndarray, deterministic: bool = False) -> tuple[Any, Any]: ...
+
+
+class RandomPolicy:
+    """Uniform random actions: the baseline a trained policy must beat."""
+
+    def __init__(self, action_space: gym.Space, seed: int = 0) -> None:
+        self.action_space = action_space
+        self.action_space.seed(seed)
+
+    def predict(self, observation: np.ndarray, deterministic: bool = False) -> tuple[Any, None]:
+        return self.action_space.sample(), None
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -34,7 +50,7 @@ def summarise(successes: list[bool], returns: list[float]) -> dict[str, Any]:
 
 
 def evaluate_split(
-    model: BaseAlgorithm,
+    model: Predictor,
     make_env: Callable[[str], gym.Env],
     split: ins.Split,
     task_ids: list[str],

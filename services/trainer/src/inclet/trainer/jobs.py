@@ -22,6 +22,15 @@ from inclet.trainer.runs import RunStore, execute_run, request_stop
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import Hooks, read_json
 
+# The embedded encoder of the main job: SmolLM2 decodes ~100 tokens/s in total on 2 cores, so imagining 5 demos
+# for each of the 144 instructions is most of the budget. Shorter demos and no re-sampling of a demo that does not
+# parse (its raw text is used, as the encoder allows) keep it to minutes; set these variables to change them.
+MAIN_ENCODER_DEFAULTS = {
+    "INCLET_ENCODER_MAX_NEW_TOKENS": "64",
+    "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
+    "INCLET_ENCODER_OVERSAMPLE": "0",
+}
+
 
 class ProgressBar(Hooks):
     """A tqdm bar over environment steps; stages and evaluations are printed above it."""
@@ -119,13 +128,15 @@ def _free_port() -> int:
 
 
 @contextmanager
-def encoder_process(log_path: Path, timeout_s: float = 600.0) -> Iterator[str]:
-    """Start `inclet-encoder serve` (SmolLM2 unless INCLET_ENCODER_MODEL says otherwise) and wait until ready."""
+def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, timeout_s: float = 600.0) -> Iterator[str]:
+    """Start `inclet-encoder serve` and wait until ready; `defaults` are INCLET_ENCODER_* values the caller's
+    environment does not set (the model is SmolLM2 unless INCLET_ENCODER_MODEL says otherwise)."""
     port = _free_port()
     command = [str(Path(sys.executable).parent / "inclet-encoder"), "serve", "--host", "127.0.0.1", "--port", str(port)]
     url = f"http://127.0.0.1:{port}"
     with open(log_path, "wb") as log:
-        process = subprocess.Popen(command, env=os.environ.copy(), stdout=log, stderr=subprocess.STDOUT)
+        env = {**(defaults or {}), **os.environ}
+        process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
         try:
             with tqdm(desc="starting the encoder (loading the LLM)", bar_format="{desc}: {elapsed}") as spinner:
                 deadline = time.monotonic() + timeout_s
@@ -184,6 +195,8 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
         "total_steps": args.steps,
         "seed": args.seed,
         "eval_every": args.eval_every,
+        # Rollouts of 4,096 rather than 20,480: five times the updates in a budget far below the paper's 2.5M.
+        "ppo": {"n_minibatches": 32},
     }
     config = RunConfig.model_validate(merge_overrides(base, overrides))
     print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
@@ -221,5 +234,5 @@ def _maybe_encoder(url: str | None, log_path: Path, method: str) -> Iterator[str
     if url or method in LOCAL_METHODS:
         yield url
         return
-    with encoder_process(log_path) as started:
+    with encoder_process(log_path, MAIN_ENCODER_DEFAULTS) as started:
         yield started
