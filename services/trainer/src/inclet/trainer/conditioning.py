@@ -85,6 +85,8 @@ class EncoderVectors:
         self._deadline_s = deadline_s
         self._timeout_s = timeout_s
         self._table: dict[str, np.ndarray] = {}
+        self._shift: np.ndarray | None = None
+        self._scale: np.ndarray | None = None
         self._client: EncoderClient | None = None
         self._client_pid = 0
 
@@ -114,14 +116,25 @@ class EncoderVectors:
         self.dim = len(vectors[0])
         log.info("fetched %d vectors (dim %d) in %.1fs", len(missing), self.dim, time.perf_counter() - start)
 
+    def standardize(self, texts: Sequence[str]) -> dict[str, list[float]]:
+        """From now on, serve vectors standardised per dimension with the mean and std over `texts`.
+
+        LLM hidden states share a large common component and their projections run to tens per dimension,
+        which saturates the tanh nets; the task information is in the differences. Fit on the train
+        instructions only, so test instructions are scaled by what training saw.
+        """
+        stacked = np.stack([self._table[t] for t in texts])
+        self._shift = stacked.mean(axis=0)
+        self._scale = np.maximum(stacked.std(axis=0), 1e-6)
+        return {"mean": self._shift.tolist(), "std": self._scale.tolist()}
+
     def vector(self, text: str, task_index: int) -> np.ndarray:
         if text not in self._table:
             self.prefetch([text])
-        return self._table[text]
-
-    @property
-    def table(self) -> dict[str, np.ndarray]:
-        return dict(self._table)
+        vector = self._table[text]
+        if self._shift is not None and self._scale is not None:
+            return ((vector - self._shift) / self._scale).astype(np.float32)
+        return vector
 
 
 def build_provider(config: RunConfig, *, token: str | None, deadline_s: float, timeout_s: float) -> VectorProvider:

@@ -72,6 +72,10 @@ class RunConfig(BaseModel):
     eval_episodes: int = Field(40, ge=1, description="Episodes per split and evaluation.")
     eval_deterministic: bool = Field(True, description="Greedy actions during evaluation.")
     checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
+    vector_scaling: Literal["standardize", "none"] = Field(
+        "standardize",
+        description="Encoder vectors: standardise each dimension with train-instruction statistics, or as is.",
+    )
     linear_dim: int = Field(16, ge=1, description="Output size of the trainable linear layer for raw embeddings.")
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     encoder: EncoderOptions = Field(default_factory=EncoderOptions)

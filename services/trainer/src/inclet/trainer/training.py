@@ -27,7 +27,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
 from inclet.envs import instructions as ins
-from inclet.trainer.conditioning import InstructionConditioned, VectorProvider, build_provider, split_texts
+from inclet.trainer.conditioning import (
+    EncoderVectors,
+    InstructionConditioned,
+    VectorProvider,
+    build_provider,
+    split_texts,
+)
 from inclet.trainer.config import RunConfig
 from inclet.trainer.evaluation import evaluate_split
 from inclet.trainer.policy import InstructionFeatures
@@ -331,10 +337,12 @@ def train(
     hooks.stage("fetching train vectors")
     provider = build_provider(config, token=encoder_token, deadline_s=encoder_deadline_s, timeout_s=encoder_timeout_s)
     provider.prefetch(split_texts(config, "train"))
+    if isinstance(provider, EncoderVectors) and config.vector_scaling == "standardize":
+        write_json(paths.root / "vector_scaling.json", provider.standardize(split_texts(config, "train")))
 
     hooks.stage("starting envs")
     env = make_vec_env(config, provider)
-    state_dim = int(np.prod(gym.make(config.gym_id).observation_space.shape))
+    state_dim = int(env.observation_space.shape[0]) - provider.dim
     evaluator = Evaluator(config, provider, paths, hooks)
     model: PPO | None = None
     try:

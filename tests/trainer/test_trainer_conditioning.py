@@ -1,0 +1,82 @@
+"""Encoder-backed vectors: real encoder (tiny model, real Redis), batched prefetch, one fetch per instruction."""
+
+import os
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import inclet.envs  # noqa: F401
+from inclet.envs import instructions as ins
+from inclet.shared.client import EncoderClient, EncoderUnavailable
+from inclet.trainer.conditioning import EncoderVectors, InstructionConditioned
+from inclet.trainer.config import RunConfig
+from tests.conftest import free_port
+
+OPTIONS = {"method": "inclet", "k": 16, "n": 5, "seed": 0, "projection_seed": 0}
+
+
+class CountingClient(EncoderClient):
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.calls: list[int] = []
+
+    def encode(self, instructions, **options):  # type: ignore[no-untyped-def]
+        self.calls.append(len(instructions))
+        return super().encode(instructions, **options)
+
+
+def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_encoder_url: str) -> None:
+    provider = EncoderVectors(tiny_encoder_url, OPTIONS)
+    client = CountingClient(tiny_encoder_url)
+    provider._client, provider._client_pid = client, os.getpid()
+    train = [s.text for s in ins.instructions("clevr_robot", "train")]
+    provider.prefetch(train)
+    assert client.calls == [72] and provider.dim == 16
+    provider.prefetch(train)  # nothing new: no request
+    env = InstructionConditioned(gym.make("inclet/ClevrRobot-v0", split="train"), provider)
+    for seed in range(20):
+        obs, info = env.reset(seed=seed)
+        np.testing.assert_array_equal(obs[10:], provider.vector(info["instruction"], info["task_index"]))
+    assert client.calls == [72]  # the rollout loop never went to the network
+    direct = EncoderClient(tiny_encoder_url).encode(train[:3], **OPTIONS)
+    for text, vector in zip(train[:3], direct, strict=True):
+        np.testing.assert_allclose(provider.vector(text, 0), vector, rtol=1e-6)
+        assert np.any(vector != 0)
+
+    test_text = ins.instructions("clevr_robot", "test")[0].text
+    provider.vector(test_text, 0)  # outside the table: fetched once, then served from it
+    provider.vector(test_text, 0)
+    assert client.calls == [72, 1]
+
+
+def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) -> None:
+    provider = EncoderVectors(tiny_encoder_url, OPTIONS)
+    texts = [s.text for s in ins.instructions("clevr_robot", "train")]
+    provider.prefetch(texts)
+    stats = provider.standardize(texts)
+    copy = pickle.loads(pickle.dumps(provider))
+    assert copy._client is None
+    copy.base_url = f"http://127.0.0.1:{free_port()}"  # nobody there: any fetch would fail
+    stacked = np.stack([copy.vector(t, 0) for t in texts])
+    np.testing.assert_allclose(stacked.mean(axis=0), 0, atol=1e-5)
+    np.testing.assert_allclose(stacked.std(axis=0), 1, atol=1e-4)
+    assert len(stats["mean"]) == 16
+
+
+def test_encoder_down_raises_after_the_deadline_never_a_placeholder() -> None:
+    provider = EncoderVectors(f"http://127.0.0.1:{free_port()}", OPTIONS, deadline_s=1.5)
+    with pytest.raises(EncoderUnavailable, match="unavailable"):
+        provider.prefetch(["Push the red ball behind the blue ball"])
+    with pytest.raises(EncoderUnavailable):
+        provider.vector("Push the red ball behind the blue ball", 0)
+    with pytest.raises(ValueError, match="prefetch"):
+        InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), provider)
+
+
+def test_raw_methods_are_flagged_for_the_linear_layer() -> None:
+    for method in ("llm", "sentence", "inclet-norp"):
+        config = RunConfig(env="clevr_robot", method=method, total_steps=1, encoder_url="http://x")
+        assert EncoderVectors("http://x", config.encoder_request_options()).raw
+    assert not EncoderVectors("http://x", OPTIONS).raw
