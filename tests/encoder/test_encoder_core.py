@@ -25,6 +25,7 @@ class CountingLM:
     def __init__(self, lm, scripted: list[str] | None = None):
         self.lm, self.scripted, self.calls, self.rows = lm, scripted, 0, 0
         self.name, self.revision, self.hidden_size, self.backend = lm.name, lm.revision, lm.hidden_size, lm.backend
+        self.sampler_id = lm.sampler_id
 
     def generate(self, prompts, seeds, **kwargs):
         self.calls += 1

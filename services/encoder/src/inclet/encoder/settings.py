@@ -19,7 +19,12 @@ class EncoderSettings(BaseSettings):
         description="LLM: `smollm2`, `gemma3-270m`, `tiny-random`, a .gguf file, a model directory or a HF id.",
     )
     backend: Literal["transformers"] = Field("transformers", description="Backend that runs the LLM.")
-    dtype: Literal["float32", "bfloat16", "float16"] = Field("float32", description="Weights/compute dtype.")
+    dtype: Literal["float32", "bfloat16", "float16"] = Field(
+        "float32", description="Dtype of the model that computes the hidden states (the vectors)."
+    )
+    generation_dtype: Literal["float32", "bfloat16", "float16"] = Field(
+        "bfloat16", description="Dtype of the copy that samples demonstrations (decoding is memory-bound)."
+    )
     torch_threads: int = Field(
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."
     )

@@ -24,6 +24,7 @@ class LanguageModel(Protocol):
     revision: str
     hidden_size: int
     backend: str
+    sampler_id: str  # what else shapes the samples (e.g. the sampling dtype); part of cache keys
 
     def generate(
         self,

@@ -25,8 +25,16 @@ class TransformersLM:
 
     backend = "transformers"
 
-    def __init__(self, loaded: LoadedModel, *, max_batch_rows: int = 64) -> None:
+    def __init__(
+        self, loaded: LoadedModel, *, max_batch_rows: int = 64, generation_dtype: torch.dtype | None = None
+    ) -> None:
         self.model: PreTrainedModel = loaded.model.eval()
+        # Decoding is memory-bound, so sampling can run on a lower-precision copy; hidden states for the
+        # vectors always come from the model as loaded.
+        self.sampler: PreTrainedModel = self.model
+        if generation_dtype is not None and generation_dtype != self.model.dtype:
+            self.sampler = copy.deepcopy(self.model).to(generation_dtype).eval()
+        self.sampler_id = str(self.sampler.dtype).removeprefix("torch.")
         self.tokenizer = loaded.tokenizer
         self.name = loaded.name
         self.revision = loaded.revision
@@ -72,7 +80,7 @@ class TransformersLM:
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
         """KV cache of the shared prefix, computed once per distinct prefix and copied per use."""
         if self._prefix is None or self._prefix[0] != prefix:
-            out = self.model(input_ids=torch.tensor([prefix]), use_cache=True, logits_to_keep=1)
+            out = self.sampler(input_ids=torch.tensor([prefix]), use_cache=True, logits_to_keep=1)
             self._prefix = (prefix, out.cache)
         return copy.deepcopy(self._prefix[1])
 
@@ -105,7 +113,7 @@ class TransformersLM:
         if prefix_len:
             cache = self._prefix_cache(prefix)
             cache.batch_repeat_interleave(len(uniq))
-        out = self.model(
+        out = self.sampler(
             input_ids=input_ids,
             attention_mask=attention_mask,
             position_ids=position_ids,
@@ -146,7 +154,7 @@ class TransformersLM:
                 active = [active[i] for i in keep]
             attention_mask = torch.cat([attention_mask, torch.ones(len(active), 1, dtype=torch.long)], 1)
             positions = positions + 1
-            out = self.model(
+            out = self.sampler(
                 input_ids=torch.tensor(next_ids).unsqueeze(1),
                 attention_mask=attention_mask,
                 position_ids=positions.unsqueeze(1),

@@ -13,7 +13,9 @@ def load_language_model(settings: EncoderSettings) -> LanguageModel:
         from inclet.encoder.backends.sources import load_model
 
         loaded = load_model(settings.model, dtype=getattr(torch, settings.dtype))
-        return TransformersLM(loaded, max_batch_rows=settings.batch_rows)
+        return TransformersLM(
+            loaded, max_batch_rows=settings.batch_rows, generation_dtype=getattr(torch, settings.generation_dtype)
+        )
     raise ValueError(f"unknown backend {settings.backend!r}")
 
 

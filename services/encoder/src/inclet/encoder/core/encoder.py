@@ -109,6 +109,7 @@ class InstructionEncoder:
         demo = options.method in DEMO_METHODS
         projected = options.method in PROJECTED_METHODS
         sentence = options.method == "sentence"
+        g = self.generation
         return cache_key(
             text=text,
             method=options.method,
@@ -117,9 +118,7 @@ class InstructionEncoder:
             prompt=prompts.PROMPT_VERSION if demo else None,
             n=options.n if demo else None,
             seed=options.seed if demo else None,
-            generation=[self.generation.max_new_tokens, self.generation.temperature, self.generation.samples_per_demo]
-            if demo
-            else None,
+            generation=[g.max_new_tokens, g.temperature, g.samples_per_demo, self.lm.sampler_id] if demo else None,
             k=options.k if projected else None,
             projection_seed=options.projection_seed if projected else None,
         )

@@ -1,0 +1,102 @@
+"""Encoder speed over HTTP: cold /encode, cache-hit latency p50/p99, and all 144 CLEVR-Robot instructions.
+
+Starts its own `inclet-encoder serve` (in-process cache, so every figure is this machine alone) and prints:
+    python bench/encoder_latency.py [--model smollm2] [--hits 2000] [--skip-all]
+"""
+
+import argparse
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from inclet.envs.instructions import instruction_texts
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start_encoder(model: str, extra_env: dict[str, str]) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    env = {**os.environ, "INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning", **extra_env}
+    env.pop("INCLET_ENCODER_REDIS_URL", None)
+    command = [str(Path(sys.executable).parent / "inclet-encoder"), "serve", "--port", str(port)]
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    start = time.perf_counter()
+    while True:
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            if process.poll() is not None:
+                raise SystemExit("encoder exited during start-up") from None
+            time.sleep(0.2)
+    print(f"model load + start-up: {time.perf_counter() - start:.1f} s")
+    return process, url
+
+
+def timed_post(client: httpx.Client, body: dict) -> tuple[float, dict]:
+    start = time.perf_counter()
+    response = client.post("/encode", json=body)
+    elapsed = time.perf_counter() - start
+    response.raise_for_status()
+    return elapsed, response.json()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="smollm2")
+    parser.add_argument("--hits", type=int, default=2000, help="cache-hit requests to time")
+    parser.add_argument("--cold", type=int, default=3, help="cold single-instruction encodes to time")
+    parser.add_argument("--skip-all", action="store_true", help="skip the 144-instruction run")
+    args = parser.parse_args()
+
+    process, url = start_encoder(args.model, {})
+    texts = instruction_texts("clevr_robot")
+    try:
+        with httpx.Client(base_url=url, timeout=1200) as client:
+            colds = []
+            for text in texts[: args.cold]:
+                elapsed, body = timed_post(client, {"instruction": text, "n": 5})
+                result, timings = body["results"][0], body["timings"]
+                colds.append(elapsed)
+                print(
+                    f"cold encode n=5: {elapsed:.2f} s (generate {timings['generate_ms'] / 1e3:.2f} s, "
+                    f"extract {timings['extract_ms'] / 1e3:.2f} s; parsed {result['demos_parsed']}/5, "
+                    f"resampled {result['demos_resampled']}, fallback {result['demos_fallback']})"
+                )
+            print(f"cold encode n=5, median of {len(colds)}: {statistics.median(colds):.2f} s")
+
+            hit_body = {"instruction": texts[0], "n": 5}
+            latencies = sorted(timed_post(client, hit_body)[0] for _ in range(args.hits))
+            p50 = latencies[len(latencies) // 2] * 1e3
+            p99 = latencies[int(len(latencies) * 0.99)] * 1e3
+            print(f"cache hit over HTTP ({args.hits} requests): p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+
+            if not args.skip_all:
+                start = time.perf_counter()
+                parsed = total = 0
+                for offset in range(0, len(texts), 64):
+                    _, body = timed_post(client, {"instructions": texts[offset : offset + 64], "n": 5, "seed": 1})
+                    parsed += sum(r["demos_parsed"] for r in body["results"])
+                    total += 5 * len(body["results"])
+                print(
+                    f"all {len(texts)} CLEVR-Robot instructions in batches of 64: "
+                    f"{time.perf_counter() - start:.1f} s ({parsed}/{total} demos parsed)"
+                )
+    finally:
+        process.terminate()
+        process.wait()
+
+
+if __name__ == "__main__":
+    main()

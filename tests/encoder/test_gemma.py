@@ -1,0 +1,26 @@
+"""Gemma-3-270M loads by configuration alone (INCLET_ENCODER_MODEL=gemma3-270m) and runs both stages."""
+
+import numpy as np
+
+from inclet.encoder.backends.registry import load_language_model
+from inclet.encoder.core import prompts
+from inclet.encoder.settings import EncoderSettings
+
+
+def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
+    monkeypatch.setenv("INCLET_ENCODER_MODEL", "gemma3-270m")
+    lm = load_language_model(EncoderSettings())
+    assert lm.name == "gemma-3-270m" and lm.hidden_size == 640
+    (generation,) = lm.generate(
+        [prompts.generation_prompt("Please turn on the lights")],
+        [3],
+        max_new_tokens=12,
+        temperature=1.0,
+        stop=prompts.generation_finished,
+        response_prefix=prompts.RESPONSE_PREFIX,
+    )
+    assert generation.text.startswith(prompts.RESPONSE_PREFIX) and 0 < generation.n_tokens <= 12
+    demo = prompts.parse_demo(generation.text) or prompts.fallback_demo(generation.text)
+    extraction = prompts.extraction_text("Please turn on the lights", [demo, demo])
+    states = lm.hidden_states_at(extraction.text, extraction.arrow_ends)
+    assert states.shape == (2, 640) and np.isfinite(states).all()
