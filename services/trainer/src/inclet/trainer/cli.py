@@ -11,8 +11,8 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.settings import TrainerSettings
 
 # The main job's budget: about 15 minutes on 2 cores, SmolLM2 encoding included (see README).
-MAIN_STEPS = 409_600
-MAIN_EVAL_EVERY = 81_920
+MAIN_STEPS = 307_200
+MAIN_EVAL_EVERY = 61_440
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:

@@ -26,7 +26,7 @@ from inclet.trainer.training import Hooks, read_json
 # for each of the 144 instructions is most of the budget. Shorter demos and no re-sampling of a demo that does not
 # parse (its raw text is used, as the encoder allows) keep it to minutes; set these variables to change them.
 MAIN_ENCODER_DEFAULTS = {
-    "INCLET_ENCODER_MAX_NEW_TOKENS": "64",
+    "INCLET_ENCODER_MAX_NEW_TOKENS": "48",
     "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
     "INCLET_ENCODER_OVERSAMPLE": "0",
 }

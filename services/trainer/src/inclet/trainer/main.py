@@ -28,6 +28,7 @@ def create_app(settings: TrainerSettings) -> FastAPI:
         app.state.manager = RunManager(
             RunStore(settings.runs_dir), max_concurrent=settings.max_concurrent_runs, encoder=encoder_options(settings)
         )
+        app.state.manager.start()
         yield
         app.state.manager.close()
 

@@ -203,6 +203,9 @@ class RunManager:
         self._context = mp.get_context("spawn")  # a clean interpreter: no server threads or sockets inherited
         self._recover()
         self._thread = threading.Thread(target=self._loop, name="run-scheduler", daemon=True)
+
+    def start(self) -> None:
+        """Start scheduling: queued runs begin training."""
         self._thread.start()
 
     def _recover(self) -> None:
@@ -297,7 +300,8 @@ class RunManager:
     def close(self, timeout_s: float = 30.0) -> None:
         """Ask running workers to checkpoint and stop, wait for them, then stop scheduling."""
         self._closed.set()
-        self._thread.join()
+        if self._thread.is_alive():
+            self._thread.join()
         with self._lock:
             for run_id in self._workers:
                 request_stop(self.store, run_id)

@@ -335,7 +335,8 @@ def train(
     # Alg. 1 line 3-12, hoisted: every train instruction gets its vector now, in one batched request; the test
     # instructions before the first evaluation (the evaluator prefetches them).
     hooks.stage("fetching train vectors")
-    provider = build_provider(config, token=encoder_token, deadline_s=encoder_deadline_s, timeout_s=encoder_timeout_s)
+    deadline_s = config.encoder_deadline_s or encoder_deadline_s
+    provider = build_provider(config, token=encoder_token, deadline_s=deadline_s, timeout_s=encoder_timeout_s)
     provider.prefetch(split_texts(config, "train"))
     if isinstance(provider, EncoderVectors) and config.vector_scaling == "standardize":
         write_json(paths.root / "vector_scaling.json", provider.standardize(split_texts(config, "train")))

@@ -1,0 +1,60 @@
+"""The CLI path of a run (progress bar, resume) and the run store's recovery after a service restart."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from inclet.trainer.config import RunConfig
+from inclet.trainer.runs import RunManager, RunStore
+
+BIN = Path(sys.executable).parent
+SMALL = [
+    "--set", "n_envs=2", "--set", "ppo.batch_size=64", "--set", "ppo.n_minibatches=8",
+    "--set", "eval_every=512", "--set", "eval_episodes=4", "--set", "checkpoint_every=512",
+]  # fmt: skip
+
+
+def cli(*args: str, runs_dir: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "INCLET_TRAINER_RUNS_DIR": str(runs_dir)}
+    return subprocess.run([str(BIN / "inclet-trainer"), *args], env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
+    done = cli("train", "--env", "clevr_robot", "--method", "oracle", "--steps", "1024", *SMALL, runs_dir=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "SUCCEEDED" in done.stdout and "step" in done.stderr  # tqdm draws on stderr
+    (run_dir,) = tmp_path.iterdir()
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "SUCCEEDED" and status["steps"] == 1024
+
+    more = cli("train", "--resume", str(run_dir), "--set", "total_steps=2048", runs_dir=tmp_path)
+    assert more.returncode == 0, more.stderr
+    log = (run_dir / "train.log").read_text()
+    assert "resuming from ppo_1024.zip (1024 steps)" in log
+    assert json.loads((run_dir / "status.json").read_text())["steps"] == 2048
+    steps = [e["steps"] for e in json.loads((run_dir / "evaluations.json").read_text())]
+    assert steps == [0, 512, 1024, 1536, 2048]
+
+
+def test_cli_rejects_a_bad_override(tmp_path: Path) -> None:
+    bad = cli("train", "--method", "oracle", "--steps", "1024", "--set", "n_envs=7", runs_dir=tmp_path)
+    assert bad.returncode != 0 and "n_envs=7 must divide" in bad.stderr
+
+
+def test_restart_marks_interrupted_runs_failed_and_requeues_pending_ones(tmp_path: Path) -> None:
+    store = RunStore(tmp_path)
+    config = RunConfig(env="clevr_robot", method="oracle", total_steps=512)
+    interrupted = store.update(store.create(config).id, status="RUNNING")
+    (store.dir(interrupted.id) / "checkpoints").mkdir()
+    (store.dir(interrupted.id) / "checkpoints" / "ppo_512.zip").write_bytes(b"")
+    pending = store.create(config)
+    manager = RunManager(store, max_concurrent=1, encoder={})  # not started: only the recovery is under test
+    try:
+        state = store.get(interrupted.id)
+        assert state is not None and state.status == "FAILED" and state.resumable
+        assert "interrupted" in (state.error or "")
+        assert list(manager._queue) == [pending.id]
+    finally:
+        manager.close()
