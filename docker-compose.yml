@@ -1,0 +1,136 @@
+# The local stack: Redis (the encoder's shared cache), the encoder service and the trainer service.
+#   docker compose up --build                        # redis + encoder + trainer
+#   docker compose --profile tensorboard up --build  # ... and TensorBoard on the runs volume
+# Every setting comes from the environment (or a `.env` file beside this one). A variable listed here without a
+# value is passed through when it is set and left out otherwise, so the service's own default applies (see the
+# configuration table in README.md). No secrets live in this file: the optional shared API token is INCLET_API_TOKEN.
+
+x-logging: &logging
+  driver: json-file
+  options:
+    max-size: "10m"
+    max-file: "3"
+
+services:
+  redis:
+    image: redis:7-alpine
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+    logging: *logging
+
+  encoder:
+    build:
+      context: .
+      dockerfile: services/encoder/Dockerfile
+    image: inclet-encoder:latest
+    depends_on:
+      redis:
+        condition: service_healthy
+    environment:
+      # The LLM: smollm2 (default), gemma3-270m, a .gguf path, a model directory or a Hugging Face id.
+      INCLET_ENCODER_MODEL: ${INCLET_ENCODER_MODEL:-smollm2}
+      INCLET_ENCODER_REDIS_URL: ${INCLET_ENCODER_REDIS_URL:-redis://redis:6379/0}
+      INCLET_ENCODER_HOST: 0.0.0.0
+      INCLET_ENCODER_PORT: 8000
+      # Empty means "no token": the encoder then requires none.
+      INCLET_ENCODER_API_TOKEN: ${INCLET_API_TOKEN:-}
+      INCLET_ENCODER_BACKEND:
+      INCLET_ENCODER_DTYPE:
+      INCLET_ENCODER_GENERATION_DTYPE:
+      INCLET_ENCODER_TORCH_THREADS:
+      INCLET_ENCODER_CACHE_TTL_S:
+      INCLET_ENCODER_MEMORY_CACHE_ITEMS:
+      INCLET_ENCODER_MAX_NEW_TOKENS:
+      INCLET_ENCODER_SAMPLES_PER_DEMO:
+      INCLET_ENCODER_OVERSAMPLE:
+      INCLET_ENCODER_BATCH_ROWS:
+      INCLET_ENCODER_MAX_BODY_BYTES:
+      INCLET_ENCODER_CORS_ORIGINS:
+      INCLET_ENCODER_LOG_LEVEL:
+      # Hugging Face ids: set HF_TOKEN for gated models (e.g. Llama-3.1-8B-Instruct); HF_HUB_OFFLINE=1 to forbid downloads.
+      HF_TOKEN:
+      HF_HUB_OFFLINE:
+    volumes:
+      # Downloaded Hugging Face models and the assembled Gemma GGUF (both under ~/.cache).
+      - model-cache:/home/inclet/.cache
+    ports:
+      - "${INCLET_ENCODER_PUBLISH:-127.0.0.1:8000}:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      # Loading the LLM comes first (SmolLM2 ~20 s on a small CPU; an 8B model from the hub takes much longer).
+      start_period: 600s
+    restart: unless-stopped
+    logging: *logging
+
+  trainer:
+    build:
+      context: .
+      dockerfile: services/trainer/Dockerfile
+    image: inclet-trainer:latest
+    depends_on:
+      encoder:
+        condition: service_healthy
+    environment:
+      INCLET_TRAINER_RUNS_DIR: /data/runs
+      INCLET_TRAINER_ENCODER_URL: ${INCLET_TRAINER_ENCODER_URL:-http://encoder:8000}
+      INCLET_TRAINER_ENCODER_TOKEN: ${INCLET_API_TOKEN:-}
+      INCLET_TRAINER_API_TOKEN: ${INCLET_API_TOKEN:-}
+      INCLET_TRAINER_HOST: 0.0.0.0
+      INCLET_TRAINER_PORT: 8100
+      INCLET_TRAINER_ENCODER_DEADLINE_S:
+      INCLET_TRAINER_ENCODER_TIMEOUT_S:
+      INCLET_TRAINER_MAX_CONCURRENT_RUNS:
+      INCLET_TRAINER_MAX_BODY_BYTES:
+      INCLET_TRAINER_CORS_ORIGINS:
+      INCLET_TRAINER_LOG_LEVEL:
+    volumes:
+      - runs:/data/runs
+    ports:
+      - "${INCLET_TRAINER_PUBLISH:-127.0.0.1:8100}:8100"
+    # Training workers are separate processes: allow shared memory for SB3's subprocess environments.
+    shm_size: "1gb"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8100/healthz', timeout=4)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 60s
+    # Runs that were training when the trainer stopped are marked FAILED (resumable from their last checkpoint).
+    stop_grace_period: 60s
+    restart: unless-stopped
+    logging: *logging
+
+  tensorboard:
+    profiles: ["tensorboard"]
+    image: inclet-trainer:latest
+    build:
+      context: .
+      dockerfile: services/trainer/Dockerfile
+    entrypoint: ["tensorboard", "--logdir", "/data/runs", "--host", "0.0.0.0", "--port", "6006"]
+    volumes:
+      - runs:/data/runs:ro
+    ports:
+      - "${INCLET_TENSORBOARD_PUBLISH:-127.0.0.1:6006}:6006"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:6006/', timeout=4)"]
+      interval: 15s
+      timeout: 5s
+      retries: 4
+      start_period: 30s
+    restart: unless-stopped
+    logging: *logging
+
+volumes:
+  redis-data:
+  model-cache:
+  runs:
