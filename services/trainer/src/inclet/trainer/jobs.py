@@ -175,7 +175,12 @@ def warm_encoder(config: RunConfig, settings: TrainerSettings) -> float:
     start = time.perf_counter()
     assert config.encoder_url is not None
     with (
-        EncoderClient(config.encoder_url, token=token, deadline_s=settings.encoder_deadline_s) as client,
+        EncoderClient(
+            config.encoder_url,
+            token=token,
+            deadline_s=settings.encoder_deadline_s,
+            timeout_s=settings.encoder_timeout_s,
+        ) as client,
         tqdm(total=len(texts), desc="encoding instructions (train, then test)", unit="instr") as bar,
     ):
         for i in range(0, len(texts), 12):

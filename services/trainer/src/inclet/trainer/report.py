@@ -53,7 +53,10 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None) -> Path:
         plot_learning_curve(records, curve, title)
     lines = [f"# Training report: {title}", ""]
     lines += [f"- {k}: {v}" for k, v in (extra or {}).items()]
+    encoder = config["encoder"]
     lines += [
+        f"- method: {config['method']} (k {encoder['k']}, n {encoder['n']}, seed {encoder['seed']}), "
+        f"tasks: {', '.join(config['tasks']) if config['tasks'] else 'all'}",
         f"- steps: {final['steps'] if final else 0} of {config['total_steps']} "
         f"({config['n_envs']} envs, rollout {config['ppo']['batch_size'] * config['ppo']['n_minibatches']})",
         f"- PPO: lr {config['ppo']['learning_rate']}, minibatch {config['ppo']['batch_size']}, "
