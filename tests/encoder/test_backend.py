@@ -10,7 +10,7 @@ PROMPTS = ["Push the red ball behind the blue ball", "Please turn on the lights"
 
 
 def _generate(lm, prompts, seeds, **kw):
-    options = dict(max_new_tokens=16, temperature=1.0, stop=lambda text: False)
+    options = dict(max_new_tokens=16, temperature=1.0, guide=lambda text: False)
     return lm.generate(prompts, seeds, **{**options, **kw})
 
 
@@ -28,13 +28,28 @@ def test_different_seeds_give_different_samples(tiny_lm):
 
 
 def test_rows_stop_on_their_own_and_keep_the_response_prefix(tiny_lm):
-    generations = _generate(tiny_lm, PROMPTS, [7, 8, 9], stop=lambda text: len(text) >= 6, response_prefix="Ab")
+    generations = _generate(tiny_lm, PROMPTS, [7, 8, 9], guide=lambda text: len(text) >= 6, response_prefix="Ab")
     for g in generations:
         assert g.text.startswith("Ab")
         assert g.n_tokens <= 4  # the byte tokenizer: the prefix's 2 chars + at most 4 more bytes
     full = _generate(tiny_lm, PROMPTS, [7, 8, 9], response_prefix="Ab")
     for short, long in zip(generations, full, strict=True):
         assert long.text.startswith(short.text)
+
+
+def test_the_guide_can_write_text_for_the_model(tiny_lm):
+    def guide(text: str) -> bool | str:
+        if "XYZ" in text:
+            return text.endswith("XYZ") or len(text) > 12
+        return "XYZ" if len(text) >= 3 else False
+
+    generations = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=guide)
+    for g in generations:
+        head, written, _ = g.text.partition("XYZ")
+        assert written and len(head) >= 3, g.text  # written by the guide once 3 characters were sampled
+    # Rows written to still sample from their own seeds only.
+    alone = _generate(tiny_lm, PROMPTS[1:2], [2], guide=guide)[0]
+    assert alone.text == generations[1].text
 
 
 def test_micro_batches_give_the_same_rows(tiny_lm):

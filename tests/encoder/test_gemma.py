@@ -16,7 +16,7 @@ def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
         [3],
         max_new_tokens=12,
         temperature=1.0,
-        stop=prompts.generation_finished,
+        guide=prompts.guide_demo,
         response_prefix=prompts.RESPONSE_PREFIX,
     )
     assert generation.text.startswith(prompts.RESPONSE_PREFIX) and 0 < generation.n_tokens <= 12

@@ -33,12 +33,16 @@ def test_arrows_inside_states_cannot_break_the_format():
     assert demo is not None and "->" not in demo.initial + demo.terminal
 
 
-def test_generation_stops_after_the_terminal_line_or_a_stray_paragraph():
-    assert not prompts.generation_finished("Initial state: off")
-    assert not prompts.generation_finished("Initial state: off\nTerminal state: on")
-    assert prompts.generation_finished("Initial state: off\nTerminal state: on\n")
-    assert not prompts.generation_finished("Initial state: off\nTerminal state:\n")
-    assert prompts.generation_finished("Initial state: off\n\nHere is another idea")
+def test_guide_keeps_samples_to_the_two_line_format():
+    assert prompts.guide_demo("Initial state: the lights are off") is False
+    assert prompts.guide_demo("Initial state:\n") is False  # content may start on the next line
+    assert prompts.guide_demo("Initial state: off\n") == "Terminal state:"
+    assert prompts.guide_demo("Initial state: off\nTerminal state: on") is False
+    assert prompts.guide_demo("Initial state: off\nTerminal state:\n") is False
+    assert prompts.guide_demo("Initial state: off\nTerminal state: on\n") is True
+    runaway = "Initial state: " + "and then " * 60
+    assert prompts.guide_demo(runaway) == "\nTerminal state:"
+    assert prompts.parse_demo(runaway + "\nTerminal state: done\n") is not None
 
 
 def test_fallback_demo_splits_raw_text_and_is_marked_unparsed():

@@ -3,7 +3,7 @@
 import os
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -45,3 +45,9 @@ class EncoderSettings(BaseSettings):
     host: str = Field("127.0.0.1", description="Bind address of `inclet-encoder serve`.")
     port: int = Field(8000, ge=1, le=65535, description="Port of `inclet-encoder serve`.")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+
+    @field_validator("api_token", "redis_url", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value: object) -> object:
+        # Compose files pass `VAR=` for "not configured"; an empty token must not become the token "".
+        return None if value == "" else value

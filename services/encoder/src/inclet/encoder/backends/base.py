@@ -33,15 +33,16 @@ class LanguageModel(Protocol):
         *,
         max_new_tokens: int,
         temperature: float,
-        stop: Callable[[str], bool],
+        guide: Callable[[str], bool | str],
         response_prefix: str = "",
     ) -> list[Generation]:
         """Sample one completion per prompt (a user message; the backend applies any chat template).
 
-        `response_prefix` is written as the start of the model's answer; returned texts include it.
+        `response_prefix` is written as the start of the model's answer; returned texts include it. After each
+        token, `guide(text_so_far)` says what comes next: False, keep sampling; True, stop; a string, write it
+        (then ask again). A row also stops at end of sequence or after max_new_tokens tokens.
 
-        Row i must depend only on (prompts[i], seeds[i]), never on the other rows. A row stops at end of
-        sequence, at max_new_tokens, or once `stop(text_so_far)` is true.
+        Row i must depend only on (prompts[i], seeds[i]), never on the other rows.
         """
         ...
 

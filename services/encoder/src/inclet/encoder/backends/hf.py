@@ -7,6 +7,7 @@ prompt prefix that all rows share (chat header and the template up to the instru
 
 import copy
 import logging
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -64,7 +65,7 @@ class TransformersLM:
         *,
         max_new_tokens: int,
         temperature: float,
-        stop: Callable[[str], bool],
+        guide: Callable[[str], bool | str],
         response_prefix: str = "",
     ) -> list[Generation]:
         prompt_ids = [self._prompt_ids(p, response_prefix) for p in prompts]
@@ -72,7 +73,7 @@ class TransformersLM:
         for start in range(0, len(prompt_ids), self.max_batch_rows):
             chunk = slice(start, start + self.max_batch_rows)
             results += self._generate_rows(
-                prompt_ids[chunk], seeds[chunk], max_new_tokens, temperature, lambda t: stop(response_prefix + t)
+                prompt_ids[chunk], seeds[chunk], max_new_tokens, temperature, lambda t: guide(response_prefix + t)
             )
         results = [Generation(response_prefix + g.text, g.n_tokens) for g in results]
         return results
@@ -90,7 +91,7 @@ class TransformersLM:
         seeds: Sequence[int],
         max_new_tokens: int,
         temperature: float,
-        stop: Callable[[str], bool],
+        guide: Callable[[str], bool | str],
     ) -> list[Generation]:
         rows = len(prompt_ids)
         # Shared prefix, leaving every row at least one token of its own to prefill.
@@ -129,20 +130,29 @@ class TransformersLM:
         positions = position_ids[index, -1]
 
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        forced: list[deque[int]] = [deque() for _ in range(rows)]
         tokens: list[list[int]] = [[] for _ in range(rows)]
         texts = [""] * rows
         active = list(range(rows))  # original row ids still generating, in batch order
         for step in range(max_new_tokens):
             probs = torch.softmax(logits.float() / temperature, dim=-1)
-            next_ids = [int(torch.multinomial(probs[i], 1, generator=generators[r])) for i, r in enumerate(active)]
+            next_ids = [
+                forced[r].popleft() if forced[r] else int(torch.multinomial(probs[i], 1, generator=generators[r]))
+                for i, r in enumerate(active)
+            ]
             keep = []
             for i, (r, tok) in enumerate(zip(active, next_ids, strict=True)):
                 if tok in self._eos_ids:
                     continue
                 tokens[r].append(tok)
                 texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                if not stop(texts[r]):
-                    keep.append(i)
+                if not forced[r]:
+                    decision = guide(texts[r])
+                    if decision is True:
+                        continue
+                    if decision:
+                        forced[r].extend(self.tokenizer(decision, add_special_tokens=False).input_ids)
+                keep.append(i)
             if not keep or step == max_new_tokens - 1:
                 break
             if len(keep) < len(active):

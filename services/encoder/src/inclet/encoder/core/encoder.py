@@ -235,7 +235,7 @@ class InstructionEncoder:
                 [_sample_seed(seed, texts[i], j) for i, j in rows],
                 max_new_tokens=config.max_new_tokens,
                 temperature=config.temperature,
-                stop=prompts.generation_finished,
+                guide=prompts.guide_demo,
                 response_prefix=prompts.RESPONSE_PREFIX,
             )
             self.metrics.demo_samples.inc(len(rows))

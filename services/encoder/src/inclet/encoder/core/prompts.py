@@ -50,14 +50,29 @@ def _clean(text: str) -> str:
 RESPONSE_PREFIX = "Initial state:"
 
 
-def generation_finished(completion: str) -> bool:
-    """Stop rule: the terminal line is complete, or a paragraph ended without one (it will never parse)."""
-    match = _TERMINAL.search(completion)
-    if match is None:
-        body = completion.lstrip()
-        return "\n\n" in body[body.find(":") + 1 :].strip(" ")
-    line, newline, _ = completion[match.end() :].lstrip().partition("\n")
-    return bool(newline) and bool(line.strip())
+TERMINAL_LABEL = "Terminal state:"
+# A runaway initial state is cut here and the terminal label written, so every sample has both parts.
+MAX_INITIAL_CHARS = 400
+
+
+def guide_demo(completion: str) -> bool | str:
+    """Keeps a sample to the two-line format (the generation `guide`): once the initial state's line is complete,
+    the terminal label is written for the model; the sample stops when the terminal line is complete.
+
+    Returns True to stop, a string to write next, False to keep sampling.
+    """
+    terminal = _TERMINAL.search(completion)
+    if terminal is not None:
+        line, newline, _ = completion[terminal.end() :].lstrip().partition("\n")
+        return bool(newline) and bool(line.strip())
+    initial = _INITIAL.match(completion)
+    body = completion[initial.end() :] if initial else completion
+    if len(body) > MAX_INITIAL_CHARS:
+        return "\n" + TERMINAL_LABEL
+    line, newline, _ = body.lstrip().partition("\n")
+    if newline and line.strip():
+        return TERMINAL_LABEL
+    return False
 
 
 def parse_demo(completion: str) -> DemoText | None:
