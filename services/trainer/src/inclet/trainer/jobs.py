@@ -15,6 +15,7 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
+from inclet.shared.client import EncoderError
 from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
 from inclet.trainer.main import encoder_options
 from inclet.trainer.report import write_report
@@ -210,7 +211,11 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
         encode_s = 0.0
         if config.method not in LOCAL_METHODS:
             print("[2/4] task vectors for every instruction", flush=True)
-            encode_s = warm_encoder(config, settings)
+            try:
+                encode_s = warm_encoder(config, settings)
+            except EncoderError as exc:
+                print(f"the encoder failed: {exc}", file=sys.stderr)
+                return 1
         run_id = store.create(config).id
         print(f"[3/4] training {config.total_steps} steps, run {run_id}", flush=True)
         train_start = time.perf_counter()
