@@ -123,11 +123,21 @@ def test_metrics_count_requests_cache_and_parsing(tiny_encoder_url):
     assert hits >= 1
 
 
-def test_openapi_describes_every_request_field(tiny_encoder_url):
-    schema = httpx.get(tiny_encoder_url + "/openapi.json").json()
-    fields = schema["components"]["schemas"]["EncodeRequest"]["properties"]
-    assert set(fields) >= {"instruction", "instructions", "method", "n", "k", "seed", "projection_seed"}
-    assert all(spec.get("description") for spec in fields.values())
+def test_openapi_describes_every_field(tiny_encoder_url):
+    components = httpx.get(tiny_encoder_url + "/openapi.json").json()["components"]["schemas"]
+    request = components["EncodeRequest"]["properties"]
+    assert set(request) >= {"instruction", "instructions", "method", "n", "k", "seed", "projection_seed"}
+    for name in (
+        "EncodeRequest",
+        "EncodeResponse",
+        "EncodeResult",
+        "Demo",
+        "StageTimings",
+        "InfoResponse",
+        "ReadyResponse",
+    ):
+        for field, spec in components[name]["properties"].items():
+            assert spec.get("description"), f"{name}.{field} has no description"
 
 
 def test_typed_client(tiny_encoder_url):

@@ -35,15 +35,19 @@ _RETRYABLE_STATUS = frozenset({429, 500, 502, 503, 504})
 
 
 class EncoderClient:
-    """Synchronous client; safe to share within a thread, cheap to create per process."""
+    """Synchronous client; safe to share within a thread, cheap to create per process.
+
+    `timeout_s` bounds one HTTP call: a cold batch of 64 instructions on a CPU takes minutes. A retried call
+    does not start the work again: the service joins it to the identical computation already running.
+    """
 
     def __init__(
         self,
         base_url: str,
         *,
         token: str | None = None,
-        timeout_s: float = 120.0,
-        deadline_s: float = 300.0,
+        timeout_s: float = 900.0,
+        deadline_s: float = 1800.0,
         backoff_s: float = 0.5,
         max_backoff_s: float = 10.0,
     ) -> None:

@@ -102,6 +102,8 @@ def _check_text(value: str) -> str:
 
 
 class Demo(BaseModel):
+    """One imagined demonstration, written `initial->terminal` in the extraction prompt."""
+
     initial: str = Field(description="Imagined initial state (T_init).")
     terminal: str = Field(description="Imagined terminal state (T_terminal).")
     parsed: bool = Field(description="False when the text is the raw-completion fallback, not a parsed demo.")
@@ -128,15 +130,15 @@ class StageTimings(BaseModel):
 class EncodeResponse(BaseModel):
     model: str = Field(description="The model that produced the vectors.")
     revision: str = Field(description="Revision (content hash) of that model.")
-    method: Method
+    method: Method = Field(description="The representation method used.")
     dim: int = Field(description="Length of each vector.")
     results: list[EncodeResult] = Field(description="One result per instruction, in request order.")
-    timings: StageTimings
+    timings: StageTimings = Field(description="Time spent per stage, for the whole request.")
 
 
 class InfoResponse(BaseModel):
-    model: str
-    revision: str
+    model: str = Field(description="The model that produces the vectors.")
+    revision: str = Field(description="Revision (content hash) of that model; part of every cache key.")
     backend: str = Field(description="Backend that runs the model, e.g. `transformers`.")
     hidden_size: int = Field(description="Hidden size d of the model: the upper bound of k.")
     k: int = Field(description="Default projected dimension.")
@@ -144,13 +146,13 @@ class InfoResponse(BaseModel):
     seed: int = Field(description="Default generation seed.")
     projection_seed: int = Field(description="Default projection seed.")
     prompt_version: str = Field(description="Version of the generation and extraction prompt templates.")
-    methods: list[str]
-    max_batch: int
+    methods: list[str] = Field(description="Representation methods this service computes.")
+    max_batch: int = Field(description="Most instructions in one request.")
 
 
 class ReadyResponse(BaseModel):
     ready: bool = Field(description="The model is loaded and requests will be served.")
-    model_loaded: bool
+    model_loaded: bool = Field(description="The LLM is loaded in this process.")
     cache: Literal["redis", "memory"] = Field(description="Which cache is configured.")
     cache_status: Literal["ok", "degraded"] = Field(
         description="`degraded`: Redis is configured but unreachable; requests are served uncached."

@@ -33,7 +33,7 @@ class EncoderSettings(BaseSettings):
     )
     cache_ttl_s: int | None = Field(None, ge=1, description="Expiry of Redis cache entries; unset: never.")
     memory_cache_items: int = Field(100_000, ge=1, description="Capacity of the in-process cache.")
-    max_new_tokens: int = Field(96, ge=8, le=2048, description="Token budget of one imagined demonstration.")
+    max_new_tokens: int = Field(80, ge=8, le=2048, description="Token budget of one imagined demonstration.")
     samples_per_demo: int = Field(
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )

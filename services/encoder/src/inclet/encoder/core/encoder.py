@@ -36,7 +36,7 @@ class EncodeOptions:
 class GenerationConfig:
     """Everything about sampling that changes the demonstrations (so it is part of the cache key)."""
 
-    max_new_tokens: int = 96
+    max_new_tokens: int = 80
     temperature: float = 1.0
     samples_per_demo: int = 3  # bound: at most samples_per_demo * n samples are drawn per instruction
     # Extra samples drawn up front per missing demo, since many fail to parse. Speed only: demos are the first

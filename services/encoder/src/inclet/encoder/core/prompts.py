@@ -52,7 +52,7 @@ RESPONSE_PREFIX = "Initial state:"
 
 TERMINAL_LABEL = "Terminal state:"
 # A runaway initial state is cut here and the terminal label written, so every sample has both parts.
-MAX_INITIAL_CHARS = 400
+MAX_INITIAL_CHARS = 240
 
 
 def guide_demo(completion: str) -> bool | str:
