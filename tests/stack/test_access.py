@@ -1,0 +1,160 @@
+"""Access control and request limits on real servers: token on every protected route, 413, CORS off by default."""
+
+import re
+from collections.abc import Iterator
+
+import httpx
+import pytest
+
+from tests.conftest import TINY_ENCODER_ENV, running_service
+from tests.stack.conftest import BODY_LIMIT, TOKEN
+
+HEALTH = {"/healthz", "/readyz"}
+# Always open: the health probes and the API's own description (FastAPI's docs pages).
+OPEN = HEALTH | {"/openapi.json", "/docs", "/redoc"}
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture(scope="module", params=["encoder", "trainer"])
+def service(request: pytest.FixtureRequest) -> str:
+    return request.getfixturevalue(f"{request.param}_url")
+
+
+def operations(url: str) -> list[tuple[str, str]]:
+    """(method, path with placeholders filled) for every operation of the service's OpenAPI schema."""
+    schema = httpx.get(url + "/openapi.json", timeout=10).json()
+    out = []
+    for path, item in schema["paths"].items():
+        for method in item:
+            if method in ("get", "post", "put", "patch", "delete"):
+                out.append((method.upper(), re.sub(r"\{[^}]+\}", "no-such-id", path)))
+    return out
+
+
+def test_every_protected_route_needs_the_token(service: str) -> None:
+    ops = operations(service)
+    protected = [(m, p) for m, p in ops if p not in HEALTH]
+    assert protected, "no protected routes found"
+    assert {p for _, p in ops} & HEALTH == HEALTH, "health routes missing from the schema"
+    with httpx.Client(base_url=service, timeout=60) as client:
+        for method, path in protected:
+            missing = client.request(method, path)
+            assert missing.status_code == 401, (method, path, missing.text)
+            assert missing.headers.get("www-authenticate") == "Bearer"
+            for header in (f"Bearer {TOKEN}x", "Bearer wrong", f"bearer {TOKEN[:-1]}"):
+                wrong = client.request(method, path, headers={"Authorization": header})
+                assert wrong.status_code == 403, (method, path, header, wrong.text)
+            for header in (TOKEN, f"Basic {TOKEN}", "Bearer"):  # not a bearer credential at all
+                malformed = client.request(method, path, headers={"Authorization": header})
+                assert malformed.status_code == 401, (method, path, header, malformed.text)
+            right = client.request(method, path, headers=AUTH)
+            assert right.status_code not in (401, 403), (method, path, right.text)
+
+
+def test_health_and_docs_stay_open(service: str) -> None:
+    for path in sorted(OPEN):
+        response = httpx.get(service + path, timeout=30)
+        assert response.status_code == 200, (path, response.text)
+    # a wrong token does not lock the probes out either
+    assert httpx.get(service + "/healthz", headers={"Authorization": "Bearer wrong"}).status_code == 200
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="token_guard is a route dependency, so FastAPI parses the JSON body first: an unauthenticated request "
+    "with a malformed body gets 422 with the parse error instead of 401 (fix: check the token in an ASGI "
+    "middleware before routing, as BodySizeLimit does)",
+)
+def test_token_is_checked_before_the_body(service: str) -> None:
+    post_routes = [p for m, p in operations(service) if m == "POST"]
+    for path in post_routes:
+        response = httpx.post(service + path, content=b"{", headers={"content-type": "application/json"})
+        assert response.status_code == 401, (path, response.text)
+
+
+def test_trainer_client_sends_the_token(encoder_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The trainer's setting reaches its workers' encoder client, which sends it; without it the encoder says 401."""
+    from inclet.shared.client import EncoderRequestError
+    from inclet.shared.settings import load_settings
+    from inclet.trainer.conditioning import build_provider
+    from inclet.trainer.config import RunConfig
+    from inclet.trainer.main import encoder_options
+    from inclet.trainer.settings import TrainerSettings
+
+    config = RunConfig(env="clevr_robot", method="inclet", total_steps=1, encoder_url=encoder_url)
+    text = "Push the red ball behind the blue ball"
+    monkeypatch.setenv("INCLET_TRAINER_ENCODER_TOKEN", TOKEN)
+    options = encoder_options(load_settings(TrainerSettings))
+    provider = build_provider(config, token=options["encoder_token"], deadline_s=30, timeout_s=60)
+    provider.prefetch([text])
+    assert provider.vector(text, 0).shape == (config.encoder.k,)
+
+    anonymous = build_provider(config, token=None, deadline_s=30, timeout_s=60)
+    with pytest.raises(EncoderRequestError) as refused:
+        anonymous.prefetch([text])
+    assert refused.value.status_code == 401
+
+
+def body_of(size: int) -> bytes:
+    return b'{"instruction": "' + b"a" * size + b'"}'
+
+
+def body_route(service: str) -> str:
+    return "/encode" if ("POST", "/encode") in operations(service) else "/runs"
+
+
+def test_oversize_body_gets_413(service: str) -> None:
+    path = body_route(service)
+    headers = {**AUTH, "content-type": "application/json"}
+    with httpx.Client(base_url=service, timeout=60) as client:
+        declared = client.post(path, content=body_of(BODY_LIMIT + 1), headers=headers)
+        assert declared.status_code == 413, declared.text
+        # without a token too: the limit comes before anything else
+        assert client.post(path, content=body_of(BODY_LIMIT + 1)).status_code == 413
+        # a body under the limit reaches the route (422: not a valid request for it, but not refused for size)
+        small = client.post(path, content=b'{"unknown": 1}', headers=headers)
+        assert small.status_code == 422, small.text
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BodySizeLimit raises inside the app's receive(); FastAPI's body reader turns any exception there into "
+    "400 'There was an error parsing the body', so a chunked body (no Content-Length) over the limit gets 400, "
+    "not 413 (fix: read the body up to the limit in the middleware first, then replay it to the app)",
+)
+def test_oversize_streamed_body_gets_413(service: str) -> None:
+    chunks = (b"x" * 8192 for _ in range(BODY_LIMIT // 8192 + 2))  # no Content-Length: sent chunked
+    headers = {**AUTH, "content-type": "application/json"}
+    streamed = httpx.post(service + body_route(service), content=chunks, headers=headers, timeout=60)
+    assert streamed.status_code == 413, streamed.text
+
+
+def test_cors_off_by_default(service: str) -> None:
+    preflight = httpx.options(
+        service + "/healthz",
+        headers={"Origin": "https://example.com", "Access-Control-Request-Method": "GET"},
+    )
+    assert "access-control-allow-origin" not in preflight.headers
+    plain = httpx.get(service + "/healthz", headers={"Origin": "https://example.com"})
+    assert "access-control-allow-origin" not in plain.headers
+
+
+@pytest.fixture(scope="module")
+def open_services(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str]]:
+    """Both services started the way docker-compose starts them without INCLET_API_TOKEN: token variables empty."""
+    encoder_env = {**TINY_ENCODER_ENV, "INCLET_ENCODER_API_TOKEN": "", "INCLET_ENCODER_REDIS_URL": redis_url}
+    with running_service("inclet-encoder", encoder_env, ready_path="/healthz") as encoder:
+        trainer_env = {
+            "INCLET_TRAINER_RUNS_DIR": str(tmp_path_factory.mktemp("open-runs")),
+            "INCLET_TRAINER_ENCODER_URL": encoder,
+            "INCLET_TRAINER_API_TOKEN": "",
+            "INCLET_TRAINER_ENCODER_TOKEN": "",
+        }
+        with running_service("inclet-trainer", trainer_env, ready_path="/healthz") as trainer:
+            yield encoder, trainer
+
+
+def test_empty_token_means_no_authentication(open_services: tuple[str, str]) -> None:
+    encoder, trainer = open_services
+    assert httpx.get(encoder + "/info", timeout=30).status_code == 200
+    assert httpx.get(trainer + "/runs", timeout=30).status_code == 200
