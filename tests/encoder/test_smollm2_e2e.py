@@ -11,6 +11,7 @@ from transformers import AutoTokenizer
 from inclet.encoder.backends.hf import _token_ending_at
 from inclet.encoder.backends.sources import SMOLLM2_FILE
 from inclet.encoder.core import prompts
+from inclet.encoder.core.projection import project
 from tests.conftest import running_service
 
 INSTRUCTION = "Push the red ball behind the blue ball"
@@ -64,3 +65,18 @@ def test_the_arrow_token_boundary_of_the_real_tokenizer():
         start, stop = enc["offset_mapping"][index]
         # '->' after a period is tokenised '.-' + '>': the state is read at '>', the arrow's last token.
         assert extraction.text[start:stop].endswith(">") and stop == end
+
+
+def test_a_batch_gives_the_vectors_of_single_calls(smollm2_url):
+    texts = ["Please turn on the lights", "Can you help me push the red ball behind the blue ball"]
+
+    def encode(body):
+        return httpx.post(smollm2_url + "/encode", json={"n": 3, "seed": 42, **body}, timeout=600).json()["results"]
+
+    # Computed fresh each: unprojected singles first, then the projected batch (a different cache key).
+    singles = [encode({"instruction": t, "method": "inclet-norp"})[0] for t in texts]
+    batch = encode({"instructions": texts, "method": "inclet"})
+    assert not any(r["cached"] for r in singles + batch)
+    for single, batched in zip(singles, batch, strict=True):
+        expected = project(np.asarray(single["vector"], dtype=np.float32), 16, 0)
+        np.testing.assert_allclose(batched["vector"], expected, atol=1e-5)

@@ -35,6 +35,7 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             max_new_tokens=settings.max_new_tokens,
             samples_per_demo=settings.samples_per_demo,
             oversample=settings.oversample,
+            share_batches=settings.share_batches,
         )
         app.state.encoder = InstructionEncoder(
             model, build_cache(settings), embedder_factory=load_sentence_embedder, generation=generation

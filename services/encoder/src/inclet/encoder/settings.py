@@ -38,6 +38,11 @@ class EncoderSettings(BaseSettings):
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )
     oversample: float = Field(0.5, ge=0, le=4, description="Extra samples drawn up front per missing demo.")
+    share_batches: bool = Field(
+        False,
+        description="Decode different instructions' samples together: faster batches, but a vector may then "
+        "depend (slightly) on its batch-mates.",
+    )
     batch_rows: int = Field(64, ge=1, le=1024, description="Most sequences decoded together.")
     api_token: SecretStr | None = Field(None, description="Shared bearer token; unset: no authentication.")
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest accepted request body (413 above).")

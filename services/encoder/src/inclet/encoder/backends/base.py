@@ -42,7 +42,8 @@ class LanguageModel(Protocol):
         token, `guide(text_so_far)` says what comes next: False, keep sampling; True, stop; a string, write it
         (then ask again). A row also stops at end of sequence or after max_new_tokens tokens.
 
-        Row i must depend only on (prompts[i], seeds[i]), never on the other rows.
+        Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the
+        batch's shape, so callers that need exact reproducibility keep batch shapes fixed.)
         """
         ...
 

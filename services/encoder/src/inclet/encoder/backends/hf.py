@@ -1,7 +1,7 @@
 """Hugging Face transformers backend: any causal LM given as a model id, a local directory or a GGUF file.
 
 Generation is our own sampling loop rather than `generate()`, for three reasons: every row samples from its own
-seeded generator (a row's text never depends on its batch), rows leave the batch as soon as they stop, and the
+seeded generator (its random stream never depends on its batch), rows leave the batch as soon as they stop, and the
 prompt prefix that all rows share (chat header and the template up to the instruction) is run once and reused.
 """
 

@@ -42,6 +42,9 @@ class GenerationConfig:
     # Extra samples drawn up front per missing demo, since many fail to parse. Speed only: demos are the first
     # n that parse in sample order, whatever the batch shape, so this never changes a vector.
     oversample: float = 0.5
+    # Decode the samples of different instructions in one batch. Faster for big requests, but CPU kernels round
+    # differently with the batch shape, so a vector could then depend on its batch-mates; off by default.
+    share_batches: bool = False
 
 
 @dataclass
@@ -118,7 +121,9 @@ class InstructionEncoder:
             prompt=prompts.PROMPT_VERSION if demo else None,
             n=options.n if demo else None,
             seed=options.seed if demo else None,
-            generation=[g.max_new_tokens, g.temperature, g.samples_per_demo, self.lm.sampler_id] if demo else None,
+            generation=[g.max_new_tokens, g.temperature, g.samples_per_demo, g.share_batches, self.lm.sampler_id]
+            if demo
+            else None,
             k=options.k if projected else None,
             projection_seed=options.projection_seed if projected else None,
         )
@@ -230,14 +235,19 @@ class InstructionEncoder:
                     rows += [(i, j) for j in range(drawn, drawn + count)]
             if not rows:
                 break
-            generations = self.lm.generate(
-                [prompts.generation_prompt(texts[i]) for i, _ in rows],
-                [_sample_seed(seed, texts[i], j) for i, j in rows],
-                max_new_tokens=config.max_new_tokens,
-                temperature=config.temperature,
-                guide=prompts.guide_demo,
-                response_prefix=prompts.RESPONSE_PREFIX,
-            )
+            instructions = dict.fromkeys(i for i, _ in rows)
+            groups = [rows] if config.share_batches else [[r for r in rows if r[0] == i] for i in instructions]
+            generations = []
+            for group in groups:
+                generations += self.lm.generate(
+                    [prompts.generation_prompt(texts[i]) for i, _ in group],
+                    [_sample_seed(seed, texts[i], j) for i, j in group],
+                    max_new_tokens=config.max_new_tokens,
+                    temperature=config.temperature,
+                    guide=prompts.guide_demo,
+                    response_prefix=prompts.RESPONSE_PREFIX,
+                )
+            rows = [r for group in groups for r in group]
             self.metrics.demo_samples.inc(len(rows))
             self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
             for (i, j), generation in zip(rows, generations, strict=True):
