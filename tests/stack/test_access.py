@@ -59,12 +59,6 @@ def test_health_and_docs_stay_open(service: str) -> None:
     assert httpx.get(service + "/healthz", headers={"Authorization": "Bearer wrong"}).status_code == 200
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="token_guard is a route dependency, so FastAPI parses the JSON body first: an unauthenticated request "
-    "with a malformed body gets 422 with the parse error instead of 401 (fix: check the token in an ASGI "
-    "middleware before routing, as BodySizeLimit does)",
-)
 def test_token_is_checked_before_the_body(service: str) -> None:
     post_routes = [p for m, p in operations(service) if m == "POST"]
     for path in post_routes:
@@ -116,12 +110,6 @@ def test_oversize_body_gets_413(service: str) -> None:
         assert small.status_code == 422, small.text
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BodySizeLimit raises inside the app's receive(); FastAPI's body reader turns any exception there into "
-    "400 'There was an error parsing the body', so a chunked body (no Content-Length) over the limit gets 400, "
-    "not 413 (fix: read the body up to the limit in the middleware first, then replay it to the app)",
-)
 def test_oversize_streamed_body_gets_413(service: str) -> None:
     chunks = (b"x" * 8192 for _ in range(BODY_LIMIT // 8192 + 2))  # no Content-Length: sent chunked
     headers = {**AUTH, "content-type": "application/json"}

@@ -41,12 +41,6 @@ def test_invalid_setting_stops_the_service(command: str, variable: str, value: s
     assert "Traceback" not in result.stderr  # a message, not a crash
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a list setting that is not JSON raises pydantic_settings.SettingsError while the environment is read; "
-    "load_settings catches only ValidationError, so the service dies with a traceback naming the field "
-    "(cors_origins), not the variable (fix: catch SettingsError in inclet.shared.settings.load_settings)",
-)
 @pytest.mark.parametrize("command", ["inclet-encoder", "inclet-trainer"])
 def test_unparsable_list_setting_names_the_variable(command: str) -> None:
     variable = f"INCLET_{command.removeprefix('inclet-').upper()}_CORS_ORIGINS"

@@ -1,30 +1,55 @@
-"""HTTP pieces both services use: bearer-token access control and a request body size limit."""
+"""ASGI middleware both services use: bearer-token access control and a request body size limit.
+
+Both run before routing, so a request is refused before its body is read or parsed.
+"""
 
 import hmac
-from collections.abc import Callable
+import json
 
-from fastapi import HTTPException, Request
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+# Always open: health probes and the API's own description.
+OPEN_PATHS = frozenset({"/healthz", "/readyz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"})
 
-def token_guard(token: str | None) -> Callable[[Request], None]:
-    """A dependency: with a token configured, 401 without credentials and 403 with wrong ones."""
 
-    def guard(request: Request) -> None:
-        if token is None:
+async def _send_json(send: Send, status: int, detail: str, headers: list[tuple[bytes, bytes]] = ()) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), *headers],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+class TokenAuth:
+    """With a token configured, every path but OPEN_PATHS needs `Authorization: Bearer <token>`:
+    401 without a bearer credential, 403 with a wrong one."""
+
+    def __init__(self, app: ASGIApp, token: str) -> None:
+        self.app = app
+        self.token = token.encode()
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+            await self.app(scope, receive, send)
             return
-        header = request.headers.get("authorization", "")
-        scheme, _, given = header.partition(" ")
-        if scheme.lower() != "bearer" or not given:
-            raise HTTPException(401, "missing bearer token", headers={"WWW-Authenticate": "Bearer"})
-        if not hmac.compare_digest(given.encode(), token.encode()):
-            raise HTTPException(403, "invalid token")
-
-    return guard
+        header = dict(scope["headers"]).get(b"authorization", b"")
+        scheme, _, given = header.partition(b" ")
+        if scheme.lower() != b"bearer" or not given:
+            await _send_json(send, 401, "missing bearer token", [(b"www-authenticate", b"Bearer")])
+        elif not hmac.compare_digest(given, self.token):
+            await _send_json(send, 403, "invalid token")
+        else:
+            await self.app(scope, receive, send)
 
 
 class BodySizeLimit:
-    """ASGI middleware: 413 for bodies over `max_bytes`, by Content-Length or while streaming."""
+    """413 for bodies over `max_bytes`: by Content-Length up front, else while reading a chunked body."""
 
     def __init__(self, app: ASGIApp, max_bytes: int) -> None:
         self.app = app
@@ -35,36 +60,46 @@ class BodySizeLimit:
             await self.app(scope, receive, send)
             return
         length = dict(scope["headers"]).get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.max_bytes:
-            await self._reject(send)
+        if length is not None:
+            if length.isdigit() and int(length) > self.max_bytes:
+                await self._reject(send)
+            else:
+                await self.app(scope, receive, send)
             return
-        received = 0
-
-        async def limited_receive() -> Message:
-            nonlocal received
+        # No length given: read the whole (bounded) body here, then hand it to the app in one message.
+        chunks, size = [], 0
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                received += len(message.get("body", b""))
-                if received > self.max_bytes:
-                    raise _TooLarge
-            return message
+            if message["type"] != "http.request":
+                break
+            chunks.append(message.get("body", b""))
+            size += len(chunks[-1])
+            if size > self.max_bytes:
+                await self._reject(send)
+                return
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        replayed = False
 
-        try:
-            await self.app(scope, limited_receive, send)
-        except _TooLarge:
-            await self._reject(send)
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
 
     async def _reject(self, send: Send) -> None:
-        body = b'{"detail":"request body larger than %d bytes"}' % self.max_bytes
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
-            }
-        )
-        await send({"type": "http.response.body", "body": body})
+        await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
 
 
-class _TooLarge(Exception):
-    pass
+def add_guards(app: FastAPI, *, api_token: str | None, cors_origins: list[str], max_body_bytes: int) -> None:
+    """The services' common middleware. Added last = runs first: size limit, CORS (preflights need no token),
+    then the token."""
+    if api_token:
+        app.add_middleware(TokenAuth, token=api_token)
+    if cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=cors_origins, allow_methods=["*"])
+    app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)

@@ -4,8 +4,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import Depends, FastAPI
-from fastapi.middleware.cors import CORSMiddleware
+from fastapi import FastAPI
 
 from inclet.encoder.api.routes import api, health
 from inclet.encoder.backends.base import LanguageModel
@@ -13,7 +12,7 @@ from inclet.encoder.backends.registry import load_language_model, load_sentence_
 from inclet.encoder.core.cache import Cache, MemoryCache, RedisCache
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder
 from inclet.encoder.settings import EncoderSettings
-from inclet.shared.http import BodySizeLimit, token_guard
+from inclet.shared.http import add_guards
 
 log = logging.getLogger("inclet.encoder")
 
@@ -50,10 +49,12 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
         lifespan=lifespan,
     )
     app.state.settings = settings
-    token = settings.api_token.get_secret_value() if settings.api_token else None
     app.include_router(health)
-    app.include_router(api, dependencies=[Depends(token_guard(token))])
-    if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.include_router(api)
+    add_guards(
+        app,
+        api_token=settings.api_token.get_secret_value() if settings.api_token else None,
+        cors_origins=settings.cors_origins,
+        max_body_bytes=settings.max_body_bytes,
+    )
     return app

@@ -3,10 +3,9 @@
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import Depends, FastAPI
-from fastapi.middleware.cors import CORSMiddleware
+from fastapi import FastAPI
 
-from inclet.shared.http import BodySizeLimit, token_guard
+from inclet.shared.http import add_guards
 from inclet.trainer.api.routes import api, health
 from inclet.trainer.runs import RunManager, RunStore
 from inclet.trainer.settings import TrainerSettings
@@ -39,10 +38,12 @@ def create_app(settings: TrainerSettings) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
-    token = settings.api_token.get_secret_value() if settings.api_token else None
     app.include_router(health)
-    app.include_router(api, dependencies=[Depends(token_guard(token))])
-    if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.include_router(api)
+    add_guards(
+        app,
+        api_token=settings.api_token.get_secret_value() if settings.api_token else None,
+        cors_origins=settings.cors_origins,
+        max_body_bytes=settings.max_body_bytes,
+    )
     return app
