@@ -48,6 +48,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=81_920, help="Steps per measurement (whole rollouts).")
     parser.add_argument("--n-envs", type=int, default=16)
     parser.add_argument("--method", default="inclet")
+    parser.add_argument("--repeats", type=int, default=2, help="Alternating measurements per method.")
     parser.add_argument("--encoder-url", help="A running encoder; unset: start one (INCLET_ENCODER_MODEL).")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -57,9 +58,12 @@ def main() -> None:
     def run(url: str) -> None:
         config = resolve(RunConfig(env="clevr_robot", method=args.method, total_steps=1), settings, url)
         print(f"warming the encoder at {url}: {warm_encoder(config, settings):.1f}s", flush=True)
-        oracle = measure("oracle", args.steps, args.n_envs, None, settings)
-        encoded = measure(args.method, args.steps, args.n_envs, url, settings)
-        print(f"PPO steps/s, CLEVR-Robot, {args.n_envs} envs, {args.steps} steps, torch threads 1:")
+        # Alternate the two so that a load change on a shared machine hits both alike; report the best of each.
+        oracle = encoded = 0.0
+        for _ in range(args.repeats):
+            oracle = max(oracle, measure("oracle", args.steps, args.n_envs, None, settings))
+            encoded = max(encoded, measure(args.method, args.steps, args.n_envs, url, settings))
+        print(f"PPO steps/s, CLEVR-Robot, {args.n_envs} envs, {args.steps} steps, torch threads 1, best of {args.repeats}:")
         print(f"  oracle (no encoder):       {oracle:8.0f}")
         print(f"  {args.method + ' (encoder, warm):':26s} {encoded:8.0f}")
         print(f"  encoder overhead:          {100 * (1 - encoded / oracle):7.1f}%  (target < 10%)")
