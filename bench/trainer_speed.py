@@ -63,7 +63,7 @@ def main() -> None:
         for _ in range(args.repeats):
             oracle = max(oracle, measure("oracle", args.steps, args.n_envs, None, settings))
             encoded = max(encoded, measure(args.method, args.steps, args.n_envs, url, settings))
-        print(f"PPO steps/s, CLEVR-Robot, {args.n_envs} envs, {args.steps} steps, torch threads 1, best of {args.repeats}:")
+        print(f"PPO steps/s, CLEVR-Robot, {args.n_envs} envs, {args.steps} steps, best of {args.repeats}:")
         print(f"  oracle (no encoder):       {oracle:8.0f}")
         print(f"  {args.method + ' (encoder, warm):':26s} {encoded:8.0f}")
         print(f"  encoder overhead:          {100 * (1 - encoded / oracle):7.1f}%  (target < 10%)")
