@@ -1,8 +1,9 @@
 """Wire schemas of the encoder service, used by the service itself and by every client."""
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic.json_schema import SkipJsonSchema
 
 from inclet.shared.text import MAX_INSTRUCTION_CHARS, normalise_instruction
 
@@ -24,16 +25,16 @@ DEFAULT_PROJECTION_SEED = 0
 class EncodeRequest(BaseModel):
     """One instruction (`instruction`) or a batch (`instructions`) to turn into task vectors."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"oneOf": [{"required": ["instruction"]}, {"required": ["instructions"]}]},
+    )
 
-    instruction: str | None = Field(
+    instruction: str | SkipJsonSchema[None] = Field(
         None, description="A single natural-language instruction. Give this or `instructions`, not both."
     )
-    instructions: list[str] | None = Field(
-        None,
-        min_length=1,
-        max_length=MAX_BATCH,
-        description=f"A batch of 1..{MAX_BATCH} instructions; results come back in the same order.",
+    instructions: Annotated[list[str], Field(min_length=1, max_length=MAX_BATCH)] | SkipJsonSchema[None] = Field(
+        None, description=f"A batch of 1..{MAX_BATCH} instructions; results come back in the same order."
     )
     method: Method = Field(
         "inclet",
