@@ -163,10 +163,10 @@ def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, time
 
 
 def warm_encoder(config: RunConfig, settings: TrainerSettings) -> float:
-    """Encode every instruction of the run (train, then test) in chunks, with a progress bar.
+    """Encode every instruction of the run (train, then test) in chunks of 12, so a progress bar can move.
 
-    Chunks of 12 instructions x 5 demos fill about one 64-row decode batch of the encoder, so chunking costs
-    no throughput; the run's own batched prefetch then hits the encoder's cache.
+    A cold instruction costs seconds of LLM decoding, far more than a request, so chunking costs little; the
+    run's own batched prefetch then hits the encoder's cache.
     """
     from inclet.shared.client import EncoderClient
     from inclet.trainer.conditioning import split_texts
