@@ -42,6 +42,7 @@ services:
       # Empty means "no token": the encoder then requires none.
       INCLET_ENCODER_API_TOKEN: ${INCLET_API_TOKEN:-}
       INCLET_ENCODER_BACKEND:
+      INCLET_ENCODER_DEVICE:
       INCLET_ENCODER_DTYPE:
       INCLET_ENCODER_GENERATION_DTYPE:
       INCLET_ENCODER_TORCH_THREADS:

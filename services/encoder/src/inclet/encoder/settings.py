@@ -19,6 +19,9 @@ class EncoderSettings(BaseSettings):
         description="LLM: `smollm2`, `gemma3-270m`, `tiny-random`, a .gguf file, a model directory or a HF id.",
     )
     backend: Literal["transformers"] = Field("transformers", description="Backend that runs the LLM.")
+    device: str = Field(
+        "cpu", pattern=r"^(cpu|cuda(:\d+)?|mps)$", description="Torch device of the LLM: `cpu`, `cuda`, `cuda:N`."
+    )
     dtype: Literal["float32", "bfloat16", "float16"] = Field(
         "float32", description="Dtype of the model that computes the hidden states (the vectors)."
     )

@@ -32,6 +32,7 @@ class TransformersLM:
         self.model: PreTrainedModel = loaded.model.eval()
         # Decoding is memory-bound, so sampling can run on a lower-precision copy; hidden states for the
         # vectors always come from the model as loaded.
+        self.device = self.model.device
         self.sampler: PreTrainedModel = self.model
         if generation_dtype is not None and generation_dtype != self.model.dtype:
             self.sampler = copy.deepcopy(self.model).to(generation_dtype).eval()
@@ -46,6 +47,9 @@ class TransformersLM:
             self._pad_id = self.tokenizer.eos_token_id or 0
         self._eos_ids = _eos_ids(self.model, self.tokenizer)
         self._prefix: tuple[tuple[int, ...], DynamicCache] | None = None
+
+    def _tensor(self, data: list) -> torch.Tensor:
+        return torch.tensor(data, device=self.device)
 
     # --- generation -----------------------------------------------------------------------------------------
 
@@ -81,7 +85,7 @@ class TransformersLM:
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
         """KV cache of the shared prefix, computed once per distinct prefix and copied per use."""
         if self._prefix is None or self._prefix[0] != prefix:
-            out = self.sampler(input_ids=torch.tensor([prefix]), use_cache=True, logits_to_keep=1)
+            out = self.sampler(input_ids=self._tensor([prefix]), use_cache=True, logits_to_keep=1)
             self._prefix = (prefix, out.cache)
         return copy.deepcopy(self._prefix[1])
 
@@ -105,10 +109,10 @@ class TransformersLM:
         uniq = list(distinct)
         width = max(len(s) for s in uniq)
         # Pad between the prefix and each suffix, so that every row's last token is its real last token.
-        input_ids = torch.tensor([[self._pad_id] * (width - len(s)) + list(s) for s in uniq])
-        suffix_mask = torch.tensor([[0] * (width - len(s)) + [1] * len(s) for s in uniq])
+        input_ids = self._tensor([[self._pad_id] * (width - len(s)) + list(s) for s in uniq])
+        suffix_mask = self._tensor([[0] * (width - len(s)) + [1] * len(s) for s in uniq])
         position_ids = (prefix_len + suffix_mask.cumsum(1) - 1).clamp(min=prefix_len)
-        attention_mask = torch.cat([torch.ones(len(uniq), prefix_len, dtype=torch.long), suffix_mask], 1)
+        attention_mask = torch.cat([suffix_mask.new_ones(len(uniq), prefix_len), suffix_mask], 1)
 
         cache = None
         if prefix_len:
@@ -122,7 +126,7 @@ class TransformersLM:
             use_cache=True,
             logits_to_keep=1,
         )
-        index = torch.tensor(row_to_distinct)
+        index = self._tensor(row_to_distinct)
         cache = out.cache
         cache.batch_select_indices(index)
         logits = out.logits[index, -1]
@@ -135,7 +139,8 @@ class TransformersLM:
         texts = [""] * rows
         active = list(range(rows))  # original row ids still generating, in batch order
         for step in range(max_new_tokens):
-            probs = torch.softmax(logits.float() / temperature, dim=-1)
+            # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
+            probs = torch.softmax(logits.float() / temperature, dim=-1).cpu()
             next_ids = [
                 forced[r].popleft() if forced[r] else int(torch.multinomial(probs[i], 1, generator=generators[r]))
                 for i, r in enumerate(active)
@@ -156,16 +161,16 @@ class TransformersLM:
             if not keep or step == max_new_tokens - 1:
                 break
             if len(keep) < len(active):
-                select = torch.tensor(keep)
+                select = self._tensor(keep)
                 cache.batch_select_indices(select)
                 attention_mask = attention_mask[select]
                 positions = positions[select]
                 next_ids = [next_ids[i] for i in keep]
                 active = [active[i] for i in keep]
-            attention_mask = torch.cat([attention_mask, torch.ones(len(active), 1, dtype=torch.long)], 1)
+            attention_mask = torch.cat([attention_mask, attention_mask.new_ones(len(active), 1)], 1)
             positions = positions + 1
             out = self.sampler(
-                input_ids=torch.tensor(next_ids).unsqueeze(1),
+                input_ids=self._tensor(next_ids).unsqueeze(1),
                 attention_mask=attention_mask,
                 position_ids=positions.unsqueeze(1),
                 cache=cache,
@@ -183,8 +188,8 @@ class TransformersLM:
         offsets = enc["offset_mapping"]
         positions = [_token_ending_at(offsets, end, text) for end in char_ends]
         # The backbone alone: its last state is the final layer's (after the final norm); no LM head needed.
-        hidden = self.model.base_model(input_ids=torch.tensor([enc["input_ids"]])).last_hidden_state[0]
-        return hidden[positions].float().numpy()
+        hidden = self.model.base_model(input_ids=self._tensor([enc["input_ids"]])).last_hidden_state[0]
+        return hidden[positions].float().cpu().numpy()
 
 
 def _token_ending_at(offsets: Sequence[tuple[int, int]], char_end: int, text: str) -> int:

@@ -12,7 +12,7 @@ def load_language_model(settings: EncoderSettings) -> LanguageModel:
         from inclet.encoder.backends.hf import TransformersLM
         from inclet.encoder.backends.sources import load_model
 
-        loaded = load_model(settings.model, dtype=getattr(torch, settings.dtype))
+        loaded = load_model(settings.model, dtype=getattr(torch, settings.dtype), device=settings.device)
         return TransformersLM(
             loaded, max_batch_rows=settings.batch_rows, generation_dtype=getattr(torch, settings.generation_dtype)
         )

@@ -31,8 +31,14 @@ class LoadedModel:
     revision: str
 
 
-def load_model(spec: str, *, dtype: torch.dtype = torch.float32) -> LoadedModel:
-    """Load `spec` (alias, .gguf path, directory or HF id) for inference."""
+def load_model(spec: str, *, dtype: torch.dtype = torch.float32, device: str = "cpu") -> LoadedModel:
+    """Load `spec` (alias, .gguf path, directory or HF id) for inference on `device`."""
+    loaded = _load(spec, dtype)
+    loaded.model.to(device)
+    return loaded
+
+
+def _load(spec: str, dtype: torch.dtype) -> LoadedModel:
     if spec == "tiny-random":
         return _tiny_random(dtype)
     if spec == "smollm2":
