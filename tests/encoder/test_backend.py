@@ -78,3 +78,21 @@ def test_token_boundary_is_checked():
         _token_ending_at(offsets, 6, text)
     with pytest.raises(TokenBoundaryError):
         _token_ending_at(offsets, 20, text)
+
+
+def test_the_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
+    from inclet.encoder.backends.hf import TransformersLM
+    from inclet.encoder.backends.sources import load_model
+    from inclet.encoder.core import prompts
+
+    def sample(lm, instruction):
+        kw = dict(prompt_head=prompts.GENERATION_HEAD, response_prefix=prompts.RESPONSE_PREFIX)
+        return _generate(lm, [prompts.generation_prompt(instruction)] * 2, [4, 5], **kw)
+
+    fresh = TransformersLM(load_model("tiny-random"))
+    expected = sample(fresh, PROMPTS[0])
+    head = fresh._prefix
+    sample(fresh, PROMPTS[1])
+    assert fresh._prefix is head  # another instruction reused the head's cache
+    assert sample(fresh, PROMPTS[0]) == expected
+    assert len(head[0]) >= len(prompts.GENERATION_HEAD) - 5  # byte tokens: nearly the whole head is shared

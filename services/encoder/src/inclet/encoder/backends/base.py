@@ -35,9 +35,12 @@ class LanguageModel(Protocol):
         temperature: float,
         guide: Callable[[str], bool | str],
         response_prefix: str = "",
+        prompt_head: str = "",
     ) -> list[Generation]:
         """Sample one completion per prompt (a user message; the backend applies any chat template).
 
+        `prompt_head` is text every prompt starts with (a template before its variable part): a backend may
+        compute it once and reuse it.
         `response_prefix` is written as the start of the model's answer; returned texts include it. After each
         token, `guide(text_so_far)` says what comes next: False, keep sampling; True, stop; a string, write it
         (then ask again). A row also stops at end of sequence or after max_new_tokens tokens.

@@ -61,6 +61,10 @@ class TransformersLM:
             return self.tokenizer(text + response_prefix, add_special_tokens=False).input_ids
         return self.tokenizer(prompt + "\n" + response_prefix).input_ids
 
+    def _head_ids(self, prompt_head: str) -> list[int]:
+        """Tokens of the head as a prompt of its own: their common prefix with a real prompt is the shared part."""
+        return self._prompt_ids(prompt_head, "") if prompt_head else []
+
     @torch.inference_mode()
     def generate(
         self,
@@ -71,19 +75,26 @@ class TransformersLM:
         temperature: float,
         guide: Callable[[str], bool | str],
         response_prefix: str = "",
+        prompt_head: str = "",
     ) -> list[Generation]:
         prompt_ids = [self._prompt_ids(p, response_prefix) for p in prompts]
+        head_ids = self._head_ids(prompt_head)
         results: list[Generation] = []
         for start in range(0, len(prompt_ids), self.max_batch_rows):
             chunk = slice(start, start + self.max_batch_rows)
             results += self._generate_rows(
-                prompt_ids[chunk], seeds[chunk], max_new_tokens, temperature, lambda t: guide(response_prefix + t)
+                prompt_ids[chunk],
+                head_ids,
+                seeds[chunk],
+                max_new_tokens,
+                temperature,
+                lambda t: guide(response_prefix + t),
             )
         results = [Generation(response_prefix + g.text, g.n_tokens) for g in results]
         return results
 
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
-        """KV cache of the shared prefix, computed once per distinct prefix and copied per use."""
+        """KV cache of the prompts' common head, computed once and copied per use."""
         if self._prefix is None or self._prefix[0] != prefix:
             out = self.sampler(input_ids=self._tensor([prefix]), use_cache=True, logits_to_keep=1)
             self._prefix = (prefix, out.cache)
@@ -92,14 +103,16 @@ class TransformersLM:
     def _generate_rows(
         self,
         prompt_ids: list[list[int]],
+        head_ids: list[int],
         seeds: Sequence[int],
         max_new_tokens: int,
         temperature: float,
         guide: Callable[[str], bool | str],
     ) -> list[Generation]:
         rows = len(prompt_ids)
-        # Shared prefix, leaving every row at least one token of its own to prefill.
-        prefix_len = _common_prefix_len(prompt_ids, limit=min(len(p) for p in prompt_ids) - 1)
+        # The head is computed once per process. The split depends on the head and the prompt only (never on
+        # earlier requests), so a prompt is always computed the same way. Every row keeps a token to prefill.
+        prefix_len = _common_prefix_len([*prompt_ids, head_ids], limit=min(len(p) for p in prompt_ids) - 1)
         prefix = tuple(prompt_ids[0][:prefix_len])
         suffixes = [p[prefix_len:] for p in prompt_ids]
 
@@ -204,6 +217,7 @@ def _token_ending_at(offsets: Sequence[tuple[int, int]], char_end: int, text: st
 def _common_prefix_len(sequences: list[list[int]], limit: int) -> int:
     first = sequences[0]
     length = 0
+    limit = min(limit, *(len(seq) for seq in sequences))
     while length < limit and all(seq[length] == first[length] for seq in sequences):
         length += 1
     return length

@@ -246,6 +246,7 @@ class InstructionEncoder:
                     temperature=config.temperature,
                     guide=prompts.guide_demo,
                     response_prefix=prompts.RESPONSE_PREFIX,
+                    prompt_head=prompts.GENERATION_HEAD,
                 )
             rows = [r for group in groups for r in group]
             self.metrics.demo_samples.inc(len(rows))

@@ -16,6 +16,9 @@ GENERATION_TEMPLATE = (
     "Please provide only one example in your response."
 )
 
+# The part of every generation prompt before the instruction (computed once by backends that cache it).
+GENERATION_HEAD = GENERATION_TEMPLATE.split("{instruction}")[0]
+
 EXTRACTION_PREFIX = (
     "There is a task: {instruction}. Based on the given examples, generate the corresponding terminal states "
     "for this task."
