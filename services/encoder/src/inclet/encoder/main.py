@@ -39,6 +39,7 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
         app.state.encoder = InstructionEncoder(
             model, build_cache(settings), embedder_factory=load_sentence_embedder, generation=generation
         )
+        app.state.encoder.warm_up()
         yield
         app.state.encoder.close()
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inclet.encoder.backends.base import LanguageModel, TextEmbedder
+from inclet.encoder.backends.base import Generation, LanguageModel, TextEmbedder
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import Cache, cache_key
 from inclet.encoder.core.metrics import EncoderMetrics
@@ -104,6 +104,14 @@ class InstructionEncoder:
         self._embedder: TextEmbedder | None = None
         self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model")
         self._inflight: dict[str, asyncio.Future] = {}
+
+    def warm_up(self) -> None:
+        """Run both stages once (nothing cached): the prompt head's KV cache and the kernels' first-call set-up
+        are then paid at start-up rather than by the first request."""
+        text = "Turn on the lights"
+        self._sample([text], [0], max_new_tokens=2)
+        extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
+        self.lm.hidden_states_at(extraction.text, extraction.arrow_ends)
 
     def close(self) -> None:
         self._model_thread.shutdown(wait=False, cancel_futures=True)
@@ -239,14 +247,10 @@ class InstructionEncoder:
             groups = [rows] if config.share_batches else [[r for r in rows if r[0] == i] for i in instructions]
             generations = []
             for group in groups:
-                generations += self.lm.generate(
-                    [prompts.generation_prompt(texts[i]) for i, _ in group],
+                generations += self._sample(
+                    [texts[i] for i, _ in group],
                     [_sample_seed(seed, texts[i], j) for i, j in group],
                     max_new_tokens=config.max_new_tokens,
-                    temperature=config.temperature,
-                    guide=prompts.guide_demo,
-                    response_prefix=prompts.RESPONSE_PREFIX,
-                    prompt_head=prompts.GENERATION_HEAD,
                 )
             rows = [r for group in groups for r in group]
             self.metrics.demo_samples.inc(len(rows))
@@ -272,6 +276,18 @@ class InstructionEncoder:
             self.metrics.demo_fallbacks.inc(n - n_parsed)
             results.append(([d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)))
         return results
+
+    def _sample(self, texts: list[str], seeds: list[int], *, max_new_tokens: int) -> list[Generation]:
+        """One demonstration sample per (instruction, seed), kept to the format by the guide."""
+        return self.lm.generate(
+            [prompts.generation_prompt(t) for t in texts],
+            seeds,
+            max_new_tokens=max_new_tokens,
+            temperature=self.generation.temperature,
+            guide=prompts.guide_demo,
+            response_prefix=prompts.RESPONSE_PREFIX,
+            prompt_head=prompts.GENERATION_HEAD,
+        )
 
     def _sentence_embedder(self) -> TextEmbedder:
         if self._embedder is None:
