@@ -1,7 +1,7 @@
 """Encoder speed over HTTP: cold /encode, cache-hit latency p50/p99, and all 144 CLEVR-Robot instructions.
 
 Starts its own `inclet-encoder serve` (in-process cache, so every figure is this machine alone) and prints:
-    python bench/encoder_latency.py [--model smollm2] [--hits 2000] [--skip-all]
+    python bench/encoder_latency.py [--model smollm2] [--hits 2000] [--skip-all] [--share-batches]
 """
 
 import argparse
@@ -58,9 +58,10 @@ def main() -> None:
     parser.add_argument("--hits", type=int, default=2000, help="cache-hit requests to time")
     parser.add_argument("--cold", type=int, default=3, help="cold single-instruction encodes to time")
     parser.add_argument("--skip-all", action="store_true", help="skip the 144-instruction run")
+    parser.add_argument("--share-batches", action="store_true", help="decode instructions together")
     args = parser.parse_args()
 
-    process, url = start_encoder(args.model, {})
+    process, url = start_encoder(args.model, {"INCLET_ENCODER_SHARE_BATCHES": str(args.share_batches).lower()})
     texts = instruction_texts("clevr_robot")
     try:
         with httpx.Client(base_url=url, timeout=1200) as client:
