@@ -5,9 +5,11 @@ Both run before routing, so a request is refused before its body is read or pars
 
 import hmac
 import json
+from typing import Protocol
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from pydantic import SecretStr
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 # Always open: health probes and the API's own description.
@@ -95,11 +97,17 @@ class BodySizeLimit:
         await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
 
 
-def add_guards(app: FastAPI, *, api_token: str | None, cors_origins: list[str], max_body_bytes: int) -> None:
+class GuardSettings(Protocol):
+    api_token: SecretStr | None
+    cors_origins: list[str]
+    max_body_bytes: int
+
+
+def add_guards(app: FastAPI, settings: GuardSettings) -> None:
     """The services' common middleware. Added last = runs first: size limit, CORS (preflights need no token),
     then the token."""
-    if api_token:
-        app.add_middleware(TokenAuth, token=api_token)
-    if cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=cors_origins, allow_methods=["*"])
-    app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+    if settings.api_token:
+        app.add_middleware(TokenAuth, token=settings.api_token.get_secret_value())
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)

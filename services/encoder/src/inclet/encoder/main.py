@@ -52,10 +52,5 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
     app.state.settings = settings
     app.include_router(health)
     app.include_router(api)
-    add_guards(
-        app,
-        api_token=settings.api_token.get_secret_value() if settings.api_token else None,
-        cors_origins=settings.cors_origins,
-        max_body_bytes=settings.max_body_bytes,
-    )
+    add_guards(app, settings)
     return app
