@@ -157,14 +157,7 @@ class ClevrRobotEnv(gym.Env):
         return self.data.qpos[self._ball_xy].astype(np.float32)
 
     def _info(self, success: bool) -> dict[str, Any]:
-        return {
-            "task_id": self._task.id,
-            "task_index": self._task.index,
-            "goal": self._task.goal,
-            "instruction": self._instruction.text,
-            "split": self._instruction.split,
-            "is_success": success,
-        }
+        return ins.episode_info(self._task, self._instruction, success)
 
     # --- gym API -------------------------------------------------------------------------------------
 

@@ -83,15 +83,7 @@ class FrankaKitchenEnv(gym.Env):
         self._distance = self.distance()
 
     def _info(self, distance: float) -> dict[str, Any]:
-        return {
-            "task_id": self._task.id,
-            "task_index": self._task.index,
-            "goal": self._task.goal,
-            "instruction": self._instruction.text,
-            "split": self._instruction.split,
-            "is_success": distance < BONUS_THRESH,
-            "distance": distance,
-        }
+        return {**ins.episode_info(self._task, self._instruction, distance < BONUS_THRESH), "distance": distance}
 
     @staticmethod
     def _flatten(obs: dict[str, Any]) -> np.ndarray:

@@ -143,3 +143,15 @@ def pick(
         chosen = pool[int(rng.integers(len(pool)))]
     sentences = instructions(env, options.get("split", split), chosen.id)
     return chosen, sentences[int(rng.integers(len(sentences)))]
+
+
+def episode_info(chosen: Task, sentence: Instruction, is_success: bool) -> dict[str, Any]:
+    """The `info` every env of this package reports about its episode."""
+    return {
+        "task_id": chosen.id,
+        "task_index": chosen.index,
+        "goal": chosen.goal,
+        "instruction": sentence.text,
+        "split": sentence.split,
+        "is_success": is_success,
+    }
