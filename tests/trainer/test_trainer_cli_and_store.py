@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from inclet.trainer.config import RunConfig
+from inclet.trainer.report import write_report
 from inclet.trainer.runs import RunManager, RunStore
 
 BIN = Path(sys.executable).parent
@@ -36,6 +37,11 @@ def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
     assert json.loads((run_dir / "status.json").read_text())["steps"] == 2048
     steps = [e["steps"] for e in json.loads((run_dir / "evaluations.json").read_text())]
     assert steps == [0, 512, 1024, 1536, 2048]
+
+    report = write_report(run_dir, extra={"note": "test"}).read_text()
+    assert "| train instructions (seen) |" in report and "| test instructions (unseen) |" in report
+    assert "| 2048 |" in report and "- note: test" in report
+    assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_cli_rejects_a_bad_override(tmp_path: Path) -> None:
