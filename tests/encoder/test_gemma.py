@@ -21,6 +21,7 @@ def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
     )
     assert generation.text.startswith(prompts.RESPONSE_PREFIX) and 0 < generation.n_tokens <= 12
     demo = prompts.parse_demo(generation.text) or prompts.fallback_demo(generation.text)
-    extraction = prompts.extraction_text("Please turn on the lights", [demo, demo])
+    quoted = prompts.DemoText('The switch is "off".', '"On", and the room is bright.', True)  # `->"` is one token
+    extraction = prompts.extraction_text("Please turn on the lights", [demo, quoted])
     states = lm.hidden_states_at(extraction.text, extraction.arrow_ends)
     assert states.shape == (2, 640) and np.isfinite(states).all()

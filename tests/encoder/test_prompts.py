@@ -56,7 +56,7 @@ def test_extraction_text_puts_the_task_first_and_marks_each_arrow():
     demos = [prompts.DemoText("off", "on", True), prompts.DemoText("dark room.", "bright room.", True)]
     extraction = prompts.extraction_text("Turn on the lights", demos)
     assert extraction.text.startswith("There is a task: Turn on the lights. Based on the given examples")
-    assert extraction.text.endswith("\noff->on\ndark room.->bright room.")
+    assert extraction.text.endswith("\noff-> on\ndark room.-> bright room.")
     for end in extraction.arrow_ends:
         assert extraction.text[end - 2 : end] == "->"
     assert len(extraction.arrow_ends) == 2

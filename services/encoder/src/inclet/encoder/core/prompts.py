@@ -4,7 +4,7 @@ import re
 from dataclasses import dataclass
 
 # Bump whenever a template or the demo format changes: it is part of every cache key.
-PROMPT_VERSION = "inclet-a3-v1"
+PROMPT_VERSION = "inclet-a3-v2"
 
 GENERATION_TEMPLATE = (
     "I'll provide you with a task description. Please help me imagine a scenario and create both the initial "
@@ -113,14 +113,15 @@ class ExtractionText:
 
 
 def extraction_text(instruction: str, demos: list[DemoText]) -> ExtractionText:
-    """Task prefix first, then one `init->terminal` line per demo.
+    """Task prefix first, then one `init-> terminal` line per demo.
 
-    The prefix comes first so that the first arrow already sees the task (paper §3.2).
+    The prefix comes first so that the first arrow already sees the task (paper §3.2). The space after the arrow
+    keeps '>' a token of its own: BPE vocabularies merge it with a following quote, '=' or '>' (e.g. `>"`).
     """
     text = EXTRACTION_PREFIX.format(instruction=instruction)
     arrow_ends = []
     for demo in demos:
         text += "\n" + demo.initial + ARROW
         arrow_ends.append(len(text))
-        text += demo.terminal
+        text += " " + demo.terminal
     return ExtractionText(text, arrow_ends)
