@@ -96,3 +96,15 @@ def test_the_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
     assert fresh._prefix is head  # another instruction reused the head's cache
     assert sample(fresh, PROMPTS[0]) == expected
     assert len(head[0]) >= len(prompts.GENERATION_HEAD) - 5  # byte tokens: nearly the whole head is shared
+
+
+def test_abandoned_rows_stop_early_and_are_marked(tiny_lm):
+    def abandon(finished):
+        return {1, 2} if finished[0] is not None else set()
+
+    rows = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=lambda text: len(text) >= 3, abandon=abandon)
+    assert rows[0].complete
+    full = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=lambda text: len(text) >= 3)
+    for row, whole in zip(rows[1:], full[1:], strict=True):
+        assert row.complete or whole.text.startswith(row.text)  # cut short, or had already finished
+    assert rows[0].text == full[0].text

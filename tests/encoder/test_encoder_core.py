@@ -132,3 +132,16 @@ def test_demos_are_the_first_that_parse_in_sample_order(tiny_lm):
     ((again, _),) = encode(slow, INSTRUCTIONS[2:3], EncodeOptions("inclet", 4, 16, 0, 0))[0]
     assert again.demos == result.demos and again.demos_resampled == result.demos_resampled
     np.testing.assert_array_equal(again.vector, result.vector)
+
+
+def test_rows_after_the_nth_parsed_sample_are_settled():
+    from inclet.encoder.core.encoder import _settled_rows
+
+    good, bad = "Initial state: off\nTerminal state: on\n", "no format"
+    rows = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]
+    # Text 0 needs 2: samples 0 and 1 parsed -> 2 and 3 settled. Text 1 needs 2 but sample 1 still runs.
+    assert _settled_rows(rows, [good, good, None, None, good, None], [[], []], 2) == {2, 3}
+    # An unfinished earlier sample keeps the later ones needed.
+    assert _settled_rows(rows, [None, good, good, None, good, None], [[], []], 2) == set()
+    # Parsed demos from an earlier round count; unparsed samples do not.
+    assert _settled_rows(rows, [bad, good, None, None, None, None], [[(9, None)], []], 2) == {2, 3}

@@ -26,4 +26,5 @@ def main(argv: list[str] | None = None) -> None:
         host=args.host or settings.host,
         port=args.port or settings.port,
         log_level=settings.log_level,
+        timeout_graceful_shutdown=5,  # a long batch in flight must not hold a stop
     )

@@ -1,6 +1,6 @@
 """The backend interface: what the core needs from a language model, and nothing about HTTP or prompts."""
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -11,6 +11,7 @@ import numpy as np
 class Generation:
     text: str
     n_tokens: int
+    complete: bool = True  # False: cut short by `abandon`, not a finished sample
 
 
 class LanguageModel(Protocol):
@@ -36,6 +37,7 @@ class LanguageModel(Protocol):
         guide: Callable[[str], bool | str],
         response_prefix: str = "",
         prompt_head: str = "",
+        abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
     ) -> list[Generation]:
         """Sample one completion per prompt (a user message; the backend applies any chat template).
 
@@ -44,6 +46,9 @@ class LanguageModel(Protocol):
         `response_prefix` is written as the start of the model's answer; returned texts include it. After each
         token, `guide(text_so_far)` says what comes next: False, keep sampling; True, stop; a string, write it
         (then ask again). A row also stops at end of sequence or after max_new_tokens tokens.
+
+        Whenever rows finish, `abandon(finished)` (finished[i]: row i's text, or None while it runs) may name
+        running rows whose result is no longer needed: they stop at once and come back with `complete=False`.
 
         Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the
         batch's shape, so callers that need exact reproducibility keep batch shapes fixed.)

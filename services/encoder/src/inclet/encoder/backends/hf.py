@@ -8,7 +8,7 @@ prompt prefix that all rows share (chat header and the template up to the instru
 import copy
 import logging
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -76,12 +76,19 @@ class TransformersLM:
         guide: Callable[[str], bool | str],
         response_prefix: str = "",
         prompt_head: str = "",
+        abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
     ) -> list[Generation]:
         prompt_ids = [self._prompt_ids(p, response_prefix) for p in prompts]
         head_ids = self._head_ids(prompt_head)
+        finished: list[str | None] = [None] * len(prompts)
         results: list[Generation] = []
         for start in range(0, len(prompt_ids), self.max_batch_rows):
             chunk = slice(start, start + self.max_batch_rows)
+
+            def on_finish(row: int, text: str, start: int = start) -> set[int]:
+                finished[start + row] = response_prefix + text
+                return {i - start for i in abandon(finished)} if abandon else set()
+
             results += self._generate_rows(
                 prompt_ids[chunk],
                 head_ids,
@@ -89,8 +96,9 @@ class TransformersLM:
                 max_new_tokens,
                 temperature,
                 lambda t: guide(response_prefix + t),
+                on_finish,
             )
-        results = [Generation(response_prefix + g.text, g.n_tokens) for g in results]
+        results = [Generation(response_prefix + g.text, g.n_tokens, g.complete) for g in results]
         return results
 
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
@@ -108,6 +116,7 @@ class TransformersLM:
         max_new_tokens: int,
         temperature: float,
         guide: Callable[[str], bool | str],
+        on_finish: Callable[[int, str], set[int]],
     ) -> list[Generation]:
         rows = len(prompt_ids)
         # The head is computed once per process. The split depends on the head and the prompt only (never on
@@ -150,6 +159,7 @@ class TransformersLM:
         forced: list[deque[int]] = [deque() for _ in range(rows)]
         tokens: list[list[int]] = [[] for _ in range(rows)]
         texts = [""] * rows
+        abandoned: set[int] = set()
         active = list(range(rows))  # original row ids still generating, in batch order
         for step in range(max_new_tokens):
             # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
@@ -160,17 +170,17 @@ class TransformersLM:
             ]
             keep = []
             for i, (r, tok) in enumerate(zip(active, next_ids, strict=True)):
-                if tok in self._eos_ids:
-                    continue
-                tokens[r].append(tok)
-                texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                if not forced[r]:
-                    decision = guide(texts[r])
-                    if decision is True:
+                if tok not in self._eos_ids:
+                    tokens[r].append(tok)
+                    texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
+                    decision = False if forced[r] else guide(texts[r])
+                    if decision is not True:
+                        if decision:
+                            forced[r].extend(self.tokenizer(decision, add_special_tokens=False).input_ids)
+                        keep.append(i)
                         continue
-                    if decision:
-                        forced[r].extend(self.tokenizer(decision, add_special_tokens=False).input_ids)
-                keep.append(i)
+                abandoned |= on_finish(r, texts[r])
+            keep = [i for i in keep if active[i] not in abandoned]
             if not keep or step == max_new_tokens - 1:
                 break
             if len(keep) < len(active):
@@ -191,7 +201,7 @@ class TransformersLM:
             )
             cache = out.cache
             logits = out.logits[:, -1]
-        return [Generation(texts[r], len(tokens[r])) for r in range(rows)]
+        return [Generation(texts[r], len(tokens[r]), r not in abandoned) for r in range(rows)]
 
     # --- extraction -----------------------------------------------------------------------------------------
 

@@ -8,9 +8,11 @@ import asyncio
 import hashlib
 import json
 import math
+import queue
+import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,6 +84,32 @@ class Timings:
     project_s: float = 0.0
 
 
+class ModelThread(Executor):
+    """One daemon worker thread: unlike ThreadPoolExecutor's, it never holds up process exit, so a service told
+    to stop in the middle of a long batch stops."""
+
+    def __init__(self) -> None:
+        self._work: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=self._run, name="model", daemon=True).start()
+
+    def submit(self, fn: Callable, /, *args: object, **kwargs: object) -> Future:
+        future: Future = Future()
+        self._work.put((future, fn, args, kwargs))
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._work.put(None)
+
+    def _run(self) -> None:
+        while (item := self._work.get()) is not None:
+            future, fn, args, kwargs = item
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(fn(*args, **kwargs))
+                except BaseException as exc:
+                    future.set_exception(exc)
+
+
 class UnparsableDemos(ValueError):
     """`require_parsed` was asked and some demonstration never parsed within the sampling bound."""
 
@@ -102,7 +130,7 @@ class InstructionEncoder:
         self.metrics = metrics or EncoderMetrics()
         self._embedder_factory = embedder_factory
         self._embedder: TextEmbedder | None = None
-        self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model")
+        self._model_thread = ModelThread()
         self._inflight: dict[str, asyncio.Future] = {}
 
     def warm_up(self) -> None:
@@ -114,7 +142,7 @@ class InstructionEncoder:
         self.lm.hidden_states_at(extraction.text, extraction.arrow_ends)
 
     def close(self) -> None:
-        self._model_thread.shutdown(wait=False, cancel_futures=True)
+        self._model_thread.shutdown()
 
     def key(self, text: str, options: EncodeOptions) -> str:
         demo = options.method in DEMO_METHODS
@@ -251,11 +279,14 @@ class InstructionEncoder:
                     [texts[i] for i, _ in group],
                     [_sample_seed(seed, texts[i], j) for i, j in group],
                     max_new_tokens=config.max_new_tokens,
+                    abandon=lambda finished, group=group: _settled_rows(group, finished, parsed, n),
                 )
             rows = [r for group in groups for r in group]
             self.metrics.demo_samples.inc(len(rows))
             self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
             for (i, j), generation in zip(rows, generations, strict=True):
+                if not generation.complete:  # settled: after this text's n-th parsed sample
+                    continue
                 samples[i].append(generation.text)
                 demo = prompts.parse_demo(generation.text)
                 if demo is not None and len(parsed[i]) < n:
@@ -277,7 +308,9 @@ class InstructionEncoder:
             results.append(([d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)))
         return results
 
-    def _sample(self, texts: list[str], seeds: list[int], *, max_new_tokens: int) -> list[Generation]:
+    def _sample(
+        self, texts: list[str], seeds: list[int], *, max_new_tokens: int, abandon: Callable | None = None
+    ) -> list[Generation]:
         """One demonstration sample per (instruction, seed), kept to the format by the guide."""
         return self.lm.generate(
             [prompts.generation_prompt(t) for t in texts],
@@ -287,12 +320,30 @@ class InstructionEncoder:
             guide=prompts.guide_demo,
             response_prefix=prompts.RESPONSE_PREFIX,
             prompt_head=prompts.GENERATION_HEAD,
+            abandon=abandon,
         )
 
     def _sentence_embedder(self) -> TextEmbedder:
         if self._embedder is None:
             self._embedder = self._embedder_factory()
         return self._embedder
+
+
+def _settled_rows(rows: list[tuple[int, int]], finished: list[str | None], parsed: list[list], n: int) -> set[int]:
+    """Running rows no longer needed: a text's demos are its first n parsed samples, so once every sample up to
+    its n-th parsed one has finished, its later samples cannot change the result."""
+    settled = set()
+    for i in dict.fromkeys(i for i, _ in rows):
+        positions = [k for k, (text, _) in enumerate(rows) if text == i]  # in sample order
+        have = len(parsed[i])
+        for place, k in enumerate(positions):
+            if finished[k] is None:
+                break
+            have += prompts.parse_demo(finished[k]) is not None
+            if have >= n:
+                settled.update(p for p in positions[place + 1 :] if finished[p] is None)
+                break
+    return settled
 
 
 def _sample_seed(seed: int, text: str, index: int) -> int:

@@ -54,8 +54,9 @@ RESPONSE_PREFIX = "Initial state:"
 
 
 TERMINAL_LABEL = "Terminal state:"
-# A runaway initial state is cut here and the terminal label written, so every sample has both parts.
-MAX_INITIAL_CHARS = 240
+# A runaway state is cut here (an initial state by writing the terminal label), so every sample is short and
+# has both parts.
+MAX_STATE_CHARS = 240
 
 
 def guide_demo(completion: str) -> bool | str:
@@ -67,10 +68,10 @@ def guide_demo(completion: str) -> bool | str:
     terminal = _TERMINAL.search(completion)
     if terminal is not None:
         line, newline, _ = completion[terminal.end() :].lstrip().partition("\n")
-        return bool(newline) and bool(line.strip())
+        return (bool(newline) and bool(line.strip())) or len(line) > MAX_STATE_CHARS
     initial = _INITIAL.match(completion)
     body = completion[initial.end() :] if initial else completion
-    if len(body) > MAX_INITIAL_CHARS:
+    if len(body) > MAX_STATE_CHARS:
         return "\n" + TERMINAL_LABEL
     line, newline, _ = body.lstrip().partition("\n")
     if newline and line.strip():
