@@ -36,11 +36,11 @@ class EncoderSettings(BaseSettings):
     )
     cache_ttl_s: int | None = Field(None, ge=1, description="Expiry of Redis cache entries; unset: never.")
     memory_cache_items: int = Field(100_000, ge=1, description="Capacity of the in-process cache.")
-    max_new_tokens: int = Field(80, ge=8, le=2048, description="Token budget of one imagined demonstration.")
+    max_new_tokens: int = Field(64, ge=8, le=2048, description="Token budget of one imagined demonstration.")
     samples_per_demo: int = Field(
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )
-    oversample: float = Field(0.5, ge=0, le=4, description="Extra samples drawn up front per missing demo.")
+    oversample: float = Field(0.2, ge=0, le=4, description="Extra samples drawn up front per missing demo.")
     share_batches: bool = Field(
         False,
         description="Decode different instructions' samples together: faster batches, but a vector may then "

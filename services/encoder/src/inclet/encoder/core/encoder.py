@@ -38,12 +38,12 @@ class EncodeOptions:
 class GenerationConfig:
     """Everything about sampling that changes the demonstrations (so it is part of the cache key)."""
 
-    max_new_tokens: int = 80
+    max_new_tokens: int = 64
     temperature: float = 1.0
     samples_per_demo: int = 3  # bound: at most samples_per_demo * n samples are drawn per instruction
     # Extra samples drawn up front per missing demo, since many fail to parse. Speed only: demos are the first
     # n that parse in sample order, whatever the batch shape, so this never changes a vector.
-    oversample: float = 0.5
+    oversample: float = 0.2
     # Decode the samples of different instructions in one batch. Faster for big requests, but CPU kernels round
     # differently with the batch shape, so a vector could then depend on its batch-mates; off by default.
     share_batches: bool = False

@@ -56,7 +56,7 @@ RESPONSE_PREFIX = "Initial state:"
 TERMINAL_LABEL = "Terminal state:"
 # A runaway state is cut here (an initial state by writing the terminal label), so every sample is short and
 # has both parts.
-MAX_STATE_CHARS = 240
+MAX_STATE_CHARS = 160
 
 
 def guide_demo(completion: str) -> bool | str:
