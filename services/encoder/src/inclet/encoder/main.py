@@ -1,5 +1,6 @@
 """The encoder application: settings -> backend + cache -> core -> routes."""
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -10,7 +11,7 @@ from inclet.encoder.api.routes import api, health
 from inclet.encoder.backends.base import LanguageModel
 from inclet.encoder.backends.registry import load_language_model, load_sentence_embedder
 from inclet.encoder.core.cache import Cache, MemoryCache, RedisCache
-from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder
+from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder, ModelThread
 from inclet.encoder.settings import EncoderSettings
 from inclet.shared.http import add_guards
 
@@ -28,7 +29,9 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        model = lm if lm is not None else load_language_model(settings)
+        model_thread = ModelThread()  # loading, warm-up and every request's model work: all on this thread
+        loop = asyncio.get_running_loop()
+        model = lm if lm is not None else await loop.run_in_executor(model_thread, load_language_model, settings)
         log.info("model %s (%s) loaded, hidden size %d", model.name, model.revision, model.hidden_size)
         generation = GenerationConfig(
             max_new_tokens=settings.max_new_tokens,
@@ -37,9 +40,13 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             share_batches=settings.share_batches,
         )
         app.state.encoder = InstructionEncoder(
-            model, build_cache(settings), embedder_factory=load_sentence_embedder, generation=generation
+            model,
+            build_cache(settings),
+            embedder_factory=load_sentence_embedder,
+            generation=generation,
+            model_thread=model_thread,
         )
-        app.state.encoder.warm_up()
+        await loop.run_in_executor(model_thread, app.state.encoder.warm_up)
         yield
         app.state.encoder.close()
 

@@ -85,8 +85,9 @@ class Timings:
 
 
 class ModelThread(Executor):
-    """One daemon worker thread: unlike ThreadPoolExecutor's, it never holds up process exit, so a service told
-    to stop in the middle of a long batch stops."""
+    """The one thread that runs torch in a service. One thread, because each thread that calls torch gets its own
+    OpenMP pool, and two pools spinning on 2 cores halve the speed of both. A daemon, unlike ThreadPoolExecutor's
+    workers, so a service told to stop in the middle of a long batch stops."""
 
     def __init__(self) -> None:
         self._work: queue.SimpleQueue = queue.SimpleQueue()
@@ -123,6 +124,7 @@ class InstructionEncoder:
         embedder_factory: Callable[[], TextEmbedder],
         generation: GenerationConfig | None = None,
         metrics: EncoderMetrics | None = None,
+        model_thread: "ModelThread | None" = None,
     ) -> None:
         self.lm = lm
         self.cache = cache
@@ -130,7 +132,7 @@ class InstructionEncoder:
         self.metrics = metrics or EncoderMetrics()
         self._embedder_factory = embedder_factory
         self._embedder: TextEmbedder | None = None
-        self._model_thread = ModelThread()
+        self._model_thread = model_thread or ModelThread()
         self._inflight: dict[str, asyncio.Future] = {}
 
     def warm_up(self) -> None:
