@@ -10,8 +10,9 @@ from typing import Any
 from inclet.shared.settings import load_settings
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget: about 15 minutes on 2 cores, SmolLM2 encoding included (see README).
-MAIN_STEPS = 307_200
+# The main job's budget: about 15 minutes on 2 cores, SmolLM2 encoding included. Measured on an idle 2-core
+# machine: encoding the 144 instructions ~360 s, then ~230 s per 307,200 steps of training and evaluation.
+MAIN_STEPS = 614_400
 MAIN_EVAL_EVERY = 61_440
 
 
