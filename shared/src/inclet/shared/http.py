@@ -5,9 +5,10 @@ Both run before routing, so a request is refused before its body is read or pars
 
 import hmac
 import json
+from collections.abc import Callable, Iterable
 from typing import Protocol
 
-from fastapi import FastAPI
+from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from pydantic import SecretStr
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -111,3 +112,27 @@ def add_guards(app: FastAPI, settings: GuardSettings) -> None:
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+
+
+class ServiceSettings(GuardSettings, Protocol):
+    log_level: str
+
+
+def service_app(
+    *, title: str, description: str, lifespan: Callable, settings: ServiceSettings, routers: Iterable[APIRouter]
+) -> FastAPI:
+    """A service's FastAPI app: its routers behind the common guards, its settings on `app.state`."""
+    app = FastAPI(title=title, version="0.1.0", description=description, lifespan=lifespan)
+    app.state.settings = settings
+    for router in routers:
+        app.include_router(router)
+    add_guards(app, settings)
+    return app
+
+
+def serve(app: FastAPI, settings: ServiceSettings, *, host: str, port: int) -> None:
+    """Run `app` under uvicorn until stopped."""
+    import uvicorn
+
+    # A long request in flight (a cold batch) must not hold up a stop.
+    uvicorn.run(app, host=host, port=port, log_level=settings.log_level, timeout_graceful_shutdown=5)

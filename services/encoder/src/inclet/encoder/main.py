@@ -13,7 +13,7 @@ from inclet.encoder.backends.registry import load_language_model, load_sentence_
 from inclet.encoder.core.cache import Cache, MemoryCache, RedisCache
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder, ModelThread
 from inclet.encoder.settings import EncoderSettings
-from inclet.shared.http import add_guards
+from inclet.shared.http import service_app
 
 log = logging.getLogger("inclet.encoder")
 
@@ -50,14 +50,10 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
         yield
         app.state.encoder.close()
 
-    app = FastAPI(
+    return service_app(
         title="InCLET encoder",
-        version="0.1.0",
         description="Natural-language instruction -> InCLET task representation (in-context learning embedding).",
         lifespan=lifespan,
+        settings=settings,
+        routers=[health, api],
     )
-    app.state.settings = settings
-    app.include_router(health)
-    app.include_router(api)
-    add_guards(app, settings)
-    return app

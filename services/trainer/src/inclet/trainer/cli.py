@@ -87,14 +87,8 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _serve(settings: TrainerSettings, args: argparse.Namespace) -> None:
-    import uvicorn
-
+    from inclet.shared.http import serve
     from inclet.trainer.main import create_app
 
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(
-        create_app(settings),
-        host=args.host or settings.host,
-        port=args.port or settings.port,
-        log_level=settings.log_level,
-    )
+    serve(create_app(settings), settings, host=args.host or settings.host, port=args.port or settings.port)

@@ -5,7 +5,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from inclet.shared.http import add_guards
+from inclet.shared.http import service_app
 from inclet.trainer.api.routes import api, health
 from inclet.trainer.runs import RunManager, RunStore
 from inclet.trainer.settings import TrainerSettings
@@ -31,14 +31,10 @@ def create_app(settings: TrainerSettings) -> FastAPI:
         yield
         app.state.manager.close()
 
-    app = FastAPI(
+    return service_app(
         title="InCLET trainer",
-        version="0.1.0",
         description="Trains PPO instruction-following policies conditioned on encoder task vectors.",
         lifespan=lifespan,
+        settings=settings,
+        routers=[health, api],
     )
-    app.state.settings = settings
-    app.include_router(health)
-    app.include_router(api)
-    add_guards(app, settings)
-    return app
