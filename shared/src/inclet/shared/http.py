@@ -6,12 +6,12 @@ Both run before routing, so a request is refused before its body is read or pars
 import hmac
 import json
 from collections.abc import Callable, Iterable
-from typing import Protocol
 
 from fastapi import APIRouter, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from pydantic import SecretStr
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from inclet.shared.settings import ServiceSettings
 
 # Always open: health probes and the API's own description.
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"})
@@ -98,13 +98,7 @@ class BodySizeLimit:
         await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
 
 
-class GuardSettings(Protocol):
-    api_token: SecretStr | None
-    cors_origins: list[str]
-    max_body_bytes: int
-
-
-def add_guards(app: FastAPI, settings: GuardSettings) -> None:
+def add_guards(app: FastAPI, settings: ServiceSettings) -> None:
     """The services' common middleware. Added last = runs first: size limit, CORS (preflights need no token),
     then the token."""
     if settings.api_token:
@@ -112,10 +106,6 @@ def add_guards(app: FastAPI, settings: GuardSettings) -> None:
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-
-
-class ServiceSettings(GuardSettings, Protocol):
-    log_level: str
 
 
 def service_app(

@@ -2,12 +2,28 @@
 
 import re
 import sys
-from typing import TypeVar
+from typing import Literal, TypeVar
 
-from pydantic import ValidationError
+from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsError
 
 S = TypeVar("S", bound=BaseSettings)
+
+
+class ServiceSettings(BaseSettings):
+    """The HTTP settings every service has; each service adds its own and its host/port defaults."""
+
+    api_token: SecretStr | None = Field(None, description="Shared bearer token; unset: no authentication.")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest accepted request body (413 above).")
+    cors_origins: list[str] = Field(default_factory=list, description="Allowed CORS origins; empty: CORS off.")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value: object, info) -> object:
+        # Compose files pass `VAR=` for "not configured": an empty optional value means unset (never a token "").
+        field = cls.model_fields[info.field_name]
+        return None if value == "" and field.default is None else value
 
 
 def load_settings(settings_cls: type[S]) -> S:

@@ -3,15 +3,17 @@
 import os
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from inclet.shared.settings import ServiceSettings
 
 
 def _available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-class EncoderSettings(BaseSettings):
+class EncoderSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="INCLET_ENCODER_", extra="ignore")
 
     model: str = Field(
@@ -47,15 +49,5 @@ class EncoderSettings(BaseSettings):
         "depend (slightly) on its batch-mates.",
     )
     batch_rows: int = Field(64, ge=1, le=1024, description="Most sequences decoded together.")
-    api_token: SecretStr | None = Field(None, description="Shared bearer token; unset: no authentication.")
-    max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest accepted request body (413 above).")
-    cors_origins: list[str] = Field(default_factory=list, description="Allowed CORS origins; empty: CORS off.")
     host: str = Field("127.0.0.1", description="Bind address of `inclet-encoder serve`.")
     port: int = Field(8000, ge=1, le=65535, description="Port of `inclet-encoder serve`.")
-    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
-
-    @field_validator("api_token", "redis_url", mode="before")
-    @classmethod
-    def _empty_is_unset(cls, value: object) -> object:
-        # Compose files pass `VAR=` for "not configured"; an empty token must not become the token "".
-        return None if value == "" else value
