@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from inclet.shared.settings import load_settings
+from inclet.trainer.config import PRESETS
 from inclet.trainer.settings import TrainerSettings
 
 # The main job's budget: about 15 minutes on 2 cores, SmolLM2 encoding included. Measured on an idle 2-core
@@ -19,12 +20,23 @@ MAIN_EVAL_EVERY = 61_440
 def _parse_override(text: str) -> tuple[list[str], Any]:
     key, sep, value = text.partition("=")
     if not sep:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}") from None
     try:
         parsed = json.loads(value)
     except json.JSONDecodeError:
         parsed = value  # a bare string
     return key.split("."), parsed
+
+
+def _csv(kind: type) -> Any:
+    def parse(text: str) -> list[Any]:
+        try:
+            return [kind(item.strip()) for item in text.split(",") if item.strip()]
+        except ValueError:
+            message = f"expected a comma-separated list of {kind.__name__}, got {text!r}"
+            raise argparse.ArgumentTypeError(message) from None
+
+    return parse
 
 
 def _overrides(pairs: list[tuple[list[str], Any]]) -> dict[str, Any]:
@@ -59,7 +71,25 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--method", default="inclet", help="inclet, inclet-last, inclet-norp, llm, llm-rp, ...")
     train.add_argument("--steps", type=int, help="Step budget (default: the paper's for the env).")
     train.add_argument("--resume", metavar="RUN_DIR", type=Path, help="Continue the run in RUN_DIR.")
+    train.add_argument("--preset", choices=sorted(PRESETS), help="Named run defaults (e.g. paper-table2).")
     _add_run_arguments(train)
+
+    experiment = commands.add_parser(
+        "experiment", help="A grid of methods x seeds on one env; results.md and figure3.png (resumable)."
+    )
+    experiment.add_argument("--out", type=Path, required=True, help="Experiment folder (resumes when it exists).")
+    experiment.add_argument("--env", help="clevr_robot (default) or franka_kitchen.")
+    experiment.add_argument(
+        "--methods", type=_csv(str), help="Comma-separated (default: oracle,onehot,inclet,llm-rp,sentence)."
+    )
+    experiment.add_argument("--seeds", type=_csv(int), help="Comma-separated seeds (default: 0,1,2).")
+    experiment.add_argument("--steps", type=int, help="Steps per run (default: the paper's for the env).")
+    experiment.add_argument("--preset", choices=sorted(PRESETS), help="Named run defaults (e.g. paper-table2).")
+    experiment.add_argument("--encoder-url", help="Encoder base URL (default: start one when a method needs it).")
+    experiment.add_argument(
+        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE",
+        help="Override a run-config field of every run (JSON values).",
+    )  # fmt: skip
 
     main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (~15 min).")
     main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
@@ -80,6 +110,10 @@ def main(argv: list[str] | None = None) -> None:
         from inclet.trainer.jobs import train_command
 
         sys.exit(train_command(settings, args, _overrides(args.overrides)))
+    elif args.command == "experiment":
+        from inclet.trainer.jobs import experiment_command
+
+        sys.exit(experiment_command(settings, args, _overrides(args.overrides)))
     else:
         from inclet.trainer.jobs import main_job
 

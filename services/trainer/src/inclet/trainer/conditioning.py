@@ -6,10 +6,12 @@ meets an instruction outside its table fetches it once itself. Never a zero or s
 the encoder's answer or raises.
 """
 
+import json
 import logging
 import os
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -115,6 +117,18 @@ class EncoderVectors:
             self._table[text] = vector
         self.dim = len(vectors[0])
         log.info("fetched %d vectors (dim %d) in %.1fs", len(missing), self.dim, time.perf_counter() - start)
+
+    def load_table(self, path: Path) -> None:
+        """Take vectors fetched earlier (`{instruction: vector}` JSON, e.g. an experiment's, shared by its runs)."""
+        table = json.loads(path.read_text())
+        for text, vector in table.items():
+            array = np.asarray(vector, dtype=np.float32)
+            if array.ndim != 1 or not np.all(np.isfinite(array)):
+                raise ValueError(f"{path}: the vector of {text!r} is not a finite 1-d vector")
+            self._table[text] = array
+        if self._table:
+            self.dim = len(next(iter(self._table.values())))
+        log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, path)
 
     def standardize(self, texts: Sequence[str]) -> dict[str, list[float]]:
         """From now on, serve vectors standardised per dimension with the mean and std over `texts`.

@@ -1,4 +1,10 @@
-"""The run configuration: what to train, with the paper's PPO hyper-parameters (Table 2, SPEC §5) as defaults."""
+"""The run configuration: what to train and how.
+
+The PPO defaults are the ones measured to learn CLEVR-Robot at the paper's pace on this project's environment
+(`bench/ppo_study.md`): rollouts of 2,048 (16 envs x 128 steps), minibatch 256, 10 epochs, entropy 0.01, returns
+normalised (VecNormalize, rewards only) and stochastic evaluation. The paper's Table 2 values (rollout 20,480,
+minibatch 128, entropy 0.1, raw rewards) stay one name away: `preset="paper-table2"`.
+"""
 
 from typing import Any, Literal
 
@@ -28,13 +34,20 @@ class PPOConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     learning_rate: float = Field(3e-4, gt=0, description="Adam step size (policy and value share it, Table 2).")
-    batch_size: int = Field(128, ge=2, description="Minibatch size.")
-    n_minibatches: int = Field(160, ge=1, description="Minibatches per epoch; rollout = batch_size * this.")
+    batch_size: int = Field(256, ge=2, description="Minibatch size (Table 2: 128).")
+    n_minibatches: int = Field(
+        8, ge=1, description="Minibatches per epoch; rollout = batch_size * this (Table 2: 160, a 20,480 rollout)."
+    )
     n_epochs: int = Field(10, ge=1, description="Passes over each rollout (SB3 default; the paper is silent).")
     gamma: float = Field(0.99, gt=0, le=1)
     gae_lambda: float = Field(0.95, gt=0, le=1)
     clip_range: float = Field(0.2, gt=0)
-    ent_coef: float = Field(0.1, ge=0, description="Entropy coefficient (Table 2).")
+    ent_coef: float = Field(0.01, ge=0, description="Entropy coefficient (Table 2: 0.1).")
+    normalize_reward: bool = Field(
+        True,
+        description="Scale rewards by a running std of the discounted return (VecNormalize); the raw +100/-10 "
+        "terminal rewards otherwise dwarf the shaping and slow the value net (Table 2 is silent: off there).",
+    )
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float = Field(0.5, gt=0)
     pi_layers: list[int] = Field([32, 64, 64], min_length=1, description="Policy net, tanh (Table 2).")
@@ -56,10 +69,26 @@ class EncoderOptions(BaseModel):
     projection_seed: int = Field(0, ge=0, description="Seed of the fixed projection matrix.")
 
 
+# Named sets of defaults. A preset fills the fields a request leaves out; explicit values still win.
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    # The paper's Table 2 as printed: a 20,480-transition rollout (128 x 160), entropy 0.1, raw rewards; the
+    # paper's code evaluates with sampled actions, as the default does.
+    "paper-table2": {
+        "n_envs": 16,
+        "ppo": {"batch_size": 128, "n_minibatches": 160, "ent_coef": 0.1, "normalize_reward": False},
+    },
+}
+PresetName = Literal["default", "paper-table2"]
+assert set(PRESETS) == set(PresetName.__args__)  # type: ignore[attr-defined]
+
+
 class RunConfig(BaseModel):
     """Everything that defines one training run; saved as `config.json` in the run folder."""
 
     model_config = ConfigDict(extra="forbid")
+
+    preset: PresetName = Field("default", description="Named defaults under the explicit fields (`PRESETS`).")
 
     env: EnvName = Field(description="`clevr_robot` or `franka_kitchen` (Gymnasium ids are accepted too).")
     method: MethodName = Field("inclet", description="Task representation: an encoder method, `onehot` or `oracle`.")
@@ -70,7 +99,11 @@ class RunConfig(BaseModel):
     tasks: list[str] | None = Field(None, description="Task ids to train and evaluate on; unset: all.")
     eval_every: int = Field(100_000, ge=0, description="Steps between evaluations; 0: final evaluation only.")
     eval_episodes: int = Field(40, ge=1, description="Episodes per split and evaluation.")
-    eval_deterministic: bool = Field(True, description="Greedy actions during evaluation.")
+    eval_deterministic: bool = Field(
+        False,
+        description="Greedy actions during evaluation. Off by default, as in the paper's code: a greedy policy "
+        "repeats a push that moves nothing (a ball against a wall) until the episode ends.",
+    )
     checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
     vector_scaling: Literal["standardize", "none"] = Field(
         "standardize",
@@ -85,6 +118,19 @@ class RunConfig(BaseModel):
     encoder_deadline_s: float | None = Field(
         None, gt=0, description="Retry deadline per encoder request; unset: the service's."
     )
+
+    vector_table: str | None = Field(
+        None,
+        description="JSON file {instruction: vector} fetched once for many runs (an experiment's); instructions "
+        "missing from it are asked of the encoder.",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("preset") in PRESETS:
+            return merge_overrides(PRESETS[data["preset"]], data)
+        return data
 
     @field_validator("env", mode="before")
     @classmethod

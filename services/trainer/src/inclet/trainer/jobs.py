@@ -116,6 +116,8 @@ def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides
             "total_steps": args.steps or PAPER_STEPS.get(args.env, PAPER_STEPS["clevr_robot"]),
             "seed": args.seed,
         }
+        if args.preset:
+            base["preset"] = args.preset
         config = resolve(RunConfig.model_validate(merge_overrides(base, overrides)), settings, args.encoder_url)
         store = RunStore(settings.runs_dir)
         run_id = store.create(config).id
@@ -162,19 +164,18 @@ def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, time
                 process.kill()
 
 
-def warm_encoder(config: RunConfig, settings: TrainerSettings) -> float:
-    """Encode every instruction of the run (train, then test) in chunks of 12, so a progress bar can move.
+def fetch_vectors(config: RunConfig, settings: TrainerSettings) -> dict[str, list[float]]:
+    """Every instruction of the run (train, then test) through the encoder, in chunks of 12 under a progress bar.
 
-    A cold instruction costs seconds of LLM decoding, far more than a request, so chunking costs little; the
-    run's own batched prefetch then hits the encoder's cache.
+    A cold instruction costs seconds of LLM decoding, far more than a request, so chunking costs little.
     """
     from inclet.shared.client import EncoderClient
     from inclet.trainer.conditioning import split_texts
 
     texts = split_texts(config, "train") + split_texts(config, "test")
     token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
-    start = time.perf_counter()
     assert config.encoder_url is not None
+    table: dict[str, list[float]] = {}
     with (
         EncoderClient(
             config.encoder_url,
@@ -182,13 +183,50 @@ def warm_encoder(config: RunConfig, settings: TrainerSettings) -> float:
             deadline_s=settings.encoder_deadline_s,
             timeout_s=settings.encoder_timeout_s,
         ) as client,
-        tqdm(total=len(texts), desc="encoding instructions (train, then test)", unit="instr") as bar,
+        tqdm(total=len(texts), desc=f"encoding instructions ({config.method}, train then test)", unit="instr") as bar,
     ):
         for i in range(0, len(texts), 12):
             chunk = texts[i : i + 12]
-            client.encode(chunk, **config.encoder_request_options())
+            vectors = client.encode(chunk, **config.encoder_request_options())
+            table.update({t: [float(x) for x in v] for t, v in zip(chunk, vectors, strict=True)})
             bar.update(len(chunk))
-    return time.perf_counter() - start
+    return table
+
+
+def experiment_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """`inclet-trainer experiment`: the grid, resumable by its folder, then results.{json,md} and figure3.png."""
+    from inclet.trainer.experiment import Experiment, ExperimentMismatch, ExperimentSpec
+
+    if args.preset:
+        overrides = {**overrides, "preset": args.preset}
+    grid_given = bool(args.env or args.methods or args.seeds or args.steps or overrides)
+    env = args.env or "clevr_robot"
+    grid: dict[str, Any] = {"env": env, "overrides": overrides}
+    grid["total_steps"] = args.steps or PAPER_STEPS[env]
+    if args.methods:
+        grid["methods"] = args.methods
+    if args.seeds:
+        grid["seeds"] = args.seeds
+    try:
+        resuming = (args.out / "experiment.json").exists() and not grid_given
+        experiment = Experiment(args.out, None if resuming else ExperimentSpec.model_validate(grid))
+    except (ValueError, ExperimentMismatch) as exc:
+        print(f"experiment: {exc}", file=sys.stderr)
+        return 2
+    spec = experiment.spec
+    print(f"experiment {args.out}: {spec.env}, {spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each")
+    needs_encoder = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
+    with _maybe_encoder(args.encoder_url, args.out / "encoder.log", needs_encoder) as started:
+        url = started or args.encoder_url or settings.encoder_url
+        try:
+            experiment.fetch_vectors(lambda config: fetch_vectors(resolve(config, settings, url), settings))
+        except EncoderError as exc:
+            print(f"the encoder failed: {exc}", file=sys.stderr)
+            return 1
+        failed = experiment.run(encoder_options(settings), url, log=print)
+    paths = experiment.write_results()
+    print(f"results: {paths['markdown'].resolve()}\nfigure: {paths['figure'].resolve()}")
+    return 1 if failed else 0
 
 
 def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
@@ -201,18 +239,18 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
         "total_steps": args.steps,
         "seed": args.seed,
         "eval_every": args.eval_every,
-        # Rollouts of 4,096 rather than 20,480: five times the updates in a budget far below the paper's 2.5M.
-        "ppo": {"n_minibatches": 32},
     }
     config = RunConfig.model_validate(merge_overrides(base, overrides))
     print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
-    with _maybe_encoder(args.encoder_url, store.root / "encoder.log", config.method) as url:
+    with _maybe_encoder(args.encoder_url, store.root / "encoder.log", config.method not in LOCAL_METHODS) as url:
         config = resolve(config, settings, url)
         encode_s = 0.0
         if config.method not in LOCAL_METHODS:
             print("[2/4] task vectors for every instruction", flush=True)
             try:
-                encode_s = warm_encoder(config, settings)
+                start = time.perf_counter()
+                fetch_vectors(config, settings)  # warms the encoder's cache; the run's own fetch then hits it
+                encode_s = time.perf_counter() - start
             except EncoderError as exc:
                 print(f"the encoder failed: {exc}", file=sys.stderr)
                 return 1
@@ -240,8 +278,9 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
 
 
 @contextmanager
-def _maybe_encoder(url: str | None, log_path: Path, method: str) -> Iterator[str | None]:
-    if url or method in LOCAL_METHODS:
+def _maybe_encoder(url: str | None, log_path: Path, needed: bool) -> Iterator[str | None]:
+    """`url` when given or when no encoder is `needed`; otherwise an embedded encoder's URL while it runs."""
+    if url or not needed:
         yield url
         return
     with encoder_process(log_path, MAIN_ENCODER_DEFAULTS) as started:

@@ -71,8 +71,11 @@ class RunStore:
     def dir(self, run_id: str) -> Path:
         return self.root / run_id
 
-    def create(self, config: RunConfig) -> RunState:
-        run_id = f"{datetime.now(UTC):%Y%m%d-%H%M%S}-{config.env}-{config.method}-s{config.seed}-{secrets.token_hex(3)}"
+    def create(self, config: RunConfig, run_id: str | None = None) -> RunState:
+        """A new PENDING run; `run_id` names its folder (default: time, env, method, seed and a random tag)."""
+        run_id = run_id or (
+            f"{datetime.now(UTC):%Y%m%d-%H%M%S}-{config.env}-{config.method}-s{config.seed}-{secrets.token_hex(3)}"
+        )
         run_dir = self.dir(run_id)
         run_dir.mkdir(parents=True)
         write_json(run_dir / "config.json", config.model_dump(mode="json"))

@@ -23,7 +23,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
 from inclet.envs import instructions as ins
@@ -145,8 +145,13 @@ def make_vec_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
 
     if config.vec_env == "subproc" and config.n_envs > 1:
         # fork: workers inherit the filled vector table without re-importing anything.
-        return SubprocVecEnv([factory] * config.n_envs, start_method="fork")
-    return DummyVecEnv([factory] * config.n_envs)
+        env: VecEnv = SubprocVecEnv([factory] * config.n_envs, start_method="fork")
+    else:
+        env = DummyVecEnv([factory] * config.n_envs)
+    if config.ppo.normalize_reward:
+        # Rewards only: the policy sees raw states and vectors, so evaluation needs no statistics.
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.ppo.gamma)
+    return env
 
 
 def build_ppo(config: RunConfig, env: VecEnv, provider: VectorProvider, state_dim: int, tb_dir: Path) -> PPO:
@@ -305,8 +310,23 @@ def save_checkpoint(model: PPO, paths: RunPaths, steps: int) -> Path:
     paths.checkpoints.mkdir(parents=True, exist_ok=True)
     path = paths.checkpoints / f"ppo_{steps}.zip"
     model.save(path)
+    env = model.get_env()
+    if isinstance(env, VecNormalize):  # the return statistics, so a resumed run scales rewards as before
+        env.save(str(reward_stats_path(path)))
     log.info("checkpoint %s", path.name)
     return path
+
+
+def reward_stats_path(checkpoint: Path) -> Path:
+    return checkpoint.with_name(checkpoint.stem + "_vecnormalize.pkl")
+
+
+def restore_reward_stats(env: VecEnv, checkpoint: Path) -> VecEnv:
+    """Reload a checkpoint's reward-normalisation statistics into a fresh `VecNormalize`."""
+    stats = reward_stats_path(checkpoint)
+    if isinstance(env, VecNormalize) and stats.exists():
+        return VecNormalize.load(str(stats), env.venv)
+    return env
 
 
 def train(
@@ -337,6 +357,8 @@ def train(
     hooks.stage("fetching train vectors")
     deadline_s = config.encoder_deadline_s or encoder_deadline_s
     provider = build_provider(config, token=encoder_token, deadline_s=deadline_s, timeout_s=encoder_timeout_s)
+    if config.vector_table and isinstance(provider, EncoderVectors):
+        provider.load_table(Path(config.vector_table))
     provider.prefetch(split_texts(config, "train"))
     if isinstance(provider, EncoderVectors) and config.vector_scaling == "standardize":
         write_json(paths.root / "vector_scaling.json", provider.standardize(split_texts(config, "train")))
@@ -355,6 +377,7 @@ def train(
         else:
             path, steps = checkpoint
             log.info("resuming from %s (%d steps)", path.name, steps)
+            env = restore_reward_stats(env, path)
             model = PPO.load(path, env=env, device="cpu")
             model.num_timesteps = steps
             env.seed(config.seed + steps)  # fresh episodes, not a replay of the first ones

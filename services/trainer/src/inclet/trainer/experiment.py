@@ -1,0 +1,265 @@
+"""`inclet-trainer experiment`: a grid of methods x seeds on one env at one budget, and the paper's Figure 3.
+
+One folder holds everything: `experiment.json` (the grid), `vectors/<method>.json` (each encoder method's
+vectors, fetched once and shared by all its seeds), `runs/<method>-s<seed>/` (ordinary run folders),
+`results.json`, `results.md` and `figure3.png`. Starting the same experiment again skips the runs that
+succeeded and resumes the others from their checkpoints.
+"""
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from tqdm import tqdm
+
+from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides
+from inclet.trainer.runs import RunStore, execute_run
+from inclet.trainer.training import Hooks, read_json, write_json
+
+DEFAULT_METHODS: list[MethodName] = ["oracle", "onehot", "inclet", "llm-rp", "sentence"]
+DEFAULT_SEEDS = [0, 1, 2]
+SPLITS = ("train", "test")
+# Two-sided 97.5% quantiles of Student's t by degrees of freedom (a 95% interval of a mean over seeds).
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+
+
+class ExperimentMismatch(ValueError):
+    """The folder holds a different experiment."""
+
+
+class ExperimentSpec(BaseModel):
+    """The grid; saved as `experiment.json`. `overrides` apply to every run (any `RunConfig` field)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    env: EnvName = "clevr_robot"
+    methods: list[MethodName] = Field(default_factory=lambda: list(DEFAULT_METHODS), min_length=1)
+    seeds: list[int] = Field(default_factory=lambda: list(DEFAULT_SEEDS), min_length=1)
+    total_steps: int = Field(gt=0)
+    overrides: dict[str, Any] = Field(default_factory=dict)
+
+    def run_config(self, method: str, seed: int, **fields: Any) -> RunConfig:
+        base = {"env": self.env, "method": method, "total_steps": self.total_steps, "seed": seed}
+        return RunConfig.model_validate(merge_overrides(merge_overrides(base, self.overrides), fields))
+
+    def grid(self) -> list[tuple[str, int]]:
+        return [(m, s) for m in dict.fromkeys(self.methods) for s in dict.fromkeys(self.seeds)]
+
+
+def run_id(method: str, seed: int) -> str:
+    return f"{method}-s{seed}"
+
+
+class Experiment:
+    """An experiment folder: its grid, its runs, its results."""
+
+    def __init__(self, folder: Path, spec: ExperimentSpec | None = None) -> None:
+        self.folder = folder
+        saved = read_json(folder / "experiment.json")
+        if spec is None:
+            if saved is None:
+                raise ExperimentMismatch(f"{folder} holds no experiment.json: give the grid to start one")
+            spec = ExperimentSpec.model_validate(saved)
+        elif saved is not None and ExperimentSpec.model_validate(saved) != spec:
+            raise ExperimentMismatch(
+                f"{folder} holds another experiment ({json.dumps(saved)}); use a new folder, or the same grid to resume"
+            )
+        for method, seed in spec.grid():
+            spec.run_config(method, seed)  # every run's config must validate before anything starts
+        self.spec = spec
+        folder.mkdir(parents=True, exist_ok=True)
+        write_json(folder / "experiment.json", spec.model_dump(mode="json"))
+        self.store = RunStore(folder / "runs")
+
+    # --- vectors ---------------------------------------------------------------------------------------------
+
+    def vector_path(self, method: str) -> Path:
+        return self.folder / "vectors" / f"{method}.json"
+
+    def encoder_methods(self) -> list[str]:
+        return [m for m in dict.fromkeys(self.spec.methods) if m not in LOCAL_METHODS]
+
+    def fetch_vectors(self, fetch: Callable[[RunConfig], dict[str, list[float]]]) -> None:
+        """Each encoder method's vectors, once for all its seeds (`fetch` asks the encoder for a run's texts)."""
+        for method in self.encoder_methods():
+            path = self.vector_path(method)
+            if path.exists():
+                continue
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(path, fetch(self.spec.run_config(method, self.spec.seeds[0])))
+
+    # --- runs --------------------------------------------------------------------------------------------------
+
+    def status(self, method: str, seed: int) -> str | None:
+        state = self.store.get(run_id(method, seed))
+        return state.status if state else None
+
+    def run(self, encoder: dict[str, Any], encoder_url: str | None, log: Callable[[str], None] = print) -> int:
+        """Train every run not yet SUCCEEDED, one after another; returns the number of runs that failed."""
+        grid = self.spec.grid()
+        done = [(m, s) for m, s in grid if self.status(m, s) == "SUCCEEDED"]
+        todo = [(m, s) for m, s in grid if (m, s) not in done]
+        if done:
+            log(f"{len(done)} of {len(grid)} runs already succeeded; running the other {len(todo)}")
+        failed = 0
+        steps_done = sum(self._steps(m, s) for m, s in grid)
+        with tqdm(total=len(grid) * self.spec.total_steps, initial=steps_done, unit="step", unit_scale=True) as bar:
+            for i, (method, seed) in enumerate(todo):
+                rid = run_id(method, seed)
+                bar.set_description(f"runs done {len(done) + i}/{len(grid)}, now {rid}")
+                if self.store.get(rid) is None:
+                    fields: dict[str, Any] = {}
+                    if method not in LOCAL_METHODS:
+                        fields = {"encoder_url": encoder_url, "vector_table": str(self.vector_path(method).resolve())}
+                    self.store.create(self.spec.run_config(method, seed, **fields), run_id=rid)
+                base = bar.n - self._steps(method, seed)
+
+                def progress(steps: int, total: int, steps_per_s: float, base: int = base) -> None:
+                    bar.update(max(0, base + min(steps, total) - bar.n))
+
+                status = execute_run(self.store, rid, encoder, listener=Hooks(progress=progress))
+                failed += status == "FAILED"
+                state = self.store.get(rid)
+                bar.write(f"{rid}: {status}" + (f" ({state.error})" if state and state.error else ""))
+            bar.set_description(f"runs done {len(grid) - failed}/{len(grid)}")
+        return failed
+
+    def _steps(self, method: str, seed: int) -> int:
+        state = self.store.get(run_id(method, seed))
+        return state.steps if state else 0
+
+    # --- results -----------------------------------------------------------------------------------------------
+
+    def evaluations(self, method: str, seed: int) -> list[dict[str, Any]]:
+        return read_json(self.store.dir(run_id(method, seed)) / "evaluations.json", [])
+
+    def results(self) -> dict[str, Any]:
+        """Every evaluation of every run, and per method the success curve and final success over seeds."""
+        runs = []
+        for method, seed in self.spec.grid():
+            records = self.evaluations(method, seed)
+            runs.append(
+                {
+                    "method": method,
+                    "seed": seed,
+                    "status": self.status(method, seed),
+                    "evaluations": [
+                        {"steps": r["steps"], **{s: {k: v for k, v in r[s].items() if k != "per_task"} for s in SPLITS}}
+                        for r in records
+                    ],
+                }
+            )
+        methods = {}
+        for method in dict.fromkeys(self.spec.methods):
+            finished = [r for r in runs if r["method"] == method and r["status"] == "SUCCEEDED"]
+            methods[method] = {"seeds": [r["seed"] for r in finished], **curve_and_final(finished)}
+        return {"experiment": self.spec.model_dump(mode="json"), "methods": methods, "runs": runs}
+
+    def write_results(self) -> dict[str, Path]:
+        results = self.results()
+        paths = {
+            "json": self.folder / "results.json",
+            "markdown": self.folder / "results.md",
+            "figure": self.folder / "figure3.png",
+        }
+        write_json(paths["json"], results)
+        paths["markdown"].write_text(results_markdown(results))
+        plot_figure3(results, paths["figure"])
+        return paths
+
+
+def mean_std_ci(values: list[float]) -> dict[str, float | int | None]:
+    """Mean, sample std and the 95% t-interval half-width over seeds (None with one seed)."""
+    n = len(values)
+    if n == 0:
+        return {"n": 0, "mean": None, "std": None, "ci95": None}
+    mean = float(np.mean(values))
+    if n == 1:
+        return {"n": 1, "mean": mean, "std": 0.0, "ci95": None}
+    std = float(np.std(values, ddof=1))
+    return {"n": n, "mean": mean, "std": std, "ci95": _T975.get(n - 1, 1.96) * std / math.sqrt(n)}
+
+
+def curve_and_final(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success per evaluation step (steps every run reached) and at each run's last evaluation."""
+    if not runs:
+        return {"curve": [], "final": {s: mean_std_ci([]) for s in SPLITS}}
+    by_steps = [{e["steps"]: e for e in r["evaluations"]} for r in runs]
+    common = sorted(set.intersection(*(set(b) for b in by_steps)))
+    curve = [
+        {"steps": steps, **{s: mean_std_ci([b[steps][s]["success_rate"] for b in by_steps]) for s in SPLITS}}
+        for steps in common
+    ]
+    last = [r["evaluations"][-1] for r in runs if r["evaluations"]]
+    final = {s: mean_std_ci([e[s]["success_rate"] for e in last]) for s in SPLITS}
+    final["steps"] = min(e["steps"] for e in last) if last else 0
+    return {"curve": curve, "final": final}
+
+
+def _cell(stat: dict[str, Any]) -> str:
+    if stat["mean"] is None:
+        return "-"
+    ci = f", 95% CI +-{stat['ci95']:.2f}" if stat["ci95"] is not None else ""
+    return f"{stat['mean']:.2f} +- {stat['std']:.2f}{ci}"
+
+
+def results_markdown(results: dict[str, Any]) -> str:
+    spec = results["experiment"]
+    lines = [
+        f"# Experiment: {spec['env']}, {spec['total_steps']:,} steps per run",
+        "",
+        f"Methods {', '.join(spec['methods'])}; seeds {', '.join(map(str, spec['seeds']))}. Success rate at each "
+        "run's final evaluation: mean +- std over seeds, and the 95% t-interval of the mean.",
+        "",
+        "| method | seeds done | steps | train success | test success |",
+        "|---|---|---|---|---|",
+    ]
+    for method, entry in results["methods"].items():
+        final = entry["final"]
+        lines.append(
+            f"| {method} | {len(entry['seeds'])}/{len(spec['seeds'])} | {final.get('steps', 0):,} | "
+            f"{_cell(final['train'])} | {_cell(final['test'])} |"
+        )
+    lines += ["", "![Figure 3: success vs steps](figure3.png)", "", "## Curves (mean over seeds)", ""]
+    for method, entry in results["methods"].items():
+        if entry["curve"]:
+            points = ", ".join(
+                f"{p['steps']:,}: {p['train']['mean']:.2f}/{p['test']['mean']:.2f}" for p in entry["curve"]
+            )
+            lines.append(f"- {method} (train/test): {points}")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def plot_figure3(results: dict[str, Any], path: Path) -> None:
+    """The paper's Figure 3 layout: train and test panels, success vs steps, mean over seeds +- std shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120, sharey=True)
+    for ax, split in zip(axes, SPLITS, strict=True):
+        for i, (method, entry) in enumerate(results["methods"].items()):
+            if not entry["curve"]:
+                continue
+            steps = np.array([p["steps"] for p in entry["curve"]])
+            mean = np.array([p[split]["mean"] for p in entry["curve"]])
+            std = np.array([p[split]["std"] for p in entry["curve"]])
+            colour = f"C{i}"
+            ax.plot(steps, mean, color=colour, label=f"{method} (n={len(entry['seeds'])})")
+            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=colour, alpha=0.2)
+        ax.set_title(f"{split} instructions" + (" (unseen)" if split == "test" else ""))
+        ax.set_xlabel("environment steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate")
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{results['experiment']['env']}: success rate, mean +- std over seeds")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
