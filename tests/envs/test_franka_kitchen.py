@@ -44,11 +44,11 @@ def test_success_only_at_the_goal_posture(env, task):
     *_, terminated, _, info = env.step(np.zeros(9, dtype=np.float32))
     assert not info["is_success"] and not terminated
     env.set_object_qpos(task.id, goal)
-    previous = env.distance()
+    previous, previous_reach = env.distance(), env.reach()
     _, reward, terminated, truncated, info = env.step(np.zeros(9, dtype=np.float32))
     assert info["is_success"] and terminated and not truncated
     assert info["task_id"] == task.id
-    assert reward == pytest.approx(previous - info["distance"] + 1.0)
+    assert reward == pytest.approx(previous - info["distance"] + previous_reach - info["reach"] + 1.0)
 
 
 def test_other_objects_do_not_count(env):
@@ -58,14 +58,24 @@ def test_other_objects_do_not_count(env):
     assert not info["is_success"] and not terminated
 
 
-def test_reward_is_progress_toward_the_goal(env):
+def test_reward_is_progress_of_the_object_and_of_the_gripper_toward_its_handle(env):
     env.reset(seed=3, options={"task_id": "slide_cabinet"})
     rng = np.random.default_rng(0)
-    previous = env.distance()
+    previous, previous_reach = env.distance(), env.reach()
+    moved = 0.0
     for _ in range(5):
         _, reward, *_, info = env.step(rng.uniform(-1, 1, 9).astype(np.float32))
-        assert reward == pytest.approx(previous - info["distance"])
-        previous = info["distance"]
+        assert reward == pytest.approx(previous - info["distance"] + previous_reach - info["reach"])
+        moved += abs(previous_reach - info["reach"])
+        previous, previous_reach = info["distance"], info["reach"]
+    assert moved > 0.01  # random joint velocities move the gripper, so the reach term is not idle
+
+
+def test_reach_is_the_gripper_distance_to_the_task_handle(env):
+    env.reset(seed=0, options={"task_id": "bottom_burner"})
+    data = env.unwrapped.kitchen.data
+    expected = np.linalg.norm(data.site("end_effector").xpos - data.site("knob2_site").xpos)
+    assert env.reach() == pytest.approx(expected) and 0.1 < env.reach() < 2.0
 
 
 def test_episode_limit():

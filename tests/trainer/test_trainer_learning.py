@@ -22,7 +22,6 @@ def test_oracle_ppo_beats_a_random_policy(tmp_path: Path) -> None:
         tasks=TASKS,
         total_steps=61_440,
         n_envs=8,
-        ppo={"n_minibatches": 32},  # rollouts of 4,096: more updates within the budget, Table 2 otherwise
         eval_every=0,
         eval_episodes=EPISODES,
         checkpoint_every=10**9,

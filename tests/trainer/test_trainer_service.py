@@ -104,7 +104,7 @@ def test_inclet_run_end_to_end(trainer: httpx.Client) -> None:
 
     run_dir = Path(state["run_dir"])
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["method"] == "inclet" and config["encoder_url"] and config["ppo"]["ent_coef"] == 0.1
+    assert config["method"] == "inclet" and config["encoder_url"] and config["ppo"]["ent_coef"] == 0.01
     environment = json.loads((run_dir / "environment.json").read_text())
     assert environment["packages"]["stable-baselines3"] and environment["git"]["revision"]
     assert environment["seed"] == 0 and environment["torch_threads"] == 1

@@ -14,18 +14,33 @@ from inclet.trainer.evaluation import wilson_interval
 from inclet.trainer.policy import InstructionFeatures
 
 
-def test_config_defaults_are_the_papers_table_2() -> None:
+def test_config_defaults_are_the_measured_ones() -> None:
     config = RunConfig(env="inclet/ClevrRobot-v0", total_steps=1000)
-    assert config.env == "clevr_robot"
+    assert config.env == "clevr_robot" and config.preset == "default"
     assert config.ppo.learning_rate == 3e-4
-    assert config.ppo.batch_size == 128
-    assert config.ppo.n_minibatches == 160
-    assert config.ppo.rollout_size == 20_480
-    assert config.ppo.ent_coef == 0.1
+    assert config.ppo.batch_size == 256 and config.ppo.n_minibatches == 8
+    assert config.ppo.rollout_size == 2_048 and config.n_steps * config.n_envs == 2_048
+    assert config.ppo.ent_coef == 0.01 and config.ppo.normalize_reward
+    assert not config.eval_deterministic
     assert config.ppo.pi_layers == config.ppo.vf_layers == [32, 64, 64]
     assert config.encoder.k == 16 and config.encoder.n == 5
     assert config.eval_episodes == 40
-    assert config.n_steps * config.n_envs == 20_480
+
+
+def test_the_paper_table2_preset_gives_table_2() -> None:
+    config = RunConfig(env="clevr_robot", total_steps=1000, preset="paper-table2")
+    assert config.preset == "paper-table2"
+    assert config.ppo.batch_size == 128 and config.ppo.n_minibatches == 160
+    assert config.ppo.rollout_size == 20_480 and config.n_steps * config.n_envs == 20_480
+    assert config.ppo.ent_coef == 0.1 and not config.ppo.normalize_reward
+    assert config.ppo.learning_rate == 3e-4 and config.ppo.pi_layers == [32, 64, 64]
+    # explicit values win over the preset, field by field
+    tuned = RunConfig(env="clevr_robot", total_steps=1000, preset="paper-table2", ppo={"ent_coef": 0.05})
+    assert tuned.ppo.ent_coef == 0.05 and tuned.ppo.n_minibatches == 160
+    # the saved config reloads to the same values
+    assert RunConfig.model_validate(config.model_dump(mode="json")) == config
+    with pytest.raises(ValidationError):
+        RunConfig(env="clevr_robot", total_steps=1000, preset="paper-table3")
 
 
 @pytest.mark.parametrize(

@@ -23,14 +23,25 @@ N_ROBOT_JOINTS = 9
 _ROBOT_QPOS = slice(0, N_ROBOT_JOINTS)
 _OBJECT_QPOS = slice(2 * N_ROBOT_JOINTS, 2 * N_ROBOT_JOINTS + 21)
 SUCCESS_BONUS = 1.0
+# Where the gripper must go to act on each task's object (sites of the gymnasium-robotics model; the bottom
+# burner is knob 2). Without this term a random arm almost never touches the burner, switch or cabinet, so the
+# object-only reward is zero nearly everywhere and PPO has nothing to climb (measured: bench/ppo_study.md).
+TASK_SITE = {
+    "bottom burner": "knob2_site",
+    "kettle": "kettle_site",
+    "light switch": "light_site",
+    "slide cabinet": "slide_site",
+}
 
 
 class FrankaKitchenEnv(gym.Env):
     """One of the four subtasks per episode; observation R^30 = robot qpos + object qpos, action R^9.
 
-    Reward is the decrease of the distance of the task's object to its goal posture, +1 on success
-    (distance < gymnasium-robotics' threshold, 0.3), which ends the episode. ``info`` has ``task_id``,
-    ``task_index``, ``goal``, ``instruction``, ``split``, ``is_success`` and ``distance``.
+    Reward is the decrease of the distance of the task's object to its goal posture plus, with weight
+    ``reach_weight``, the decrease of the gripper's distance to the object's handle (a potential-based term: it
+    guides exploration and leaves the optimal policy as it is), +1 on success (object distance < gymnasium-
+    robotics' threshold, 0.3), which ends the episode. ``info`` has ``task_id``, ``task_index``, ``goal``,
+    ``instruction``, ``split``, ``is_success``, ``distance`` and ``reach``.
     """
 
     metadata = {"render_modes": []}
@@ -40,6 +51,7 @@ class FrankaKitchenEnv(gym.Env):
         split: ins.Split = "train",
         tasks: Sequence[str] | None = None,
         max_steps: int = 280,
+        reach_weight: float = 1.0,
         **kitchen_kwargs: Any,
     ):
         if split not in ins.SPLITS:
@@ -47,6 +59,7 @@ class FrankaKitchenEnv(gym.Env):
         self.split = split
         self.tasks = ins.select_tasks(ins.FRANKA_KITCHEN, tasks)
         self.max_steps = max_steps
+        self.reach_weight = reach_weight
         # One inner env tracks every subtask, so switching task per episode needs no model rebuild; its own
         # termination and task bookkeeping are switched off and success is judged here for one task.
         self.kitchen = KitchenEnv(
@@ -64,6 +77,7 @@ class FrankaKitchenEnv(gym.Env):
         self._instruction: ins.Instruction = ins.instructions(ins.FRANKA_KITCHEN, "all", self._task.id)[0]
         self._steps = 0
         self._distance = 0.0
+        self._reach = 0.0
 
     # --- state ---------------------------------------------------------------------------------------
 
@@ -73,6 +87,11 @@ class FrankaKitchenEnv(gym.Env):
         qpos = self.kitchen.data.qpos[OBS_ELEMENT_INDICES[element]]
         return float(np.linalg.norm(qpos - OBS_ELEMENT_GOALS[element]))
 
+    def reach(self) -> float:
+        """Distance of the gripper (end-effector site) to the current task's handle site."""
+        data = self.kitchen.data
+        return float(np.linalg.norm(data.site("end_effector").xpos - data.site(TASK_SITE[self._task.goal[0]]).xpos))
+
     def set_object_qpos(self, task_id: str, qpos: Sequence[float]) -> None:
         """Put the object of ``task_id`` at joint positions ``qpos``, at rest. For tests and demos."""
         indices = OBS_ELEMENT_INDICES[ins.task(ins.FRANKA_KITCHEN, task_id).goal[0]]
@@ -81,9 +100,11 @@ class FrankaKitchenEnv(gym.Env):
         data.qvel[:] = 0.0
         mujoco.mj_forward(self.kitchen.model, data)
         self._distance = self.distance()
+        self._reach = self.reach()
 
     def _info(self, distance: float) -> dict[str, Any]:
-        return {**ins.episode_info(self._task, self._instruction, distance < BONUS_THRESH), "distance": distance}
+        success = distance < BONUS_THRESH
+        return {**ins.episode_info(self._task, self._instruction, success), "distance": distance, "reach": self._reach}
 
     @staticmethod
     def _flatten(obs: dict[str, Any]) -> np.ndarray:
@@ -103,14 +124,15 @@ class FrankaKitchenEnv(gym.Env):
         obs, _ = self.kitchen.reset(seed=seed)
         self._steps = 0
         self._distance = self.distance()
+        self._reach = self.reach()
         return self._flatten(obs), self._info(self._distance)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         obs, _, _, _, _ = self.kitchen.step(action)
         self._steps += 1
-        distance = self.distance()
-        reward = self._distance - distance
-        self._distance = distance
+        distance, reach = self.distance(), self.reach()
+        reward = (self._distance - distance) + self.reach_weight * (self._reach - reach)
+        self._distance, self._reach = distance, reach
         success = distance < BONUS_THRESH
         if success:
             reward += SUCCESS_BONUS

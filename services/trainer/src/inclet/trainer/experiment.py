@@ -235,8 +235,11 @@ def results_markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_figure3(results: dict[str, Any], path: Path) -> None:
-    """The paper's Figure 3 layout: train and test panels, success vs steps, mean over seeds +- std shaded."""
+def plot_figure3(results: dict[str, Any], path: Path) -> dict[str, list[str]]:
+    """The paper's Figure 3 layout: train and test panels, success vs steps, mean over seeds +- std shaded.
+
+    Returns each panel's title with the labels of its lines.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -262,4 +265,6 @@ def plot_figure3(results: dict[str, Any], path: Path) -> None:
     fig.suptitle(f"{results['experiment']['env']}: success rate, mean +- std over seeds")
     fig.tight_layout()
     fig.savefig(path)
+    panels = {ax.get_title(): [line.get_label() for line in ax.get_lines()] for ax in axes}
     plt.close(fig)
+    return panels

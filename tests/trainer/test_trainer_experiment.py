@@ -1,0 +1,100 @@
+"""`inclet-trainer experiment` end to end on a tiny budget: real runs, a real encoder (tiny model), the files."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from inclet.envs import instructions as ins
+from inclet.trainer.experiment import Experiment, plot_figure3
+
+BIN = Path(sys.executable).parent
+SMALL = [
+    "--set", "n_envs=2", "--set", "ppo.batch_size=64", "--set", "ppo.n_minibatches=8", "--set", "vec_env=dummy",
+    "--set", "eval_every=512", "--set", "eval_episodes=4", "--set", "checkpoint_every=512",
+]  # fmt: skip
+GRID = ["--methods", "oracle,inclet", "--seeds", "0,1", "--steps", "1024"]
+RUNS = ["oracle-s0", "oracle-s1", "inclet-s0", "inclet-s1"]
+
+
+def experiment(*args: str, runs_dir: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "INCLET_TRAINER_RUNS_DIR": str(runs_dir)}
+    command = [str(BIN / "inclet-trainer"), "experiment", *args]
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+
+
+def status(out: Path, run: str) -> dict:
+    return json.loads((out / "runs" / run / "status.json").read_text())
+
+
+def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_encoder_url: str) -> None:
+    out = tmp_path / "exp"
+    first = experiment("--out", str(out), *GRID, "--encoder-url", tiny_encoder_url, *SMALL, runs_dir=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    for name in ("experiment.json", "results.json", "results.md", "figure3.png", "vectors/inclet.json"):
+        assert (out / name).exists(), name
+    assert not (out / "vectors" / "oracle.json").exists()  # local methods need no encoder
+    assert (out / "figure3.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in (out / "runs").iterdir()) == sorted(RUNS)
+    assert all(status(out, run)["status"] == "SUCCEEDED" for run in RUNS)
+
+    # The inclet vectors were fetched once, for both seeds: every CLEVR instruction, k=16 each.
+    table = json.loads((out / "vectors" / "inclet.json").read_text())
+    assert set(table) == set(ins.instruction_texts("clevr_robot")) and {len(v) for v in table.values()} == {16}
+    for run in ("inclet-s0", "inclet-s1"):
+        config = json.loads((out / "runs" / run / "config.json").read_text())
+        assert Path(config["vector_table"]) == (out / "vectors" / "inclet.json").resolve()
+        log = (out / "runs" / run / "train.log").read_text()
+        assert "loaded 144 vectors" in log and "fetched" not in log  # no encoder call of its own
+
+    results = json.loads((out / "results.json").read_text())
+    assert [(r["method"], r["seed"]) for r in results["runs"]] == [
+        ("oracle", 0), ("oracle", 1), ("inclet", 0), ("inclet", 1)
+    ]  # fmt: skip
+    assert all([e["steps"] for e in r["evaluations"]] == [0, 512, 1024] for r in results["runs"])
+    for method in ("oracle", "inclet"):
+        entry = results["methods"][method]
+        assert entry["seeds"] == [0, 1] and [p["steps"] for p in entry["curve"]] == [0, 512, 1024]
+        for split in ("train", "test"):
+            final = entry["final"][split]
+            assert final["n"] == 2 and 0 <= final["mean"] <= 1 and final["std"] >= 0 and final["ci95"] >= 0
+            seeds = [r["evaluations"][-1][split]["success_rate"] for r in results["runs"] if r["method"] == method]
+            assert abs(final["mean"] - sum(seeds) / 2) < 1e-9
+    markdown = (out / "results.md").read_text()
+    assert "| oracle | 2/2 | 1,024 |" in markdown and "| inclet | 2/2 | 1,024 |" in markdown
+
+    panels = plot_figure3(results, tmp_path / "again.png")
+    assert list(panels) == ["train instructions", "test instructions (unseen)"]
+    assert all(labels == ["oracle (n=2)", "inclet (n=2)"] for labels in panels.values())
+
+    # Same folder again: nothing is trained twice.
+    models = {run: (out / "runs" / run / "model.zip").stat().st_mtime_ns for run in RUNS}
+    again = experiment("--out", str(out), runs_dir=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "4 of 4 runs already succeeded" in again.stdout
+    assert models == {run: (out / "runs" / run / "model.zip").stat().st_mtime_ns for run in RUNS}
+
+    # A run that failed half-way resumes from its checkpoint; the others stay as they are.
+    store = Experiment(out).store
+    store.update("oracle-s1", status="FAILED", error="killed")
+    (out / "runs" / "oracle-s1" / "model.zip").unlink()
+    for stale in (out / "runs" / "oracle-s1" / "checkpoints").glob("ppo_1024*"):
+        stale.unlink()
+    resumed = experiment("--out", str(out), *GRID, *SMALL, runs_dir=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "3 of 4 runs already succeeded; running the other 1" in resumed.stdout
+    assert status(out, "oracle-s1")["status"] == "SUCCEEDED"
+    assert "resuming from ppo_512.zip (512 steps)" in (out / "runs" / "oracle-s1" / "train.log").read_text()
+    assert models["oracle-s0"] == (out / "runs" / "oracle-s0" / "model.zip").stat().st_mtime_ns
+
+
+def test_experiment_refuses_another_grid_in_the_same_folder(tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    first = experiment("--out", str(out), "--methods", "oracle", "--seeds", "0", "--steps", "512", *SMALL,
+                       runs_dir=tmp_path)  # fmt: skip
+    assert first.returncode == 0, first.stderr[-3000:]
+    other = experiment("--out", str(out), "--methods", "onehot", "--seeds", "0", "--steps", "512", runs_dir=tmp_path)
+    assert other.returncode == 2 and "holds another experiment" in other.stderr
+    bad = experiment("--out", str(tmp_path / "bad"), "--methods", "gpt", "--steps", "512", runs_dir=tmp_path)
+    assert bad.returncode == 2 and "gpt" in bad.stderr and "Traceback" not in bad.stderr
