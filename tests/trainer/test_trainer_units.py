@@ -17,7 +17,7 @@ from inclet.trainer.policy import InstructionFeatures
 def test_config_defaults_are_the_measured_ones() -> None:
     config = RunConfig(env="inclet/ClevrRobot-v0", total_steps=1000)
     assert config.env == "clevr_robot" and config.preset == "default"
-    assert config.ppo.learning_rate == 3e-4
+    assert config.ppo.learning_rate == 1e-3
     assert config.ppo.batch_size == 256 and config.ppo.n_minibatches == 8
     assert config.ppo.rollout_size == 2_048 and config.n_steps * config.n_envs == 2_048
     assert config.ppo.ent_coef == 0.01 and config.ppo.normalize_reward

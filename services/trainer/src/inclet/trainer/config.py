@@ -1,9 +1,10 @@
 """The run configuration: what to train and how.
 
 The PPO defaults are the ones measured to learn CLEVR-Robot at the paper's pace on this project's environment
-(`bench/ppo_study.md`): rollouts of 2,048 (16 envs x 128 steps), minibatch 256, 10 epochs, entropy 0.01, returns
-normalised (VecNormalize, rewards only) and stochastic evaluation. The paper's Table 2 values (rollout 20,480,
-minibatch 128, entropy 0.1, raw rewards) stay one name away: `preset="paper-table2"`.
+(`bench/ppo_study.md`): learning rate 1e-3, rollouts of 2,048 (16 envs x 128 steps), minibatch 256, 10 epochs,
+entropy 0.01, returns normalised (VecNormalize, rewards only) and stochastic evaluation. The paper's Table 2
+values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards) stay one name away:
+`preset="paper-table2"`.
 """
 
 from typing import Any, Literal
@@ -33,7 +34,9 @@ class PPOConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    learning_rate: float = Field(3e-4, gt=0, description="Adam step size (policy and value share it, Table 2).")
+    learning_rate: float = Field(
+        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4; 1e-3 learned ~2x faster here)."
+    )
     batch_size: int = Field(256, ge=2, description="Minibatch size (Table 2: 128).")
     n_minibatches: int = Field(
         8, ge=1, description="Minibatches per epoch; rollout = batch_size * this (Table 2: 160, a 20,480 rollout)."
@@ -76,7 +79,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # paper's code evaluates with sampled actions, as the default does.
     "paper-table2": {
         "n_envs": 16,
-        "ppo": {"batch_size": 128, "n_minibatches": 160, "ent_coef": 0.1, "normalize_reward": False},
+        "ppo": {
+            "learning_rate": 3e-4,
+            "batch_size": 128,
+            "n_minibatches": 160,
+            "ent_coef": 0.1,
+            "normalize_reward": False,
+        },
     },
 }
 PresetName = Literal["default", "paper-table2"]
