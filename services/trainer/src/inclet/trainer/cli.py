@@ -3,6 +3,7 @@
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     settings = load_settings(TrainerSettings)
+    if args.command != "serve":
+        # A SIGTERM unwinds the job like an error would, so an encoder it started is stopped too.
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     if getattr(args, "runs_dir", None):
         settings.runs_dir = args.runs_dir
     if args.command == "serve":

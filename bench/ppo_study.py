@@ -1,0 +1,153 @@
+"""PPO study on CLEVR-Robot with the oracle task vector: which settings learn at the paper's pace.
+
+Each variant trains plain SB3 PPO in one process (DummyVecEnv, one torch thread) on the project's env, policy
+features and oracle vectors, and every `--eval-every` steps scores 48 episodes with sampled actions and the same
+48 with greedy ones (the two evaluation modes), plus the success of the last 100 training episodes. One JSON line
+per evaluation goes to `--out`; a markdown table of success at each step is printed at the end.
+
+    .venv/bin/python bench/ppo_study.py --variants default,paper-table2 --seeds 0,1 --steps 300000
+
+Variants are override sets on top of the trainer's defaults (`inclet.trainer.config`); see `VARIANTS`.
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+import inclet.envs  # noqa: F401
+from inclet.envs import instructions as ins
+from inclet.trainer.conditioning import InstructionConditioned, OracleVectors
+from inclet.trainer.config import RunConfig
+from inclet.trainer.evaluation import evaluate_split
+from inclet.trainer.policy import InstructionFeatures
+
+TALAR = {"n_envs": 2, "ppo": {"learning_rate": 3e-4, "batch_size": 512, "n_minibatches": 2, "ent_coef": 0.0}}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper-table2": {"preset": "paper-table2"},
+    "talar-code": TALAR,  # the TALAR code's settings: 2 envs x 512, minibatch 512, no entropy bonus
+    "lr-3e-4": {"ppo": {"learning_rate": 3e-4}},  # the defaults at Table 2's learning rate
+    "lr-3e-4-ent-0.1": {"ppo": {"learning_rate": 3e-4, "ent_coef": 0.1}},
+    "lr-3e-4-raw-rewards": {"ppo": {"learning_rate": 3e-4, "normalize_reward": False}},
+    "raw-rewards": {"ppo": {"normalize_reward": False}},
+}
+EPISODES = 48  # 6 per goal
+
+
+def train_variant(name: str, seed: int, steps: int, eval_every: int, out: Path) -> list[dict[str, Any]]:
+    config = RunConfig.model_validate(
+        {"env": "clevr_robot", "method": "oracle", "total_steps": steps, "seed": seed, **VARIANTS[name]}
+    )
+    torch.set_num_threads(1)
+    vectors = OracleVectors("clevr_robot")
+    p = config.ppo
+
+    def make(split: str = "train") -> gym.Env:
+        return InstructionConditioned(gym.make(config.gym_id, split=split), vectors)
+
+    env = DummyVecEnv([lambda: Monitor(make())] * config.n_envs)
+    env.seed(seed)
+    if p.normalize_reward:
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=p.gamma)
+    model = PPO(
+        "MlpPolicy", env, learning_rate=p.learning_rate, n_steps=config.n_steps, batch_size=p.batch_size,
+        n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range, ent_coef=p.ent_coef,
+        vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm, seed=seed, device="cpu",
+        policy_kwargs={
+            "features_extractor_class": InstructionFeatures, "features_extractor_kwargs": {"state_dim": 10},
+            "share_features_extractor": False, "net_arch": {"pi": p.pi_layers, "vf": p.vf_layers},
+            "activation_fn": torch.nn.Tanh,
+        },
+    )  # fmt: skip
+    task_ids = [t.id for t in ins.tasks("clevr_robot")]
+    records: list[dict[str, Any]] = []
+    start = time.perf_counter()
+
+    def evaluate(steps: int) -> None:
+        scores = {
+            mode: evaluate_split(model, make, "train", task_ids, EPISODES, seed=10**6, deterministic=mode == "greedy")
+            for mode in ("sampled", "greedy")
+        }
+        recent = model.ep_success_buffer
+        record = {
+            "variant": name, "seed": seed, "steps": steps,
+            "sampled": scores["sampled"]["success_rate"], "greedy": scores["greedy"]["success_rate"],
+            "training_episodes": float(np.mean(recent)) if recent else None,
+            "wall_s": round(time.perf_counter() - start, 1),
+        }  # fmt: skip
+        records.append(record)
+        with out.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        print(json.dumps(record), flush=True)
+
+    class Every(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.next = 0
+
+        def _on_rollout_start(self) -> None:
+            if self.num_timesteps >= self.next:
+                self.next += eval_every
+                evaluate(self.num_timesteps)
+
+        def _on_step(self) -> bool:
+            return True
+
+    model.learn(steps, callback=Every())
+    evaluate(model.num_timesteps)
+    return records
+
+
+def table(records: list[dict[str, Any]], eval_every: int) -> str:
+    """Success per variant (mean over seeds, sampled / greedy) at each evaluation step, binned to eval_every."""
+    rows: dict[str, dict[int, list[dict[str, Any]]]] = {}
+    for r in records:
+        rows.setdefault(r["variant"], {}).setdefault(round(r["steps"] / eval_every) * eval_every, []).append(r)
+    steps = sorted({s for by in rows.values() for s in by})
+    header = "| variant | seeds | " + " | ".join(f"{s // 1000}k" for s in steps) + " |"
+    lines = [header, "|---|---|" + "---|" * len(steps)]
+    for variant, by in rows.items():
+        cells = []
+        for s in steps:
+            group = by.get(s, [])
+            cells.append(
+                f"{np.mean([g['sampled'] for g in group]):.2f} / {np.mean([g['greedy'] for g in group]):.2f}"
+                if group
+                else "-"
+            )
+        seeds = len({g["seed"] for group in by.values() for g in group})
+        lines.append(f"| {variant} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", default="default,paper-table2", help=f"Comma-separated, of {list(VARIANTS)}.")
+    parser.add_argument("--seeds", default="0,1")
+    parser.add_argument("--steps", type=int, default=300_000)
+    parser.add_argument("--eval-every", type=int, default=50_000)
+    parser.add_argument("--out", type=Path, default=Path("ppo_study.jsonl"))
+    args = parser.parse_args()
+    unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; known: {list(VARIANTS)}")
+    records = []
+    for variant in args.variants.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            records += train_variant(variant, seed, args.steps, args.eval_every, args.out)
+    print("\nsuccess on train instructions, sampled / greedy actions, mean over seeds\n")
+    print(table(records, args.eval_every))
+
+
+if __name__ == "__main__":
+    main()
