@@ -199,16 +199,14 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
 
     if args.preset:
         overrides = {**overrides, "preset": args.preset}
-    grid_given = bool(args.env or args.methods or args.seeds or args.steps or overrides)
-    env = args.env or "clevr_robot"
-    grid: dict[str, Any] = {"env": env, "overrides": overrides}
-    grid["total_steps"] = args.steps or PAPER_STEPS[env]
-    if args.methods:
-        grid["methods"] = args.methods
-    if args.seeds:
-        grid["seeds"] = args.seeds
+    given = {"env": args.env, "methods": args.methods, "seeds": args.seeds, "total_steps": args.steps}
+    grid: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
+    if overrides:
+        grid["overrides"] = overrides
     try:
-        resuming = (args.out / "experiment.json").exists() and not grid_given
+        resuming = (args.out / "experiment.json").exists() and not grid
+        if not resuming:
+            grid.setdefault("total_steps", PAPER_STEPS.get(grid.get("env", "clevr_robot"), PAPER_STEPS["clevr_robot"]))
         experiment = Experiment(args.out, None if resuming else ExperimentSpec.model_validate(grid))
     except (ValueError, ExperimentMismatch) as exc:
         print(f"experiment: {exc}", file=sys.stderr)
