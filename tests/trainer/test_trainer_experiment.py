@@ -98,3 +98,15 @@ def test_experiment_refuses_another_grid_in_the_same_folder(tmp_path: Path) -> N
     assert other.returncode == 2 and "holds another experiment" in other.stderr
     bad = experiment("--out", str(tmp_path / "bad"), "--methods", "gpt", "--steps", "512", runs_dir=tmp_path)
     assert bad.returncode == 2 and "gpt" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_experiment_runs_on_franka_kitchen(tmp_path: Path) -> None:
+    out = tmp_path / "kitchen"
+    done = experiment("--out", str(out), "--env", "franka_kitchen", "--methods", "oracle", "--seeds", "0",
+                      "--steps", "512", *SMALL, runs_dir=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["experiment"]["env"] == "franka_kitchen"
+    config = json.loads((out / "runs" / "oracle-s0" / "config.json").read_text())
+    assert config["env"] == "franka_kitchen" and status(out, "oracle-s0")["status"] == "SUCCEEDED"
+    assert [p["steps"] for p in results["methods"]["oracle"]["curve"]] == [0, 512]
