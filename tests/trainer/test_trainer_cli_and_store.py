@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from inclet.trainer.config import RunConfig
-from inclet.trainer.report import write_report
+from inclet.trainer.report import Reference, write_report
 from inclet.trainer.runs import RunManager, RunStore
 
 BIN = Path(sys.executable).parent
@@ -38,9 +38,15 @@ def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
     steps = [e["steps"] for e in json.loads((run_dir / "evaluations.json").read_text())]
     assert steps == [0, 512, 1024, 1536, 2048]
 
-    report = write_report(run_dir, extra={"note": "test"}).read_text()
+    ceiling = Reference("oracle (same defaults)", "inclet-trainer experiment ...", "2026-12-13", 2,
+                        {1_000: (0.5, 0.25), 300_000: (0.9, 0.95)})  # fmt: skip
+    report = write_report(run_dir, extra={"note": "test"}, reference=ceiling).read_text()
     assert "| train instructions (seen) |" in report and "| test instructions (unseen) |" in report
     assert "| 2048 |" in report and "- note: test" in report
+    final = json.loads((run_dir / "final_evaluation.json").read_text())
+    this_run = f"| oracle (this run) | 2,048 | {100 * final['train']['success_rate']:.1f}% |"
+    assert this_run in report and "| oracle (same defaults) | 1,000 | 50.0% | 25.0% |" in report  # nearest step
+    assert "mean of 2 seeds, measured 2026-12-13 with `inclet-trainer experiment ...`" in report
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from inclet.shared.client import EncoderError
 from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
 from inclet.trainer.main import encoder_options
-from inclet.trainer.report import write_report
+from inclet.trainer.report import Reference, write_report
 from inclet.trainer.runs import RunStore, execute_run, request_stop
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import Hooks, read_json
@@ -31,6 +31,17 @@ MAIN_ENCODER_DEFAULTS = {
     "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
     "INCLET_ENCODER_OVERSAMPLE": "0",
 }
+
+
+# What the oracle (the ground-truth one-hot goal as task vector) reaches with the same defaults: the ceiling the
+# main job's policy is shown beside. Mean over seeds at each evaluation step; the report takes the nearest.
+ORACLE_REFERENCE = Reference(
+    label="oracle (same defaults)",
+    command="inclet-trainer experiment --methods oracle,inclet,onehot --seeds 0,1 --steps 500000",
+    date="2026-12-13",
+    seeds=2,
+    success={301_056: (0.90, 0.95), 501_760: (1.0, 1.0)},
+)
 
 
 class ProgressBar(Hooks):
@@ -270,6 +281,7 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
             "time training and evaluating": f"{train_s:.0f} s",
             "total time": f"{time.perf_counter() - started:.0f} s",
         },
+        reference=ORACLE_REFERENCE,
     )
     print(f"report: {report.resolve()}")
     return 0

@@ -1,5 +1,6 @@
 """The run report: a markdown summary of the final evaluation and a learning-curve PNG (success vs steps)."""
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -9,6 +10,22 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
 from inclet.trainer.training import RunPaths, read_json  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Success another policy reached (measured once, stated with its command and date), shown beside a run's."""
+
+    label: str
+    command: str
+    date: str
+    seeds: int
+    success: dict[int, tuple[float, float]]  # evaluation step -> (train, test) mean success over seeds
+
+    def nearest(self, steps: int) -> tuple[int, tuple[float, float]]:
+        step = min(self.success, key=lambda s: abs(s - steps))
+        return step, self.success[step]
+
 
 SPLIT_LABEL = {"train": "train instructions (seen)", "test": "test instructions (unseen)"}
 
@@ -41,8 +58,11 @@ def _pct(result: dict[str, Any]) -> str:
     return f"{100 * result['success_rate']:.1f}% [{100 * result['ci_low']:.1f}, {100 * result['ci_high']:.1f}]"
 
 
-def write_report(run_dir: Path, extra: dict[str, str] | None = None) -> Path:
-    """`report.md` and `learning_curve.png` in `run_dir`, from its config and evaluations."""
+def write_report(run_dir: Path, extra: dict[str, str] | None = None, reference: Reference | None = None) -> Path:
+    """`report.md` and `learning_curve.png` in `run_dir`, from its config and evaluations.
+
+    With `reference`, a table puts the run's final success beside the reference's at the nearest budget.
+    """
     paths = RunPaths(run_dir)
     config = read_json(paths.config)
     records = read_json(paths.evaluations, [])
@@ -72,6 +92,21 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None) -> Path:
             "|---|---|---|",
         ]
         lines += [f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in ("train", "test")]
+        if reference is not None:
+            step, (train, test) = reference.nearest(final["steps"])
+            lines += [
+                "",
+                "### Beside the ceiling",
+                "",
+                "| policy | steps | train success | test success |",
+                "|---|---|---|---|",
+                f"| {config['method']} (this run) | {final['steps']:,} | {100 * final['train']['success_rate']:.1f}% "
+                f"| {100 * final['test']['success_rate']:.1f}% |",
+                f"| {reference.label} | {step:,} | {100 * train:.1f}% | {100 * test:.1f}% |",
+                "",
+                f"The {reference.label} row is the mean of {reference.seeds} seeds, measured {reference.date} with "
+                f"`{reference.command}`.",
+            ]
         lines += ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
         for task_id, result in final["train"]["per_task"].items():
             test = final["test"]["per_task"].get(task_id)
