@@ -113,3 +113,23 @@ def test_unknown_names_raise():
         ins.instructions("clevr_robot", "validation")
     with pytest.raises(KeyError):
         ins.select_tasks("franka_kitchen", ["microwave"])
+
+
+@pytest.mark.parametrize(("env", "per_task"), [("clevr_robot", 4), ("franka_kitchen", 8)])
+def test_novel_phrasings_cover_every_task_and_are_disjoint_from_the_splits(env, per_task):
+    novel = ins.novel_phrasings(env)
+    counts = {t.id: sum(s.task_id == t.id for s in novel) for t in ins.tasks(env)}
+    assert set(counts.values()) == {per_task}
+    assert all(s.split == "novel" and ins.task(env, s.task_id).index == s.task_index for s in novel)
+    texts = [s.text.lower().rstrip(".?!") for s in novel]
+    assert len(set(texts)) == len(texts)
+    paper = {t.lower().rstrip(".?!") for t in ins.instruction_texts(env)}
+    assert not set(texts) & paper
+    with pytest.raises(ValueError):
+        ins.novel_phrasings("atari")
+
+
+def test_novel_clevr_phrasings_name_their_goal():
+    for s in ins.novel_phrasings("clevr_robot"):
+        first, relation, second = ins.task("clevr_robot", s.task_id).goal
+        assert f"the {first} ball " in s.text and s.text.endswith(f" {relation} the {second} ball")

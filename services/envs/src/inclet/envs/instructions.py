@@ -109,6 +109,25 @@ def instructions(env: str, split: Split = "all", task_id: str | None = None) -> 
     ]
 
 
+@cache
+def novel_phrasings(env: str) -> tuple[Instruction, ...]:
+    """Phrasings of every task of ``env`` written for this project, outside the paper's splits (``split`` is
+    ``"novel"``): an evaluation set for task representations, never used for training."""
+    if env not in ENVS:
+        raise ValueError(f"unknown env {env!r}; expected one of {ENVS}")
+    text = resources.files("inclet.envs").joinpath("data", "novel_phrasings.json").read_text(encoding="utf-8")
+    data = json.loads(text)[env]
+    out: list[Instruction] = []
+    for t in tasks(env):
+        if env == CLEVR_ROBOT:
+            first, relation, second = t.goal
+            texts = [tpl.format(first=first, relation=relation, second=second) for tpl in data["templates"]]
+        else:
+            texts = data[t.id]
+        out.extend(Instruction(text, t.id, t.index, "novel") for text in texts)
+    return tuple(out)
+
+
 def instruction_texts(env: str) -> list[str]:
     """Every distinct instruction string of ``env``, in the stable order of ``instructions(env, "all")``."""
     return list(dict.fromkeys(s.text for s in _catalogue(env)[1]))
