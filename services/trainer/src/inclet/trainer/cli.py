@@ -92,6 +92,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="Override a run-config field of every run (JSON values).",
     )  # fmt: skip
 
+    vectors = commands.add_parser(
+        "evaluate-vectors", help="Offline quality of an encoder's task vectors: 1-NN, centroid, silhouette, PCA."
+    )
+    vectors.add_argument("--out", type=Path, required=True, help="Folder for results.{json,md}, PCA figures, demos.")
+    vectors.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
+    vectors.add_argument("--envs", type=_csv(str), default=["clevr_robot", "franka_kitchen"], help="Comma-separated.")
+    vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: sentence,llm,llm-rp,inclet).")
+    vectors.add_argument(
+        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE",
+        help="An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).",
+    )  # fmt: skip
+
     main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (~15 min).")
     main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
     main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
@@ -114,6 +126,10 @@ def main(argv: list[str] | None = None) -> None:
         from inclet.trainer.jobs import train_command
 
         sys.exit(train_command(settings, args, _overrides(args.overrides)))
+    elif args.command == "evaluate-vectors":
+        from inclet.trainer.jobs import evaluate_vectors_command
+
+        sys.exit(evaluate_vectors_command(settings, args, _overrides(args.overrides)))
     elif args.command == "experiment":
         from inclet.trainer.jobs import experiment_command
 

@@ -238,6 +238,39 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     return 1 if failed else 0
 
 
+def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace, options: dict[str, Any]) -> int:
+    """`inclet-trainer evaluate-vectors`: encode every instruction set, score and draw; exit 1 on encoder errors."""
+    from pydantic import ValidationError
+
+    from inclet.envs import instructions as ins
+    from inclet.shared.client import EncoderClient
+    from inclet.shared.schemas import EncodeRequest
+    from inclet.trainer.representations import DEFAULT_METHODS, evaluate
+
+    methods = args.methods or DEFAULT_METHODS
+    try:
+        for method in methods:
+            EncodeRequest(instruction="check", method=method, **options)
+        bad_envs = [e for e in args.envs if e not in ins.ENVS]
+        if bad_envs:
+            raise ValueError(f"unknown envs {bad_envs}; expected some of {list(ins.ENVS)}")
+    except (ValidationError, ValueError, TypeError) as exc:
+        print(f"evaluate-vectors: {exc}", file=sys.stderr)
+        return 2
+    url = args.encoder_url or settings.encoder_url
+    token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
+    try:
+        with EncoderClient(
+            url, token=token, deadline_s=settings.encoder_deadline_s, timeout_s=settings.encoder_timeout_s
+        ) as client:
+            results = evaluate(client, args.envs, methods, options, args.out)
+    except EncoderError as exc:
+        print(f"the encoder failed: {exc}", file=sys.stderr)
+        return 1
+    print(f"{results['model']}: {args.out / 'results.md'}")
+    return 0
+
+
 def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """Encoder up -> vectors -> PPO on CLEVR-Robot -> evaluation on train and test instructions -> report."""
     started = time.perf_counter()

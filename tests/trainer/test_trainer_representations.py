@@ -1,0 +1,66 @@
+"""Offline task-vector quality: the scores on known vectors, and `inclet-trainer evaluate-vectors` end to end
+against a real encoder (tiny model) with the real Redis."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inclet.envs import instructions as ins
+from inclet.trainer.representations import centroid_accuracy, one_nn_accuracy, silhouette
+
+BIN = Path(sys.executable).parent
+
+
+def test_scores_on_separated_and_on_swapped_clusters() -> None:
+    rng = np.random.default_rng(0)
+    centres = np.eye(4) * 10
+    y = np.repeat(np.arange(4), 5)
+    train = centres[y] + rng.normal(0, 0.5, (20, 4))
+    test = centres[y] + rng.normal(0, 0.5, (20, 4))
+    assert one_nn_accuracy(train, y, test, y) == 1.0
+    assert centroid_accuracy(train, y, test, y) == 1.0
+    assert silhouette(train, y) > 0.8
+    swapped = (y + 1) % 4  # every test vector sits in another task's cluster
+    assert one_nn_accuracy(train, y, test, swapped) == 0.0 and centroid_accuracy(train, y, test, swapped) == 0.0
+    noise = rng.normal(0, 1, (20, 4))
+    assert -0.3 < silhouette(noise, y) < 0.3
+
+
+def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> None:
+    out = tmp_path / "quality"
+    command = [str(BIN / "inclet-trainer"), "evaluate-vectors", "--out", str(out), "--encoder-url", tiny_encoder_url,
+               "--envs", "franka_kitchen", "--methods", "llm-rp,inclet", "--set", "n=2"]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, env=dict(os.environ))
+    assert done.returncode == 0, done.stderr[-3000:]
+    for name in ("results.json", "results.md", "demos.md", "pca_franka_kitchen.png"):
+        assert (out / name).exists(), name
+    results = json.loads((out / "results.json").read_text())
+    kitchen = results["envs"]["franka_kitchen"]
+    assert kitchen["sizes"] == {"train": 40, "test": 20, "novel": len(ins.novel_phrasings("franka_kitchen"))}
+    assert kitchen["chance"] == 0.25 and results["options"] == {"n": 2}
+    for method in ("llm-rp", "inclet"):
+        row = kitchen["methods"][method]
+        assert row["dim"] == 16
+        for scaling in ("raw", "standardised"):
+            values = row[scaling]
+            assert all(0.0 <= values[k] <= 1.0 for k in ("1nn_test", "1nn_novel", "centroid_test", "centroid_novel"))
+            assert -1.0 <= values["silhouette"] <= 1.0
+    assert kitchen["pca_colours"] == {"llm-rp": 4, "inclet": 4}  # one colour per task in each panel
+    assert 0.0 <= kitchen["methods"]["inclet"]["parse_rate"] <= 1.0 and "parse_rate" not in kitchen["methods"]["llm-rp"]
+    markdown = (out / "results.md").read_text()
+    assert "| inclet | 16 | standardised |" in markdown and "| llm-rp | 16 | raw |" in markdown
+    assert "## franka_kitchen, inclet" in (out / "demos.md").read_text()
+
+
+@pytest.mark.parametrize(("args", "message"), [(["--methods", "gpt"], "method"), (["--envs", "atari"], "atari"),
+                                               (["--set", "n=0"], "n")])  # fmt: skip
+def test_evaluate_vectors_rejects_bad_options(tmp_path: Path, args: list[str], message: str) -> None:
+    command = [str(BIN / "inclet-trainer"), "evaluate-vectors", "--out", str(tmp_path / "q"),
+               "--encoder-url", "http://127.0.0.1:9", *args]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
