@@ -37,10 +37,16 @@ MAIN_ENCODER_DEFAULTS = {
 # main job's policy is shown beside. Mean over seeds at each evaluation step; the report takes the nearest.
 ORACLE_REFERENCE = Reference(
     label="oracle (same defaults)",
-    command="inclet-trainer experiment --methods oracle,inclet,onehot --seeds 0,1 --steps 500000",
+    command="inclet-trainer experiment --methods oracle,inclet --seeds 0,1 --steps 500000",
     date="2026-12-13",
     seeds=2,
-    success={301_056: (0.90, 0.95), 501_760: (1.0, 1.0)},
+    success={
+        100_352: (0.4625, 0.5),
+        200_704: (0.825, 0.775),
+        301_056: (0.8625, 0.925),
+        401_408: (0.8875, 0.875),
+        501_760: (1.0, 1.0),
+    },
 )
 
 
