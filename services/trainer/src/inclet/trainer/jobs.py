@@ -23,13 +23,16 @@ from inclet.trainer.runs import RunStore, execute_run, request_stop
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import Hooks, read_json
 
-# The embedded encoder of the main job: SmolLM2 decodes ~100 tokens/s in total on 2 cores, so imagining 5 demos
-# for each of the 144 instructions is most of the budget. Shorter demos and no re-sampling of a demo that does not
-# parse (its raw text is used, as the encoder allows) keep it to minutes; set these variables to change them.
+# The embedded encoder of the main job and of experiments: SmolLM2 decodes ~100 tokens/s in total on 2 cores, so
+# imagining 5 demos for each of the 144 instructions is most of the budget (620 s of an 18-minute main job, measured
+# 2026-12-13). Shorter demos, no re-sampling of a demo that does not parse (its raw text is used, as the encoder
+# allows) and decoding a request's instructions in shared batches (2-3x faster in bulk; a vector may then depend
+# slightly on its batch-mates) keep it to minutes; set these variables to change them.
 MAIN_ENCODER_DEFAULTS = {
     "INCLET_ENCODER_MAX_NEW_TOKENS": "48",
     "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
     "INCLET_ENCODER_OVERSAMPLE": "0",
+    "INCLET_ENCODER_SHARE_BATCHES": "true",
 }
 
 
