@@ -12,8 +12,8 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.config import PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget: about 15 minutes on 2 cores, SmolLM2 encoding included (measured on a 2-core machine:
-# encoding the 144 instructions 6-8 minutes, then about 6 minutes per 307,200 steps of training and evaluation).
+# The main job's budget: well inside 15 minutes on 2 cores, SmolLM2 encoding included (measured 2026-12-13: 550 s in
+# all; encoding the 144 instructions 175 s, then 346 s for 307,200 steps of training and evaluation).
 MAIN_STEPS = 307_200
 MAIN_EVAL_EVERY = 61_440
 

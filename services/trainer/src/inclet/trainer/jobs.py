@@ -24,10 +24,11 @@ from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import Hooks, read_json
 
 # The embedded encoder of the main job and of experiments: SmolLM2 decodes ~100 tokens/s in total on 2 cores, so
-# imagining 5 demos for each of the 144 instructions is most of the budget (620 s of an 18-minute main job, measured
-# 2026-12-13). Shorter demos, no re-sampling of a demo that does not parse (its raw text is used, as the encoder
-# allows) and decoding a request's instructions in shared batches (2-3x faster in bulk; a vector may then depend
-# slightly on its batch-mates) keep it to minutes; set these variables to change them.
+# imagining 5 demos for each of the 144 instructions is most of the budget (measured 2026-12-13: 620 s of a
+# 1,092 s main job without shared batches, 175 s of 550 s with them). Shorter demos, no re-sampling of a demo
+# that does not parse (its raw text is used, as the encoder allows) and decoding a request's instructions in
+# shared batches (a vector may then depend slightly on its batch-mates) keep it to minutes; set these variables
+# to change them.
 MAIN_ENCODER_DEFAULTS = {
     "INCLET_ENCODER_MAX_NEW_TOKENS": "48",
     "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
