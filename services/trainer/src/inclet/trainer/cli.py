@@ -21,7 +21,7 @@ MAIN_EVAL_EVERY = 61_440
 def _parse_override(text: str) -> tuple[list[str], Any]:
     key, sep, value = text.partition("=")
     if not sep:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     try:
         parsed = json.loads(value)
     except json.JSONDecodeError:

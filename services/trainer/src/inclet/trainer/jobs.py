@@ -15,7 +15,7 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
-from inclet.shared.client import EncoderError
+from inclet.shared.client import EncoderClient, EncoderError
 from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
 from inclet.trainer.main import encoder_options
 from inclet.trainer.report import Reference, write_report
@@ -185,25 +185,24 @@ def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, time
                 process.kill()
 
 
+def encoder_client(settings: TrainerSettings, url: str) -> EncoderClient:
+    """A client of the encoder at `url` with the service's token, deadline and timeout."""
+    token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
+    return EncoderClient(url, token=token, deadline_s=settings.encoder_deadline_s, timeout_s=settings.encoder_timeout_s)
+
+
 def fetch_vectors(config: RunConfig, settings: TrainerSettings) -> dict[str, list[float]]:
     """Every instruction of the run (train, then test) through the encoder, in chunks of 12 under a progress bar.
 
     A cold instruction costs seconds of LLM decoding, far more than a request, so chunking costs little.
     """
-    from inclet.shared.client import EncoderClient
     from inclet.trainer.conditioning import split_texts
 
     texts = split_texts(config, "train") + split_texts(config, "test")
-    token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
     assert config.encoder_url is not None
     table: dict[str, list[float]] = {}
     with (
-        EncoderClient(
-            config.encoder_url,
-            token=token,
-            deadline_s=settings.encoder_deadline_s,
-            timeout_s=settings.encoder_timeout_s,
-        ) as client,
+        encoder_client(settings, config.encoder_url) as client,
         tqdm(total=len(texts), desc=f"encoding instructions ({config.method}, train then test)", unit="instr") as bar,
     ):
         for i in range(0, len(texts), 12):
@@ -253,7 +252,6 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
     from pydantic import ValidationError
 
     from inclet.envs import instructions as ins
-    from inclet.shared.client import EncoderClient
     from inclet.shared.schemas import EncodeRequest
     from inclet.trainer.representations import DEFAULT_METHODS, evaluate
 
@@ -267,12 +265,8 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
     except (ValidationError, ValueError, TypeError) as exc:
         print(f"evaluate-vectors: {exc}", file=sys.stderr)
         return 2
-    url = args.encoder_url or settings.encoder_url
-    token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
     try:
-        with EncoderClient(
-            url, token=token, deadline_s=settings.encoder_deadline_s, timeout_s=settings.encoder_timeout_s
-        ) as client:
+        with encoder_client(settings, args.encoder_url or settings.encoder_url) as client:
             results = evaluate(client, args.envs, methods, options, args.out)
     except EncoderError as exc:
         print(f"the encoder failed: {exc}", file=sys.stderr)
