@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from inclet.encoder.backends.base import TokenBoundaryError
+from inclet.encoder.backends.base import Sampling, TokenBoundaryError
 from inclet.encoder.backends.hf import _token_ending_at
 
 PROMPTS = ["Push the red ball behind the blue ball", "Please turn on the lights", "Open the sliding cabinet door"]
 
 
 def _generate(lm, prompts, seeds, **kw):
-    options = dict(max_new_tokens=16, temperature=1.0, guide=lambda text: False)
+    options = dict(max_new_tokens=16, sampling=Sampling(), guide=lambda text: False)
     return lm.generate(prompts, seeds, **{**options, **kw})
 
 

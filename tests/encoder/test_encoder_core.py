@@ -25,7 +25,7 @@ class CountingLM:
     def __init__(self, lm, scripted: list[str] | None = None):
         self.lm, self.scripted, self.calls, self.rows = lm, scripted, 0, 0
         self.name, self.revision, self.hidden_size, self.backend = lm.name, lm.revision, lm.hidden_size, lm.backend
-        self.sampler_id = lm.sampler_id
+        self.sampler_id, self.num_layers = lm.sampler_id, lm.num_layers
 
     def generate(self, prompts, seeds, **kwargs):
         self.calls += 1
@@ -34,8 +34,11 @@ class CountingLM:
             return [Generation(self.scripted[(s >> 3) % len(self.scripted)], 5) for s in seeds]
         return self.lm.generate(prompts, seeds, **kwargs)
 
-    def hidden_states_at(self, text, char_ends):
-        return self.lm.hidden_states_at(text, char_ends)
+    def hidden_states_at(self, text, char_ends, layer=-1):
+        return self.lm.hidden_states_at(text, char_ends, layer)
+
+    def token_ends(self, text):
+        return self.lm.token_ends(text)
 
 
 def make_encoder(lm, **generation) -> InstructionEncoder:

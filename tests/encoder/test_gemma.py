@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from inclet.encoder.backends.base import Sampling
 from inclet.encoder.backends.registry import load_language_model
 from inclet.encoder.core import prompts
 from inclet.encoder.settings import EncoderSettings
@@ -15,7 +16,7 @@ def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
         [prompts.generation_prompt("Please turn on the lights")],
         [3],
         max_new_tokens=12,
-        temperature=1.0,
+        sampling=Sampling(),
         guide=prompts.guide_demo,
         response_prefix=prompts.RESPONSE_PREFIX,
     )

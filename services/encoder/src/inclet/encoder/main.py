@@ -35,6 +35,7 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
         log.info("model %s (%s) loaded, hidden size %d", model.name, model.revision, model.hidden_size)
         generation = GenerationConfig(
             max_new_tokens=settings.max_new_tokens,
+            sampling_overrides=settings.sampling_overrides(),
             samples_per_demo=settings.samples_per_demo,
             oversample=settings.oversample,
             share_batches=settings.share_batches,

@@ -39,6 +39,17 @@ class EncoderSettings(ServiceSettings):
     cache_ttl_s: int | None = Field(None, ge=1, description="Expiry of Redis cache entries; unset: never.")
     memory_cache_items: int = Field(100_000, ge=1, description="Capacity of the in-process cache.")
     max_new_tokens: int = Field(64, ge=8, le=2048, description="Token budget of one imagined demonstration.")
+    temperature: float | None = Field(
+        None, gt=0, le=10, description="Sampling temperature for every method; unset: each method's own."
+    )
+    top_k: int | None = Field(None, ge=0, description="Keep the k likeliest tokens (0: all); unset: the method's.")
+    top_p: float | None = Field(None, gt=0, le=1, description="Nucleus sampling mass; unset: the method's own.")
+    min_p: float | None = Field(
+        None, ge=0, lt=1, description="Drop tokens below min_p x the top token's probability; unset: the method's."
+    )
+    repetition_penalty: float | None = Field(
+        None, gt=0, le=10, description="Penalty on a sample's own earlier tokens (1: none); unset: the method's."
+    )
     samples_per_demo: int = Field(
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )
@@ -51,3 +62,8 @@ class EncoderSettings(ServiceSettings):
     batch_rows: int = Field(64, ge=1, le=1024, description="Most sequences decoded together.")
     host: str = Field("127.0.0.1", description="Bind address of `inclet-encoder serve`.")
     port: int = Field(8000, ge=1, le=65535, description="Port of `inclet-encoder serve`.")
+
+    def sampling_overrides(self) -> tuple[tuple[str, float], ...]:
+        """The sampling fields set here, which win over every method's own sampling preset."""
+        names = ("temperature", "top_k", "top_p", "min_p", "repetition_penalty")
+        return tuple((name, getattr(self, name)) for name in names if getattr(self, name) is not None)

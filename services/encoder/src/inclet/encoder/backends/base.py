@@ -8,6 +8,24 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class Sampling:
+    """How the next token is drawn from the logits, applied in this order (as transformers does): repetition
+    penalty on the row's own generated tokens, temperature, then the top-k, top-p (nucleus) and min-p cuts.
+    The defaults are plain sampling over the full vocabulary at T=1 (the paper's setting)."""
+
+    temperature: float = 1.0
+    top_k: int = 0  # 0: no cut
+    top_p: float = 1.0
+    min_p: float = 0.0
+    repetition_penalty: float = 1.0
+
+    @property
+    def id(self) -> str:
+        """A short stable name of these settings, for cache keys."""
+        return f"T{self.temperature:g}-k{self.top_k}-p{self.top_p:g}-m{self.min_p:g}-r{self.repetition_penalty:g}"
+
+
+@dataclass(frozen=True)
 class Generation:
     text: str
     n_tokens: int
@@ -24,6 +42,7 @@ class LanguageModel(Protocol):
     name: str
     revision: str
     hidden_size: int
+    num_layers: int  # transformer blocks; hidden_states_at(layer=...) takes 0..num_layers
     backend: str
     sampler_id: str  # what else shapes the samples (e.g. the sampling dtype); part of cache keys
 
@@ -33,9 +52,9 @@ class LanguageModel(Protocol):
         seeds: Sequence[int],
         *,
         max_new_tokens: int,
-        temperature: float,
+        sampling: Sampling,
         guide: Callable[[str], bool | str],
-        response_prefix: str = "",
+        response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
     ) -> list[Generation]:
@@ -43,7 +62,8 @@ class LanguageModel(Protocol):
 
         `prompt_head` is text every prompt starts with (a template before its variable part): a backend may
         compute it once and reuse it.
-        `response_prefix` is written as the start of the model's answer; returned texts include it. After each
+        `response_prefix` (one for all rows, or one per row) is written as the start of the model's answer; returned
+        texts include it. After each
         token, `guide(text_so_far)` says what comes next: False, keep sampling; True, stop; a string, write it
         (then ask again). A row also stops at end of sequence or after max_new_tokens tokens.
 
@@ -55,12 +75,18 @@ class LanguageModel(Protocol):
         """
         ...
 
-    def hidden_states_at(self, text: str, char_ends: Sequence[int]) -> np.ndarray:
-        """Final-layer hidden states, shape (len(char_ends), hidden_size), float32.
+    def hidden_states_at(self, text: str, char_ends: Sequence[int], layer: int = -1) -> np.ndarray:
+        """Hidden states of one layer, shape (len(char_ends), hidden_size), float32.
 
-        Row j is the state at the token that ends exactly at character offset char_ends[j]; a token that
-        straddles that offset is an error (`TokenBoundaryError`), never silently another position.
+        `layer` indexes the stack of states as transformers numbers it: 0 the embeddings, `num_layers` (or -1,
+        the default) the final layer after the final norm. Row j is the state at the token that ends exactly at
+        character offset char_ends[j]; a token that straddles that offset is an error (`TokenBoundaryError`),
+        never silently another position.
         """
+        ...
+
+    def token_ends(self, text: str) -> list[int]:
+        """The character offset at which each token of `text` ends (offsets `hidden_states_at` accepts)."""
         ...
 
 

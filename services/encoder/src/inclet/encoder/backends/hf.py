@@ -15,7 +15,7 @@ import torch
 from transformers import PreTrainedModel
 from transformers.cache_utils import DynamicCache
 
-from inclet.encoder.backends.base import Generation, TokenBoundaryError
+from inclet.encoder.backends.base import Generation, Sampling, TokenBoundaryError
 from inclet.encoder.backends.sources import LoadedModel
 
 log = logging.getLogger(__name__)
@@ -40,7 +40,9 @@ class TransformersLM:
         self.tokenizer = loaded.tokenizer
         self.name = loaded.name
         self.revision = loaded.revision
-        self.hidden_size = int(self.model.config.get_text_config().hidden_size)
+        text_config = self.model.config.get_text_config()
+        self.hidden_size = int(text_config.hidden_size)
+        self.num_layers = int(text_config.num_hidden_layers)
         self.max_batch_rows = max_batch_rows
         self._pad_id = self.tokenizer.pad_token_id
         if self._pad_id is None:
@@ -72,13 +74,14 @@ class TransformersLM:
         seeds: Sequence[int],
         *,
         max_new_tokens: int,
-        temperature: float,
+        sampling: Sampling,
         guide: Callable[[str], bool | str],
-        response_prefix: str = "",
+        response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
     ) -> list[Generation]:
-        prompt_ids = [self._prompt_ids(p, response_prefix) for p in prompts]
+        prefixes = [response_prefix] * len(prompts) if isinstance(response_prefix, str) else list(response_prefix)
+        prompt_ids = [self._prompt_ids(p, prefix) for p, prefix in zip(prompts, prefixes, strict=True)]
         head_ids = self._head_ids(prompt_head)
         finished: list[str | None] = [None] * len(prompts)
         results: list[Generation] = []
@@ -86,7 +89,7 @@ class TransformersLM:
             chunk = slice(start, start + self.max_batch_rows)
 
             def on_finish(row: int, text: str, start: int = start) -> set[int]:
-                finished[start + row] = response_prefix + text
+                finished[start + row] = prefixes[start + row] + text
                 return {i - start for i in abandon(finished)} if abandon else set()
 
             results += self._generate_rows(
@@ -94,12 +97,11 @@ class TransformersLM:
                 head_ids,
                 seeds[chunk],
                 max_new_tokens,
-                temperature,
-                lambda t: guide(response_prefix + t),
+                sampling,
+                lambda row, text, start=start: guide(prefixes[start + row] + text),
                 on_finish,
             )
-        results = [Generation(response_prefix + g.text, g.n_tokens, g.complete) for g in results]
-        return results
+        return [Generation(p + g.text, g.n_tokens, g.complete) for p, g in zip(prefixes, results, strict=True)]
 
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
         """KV cache of the prompts' common head, computed once and copied per use."""
@@ -114,8 +116,8 @@ class TransformersLM:
         head_ids: list[int],
         seeds: Sequence[int],
         max_new_tokens: int,
-        temperature: float,
-        guide: Callable[[str], bool | str],
+        sampling: Sampling,
+        guide: Callable[[int, str], bool | str],
         on_finish: Callable[[int, str], set[int]],
     ) -> list[Generation]:
         rows = len(prompt_ids)
@@ -163,7 +165,7 @@ class TransformersLM:
         active = list(range(rows))  # original row ids still generating, in batch order
         for step in range(max_new_tokens):
             # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
-            probs = torch.softmax(logits.float() / temperature, dim=-1).cpu()
+            probs = next_token_probs(logits.float().cpu(), [tokens[r] for r in active], sampling)
             next_ids = [
                 forced[r].popleft() if forced[r] else int(torch.multinomial(probs[i], 1, generator=generators[r]))
                 for i, r in enumerate(active)
@@ -173,7 +175,7 @@ class TransformersLM:
                 if tok not in self._eos_ids:
                     tokens[r].append(tok)
                     texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                    decision = False if forced[r] else guide(texts[r])
+                    decision = False if forced[r] else guide(r, texts[r])
                     if decision is not True:
                         if decision:
                             forced[r].extend(self.tokenizer(decision, add_special_tokens=False).input_ids)
@@ -205,14 +207,54 @@ class TransformersLM:
 
     # --- extraction -----------------------------------------------------------------------------------------
 
+    def token_ends(self, text: str) -> list[int]:
+        return [
+            end for start, end in self.tokenizer(text, return_offsets_mapping=True)["offset_mapping"] if end > start
+        ]
+
     @torch.inference_mode()
-    def hidden_states_at(self, text: str, char_ends: Sequence[int]) -> np.ndarray:
+    def hidden_states_at(self, text: str, char_ends: Sequence[int], layer: int = -1) -> np.ndarray:
+        if not -1 <= layer <= self.num_layers:
+            raise ValueError(f"layer {layer} is outside 0..{self.num_layers} (or -1, the final layer)")
         enc = self.tokenizer(text, return_offsets_mapping=True)
         offsets = enc["offset_mapping"]
         positions = [_token_ending_at(offsets, end, text) for end in char_ends]
-        # The backbone alone: its last state is the final layer's (after the final norm); no LM head needed.
-        hidden = self.model.base_model(input_ids=self._tensor([enc["input_ids"]])).last_hidden_state[0]
+        # The backbone alone, no LM head. Its last state is the final layer's after the final norm; an inner
+        # layer's states are the residual stream after that block.
+        final = layer in (-1, self.num_layers)
+        out = self.model.base_model(input_ids=self._tensor([enc["input_ids"]]), output_hidden_states=not final)
+        hidden = out.last_hidden_state[0] if final else out.hidden_states[layer][0]
         return hidden[positions].float().cpu().numpy()
+
+
+def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampling: Sampling) -> torch.Tensor:
+    """Rows of `logits` (float32) turned into the distributions to sample from; row i has generated
+    `generated[i]` so far (for the repetition penalty)."""
+    logits = logits.clone()
+    if sampling.repetition_penalty != 1.0:
+        for row, seen in enumerate(generated):
+            if seen:
+                index = torch.tensor(sorted(set(seen)))
+                chosen = logits[row, index]
+                penalised = torch.where(
+                    chosen > 0, chosen / sampling.repetition_penalty, chosen * sampling.repetition_penalty
+                )
+                logits[row, index] = penalised
+    logits /= sampling.temperature
+    if 0 < sampling.top_k < logits.shape[-1]:
+        kth = torch.topk(logits, sampling.top_k, dim=-1).values[:, -1:]
+        logits = logits.masked_fill(logits < kth, -torch.inf)
+    probs = torch.softmax(logits, dim=-1)
+    if sampling.top_p >= 1.0 and sampling.min_p <= 0.0:
+        return probs
+    if sampling.top_p < 1.0:
+        sorted_probs, order = torch.sort(probs, dim=-1, descending=True)
+        # Keep the smallest set whose mass reaches top_p: a token goes when the mass before it already does.
+        drop = (sorted_probs.cumsum(-1) - sorted_probs) >= sampling.top_p
+        probs = probs.scatter(-1, order, sorted_probs.masked_fill(drop, 0.0))
+    if sampling.min_p > 0.0:
+        probs = probs.masked_fill(probs < sampling.min_p * probs.max(dim=-1, keepdim=True).values, 0.0)
+    return probs / probs.sum(dim=-1, keepdim=True)
 
 
 def _token_ending_at(offsets: Sequence[tuple[int, int]], char_end: int, text: str) -> int:

@@ -5,6 +5,7 @@ waits on it, so health checks and cache hits stay fast while a cold encode runs.
 """
 
 import asyncio
+import dataclasses
 import hashlib
 import json
 import math
@@ -17,12 +18,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inclet.encoder.backends.base import Generation, LanguageModel, TextEmbedder
+from inclet.encoder.backends.base import Generation, LanguageModel, Sampling, TextEmbedder
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import Cache, cache_key
+from inclet.encoder.core.methods import METHODS, PAPER, SAMPLING_PRESETS, Imagination, MethodSpec, layer_index
 from inclet.encoder.core.metrics import EncoderMetrics
 from inclet.encoder.core.projection import project
-from inclet.shared.schemas import DEMO_METHODS, PROJECTED_METHODS
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,8 @@ class GenerationConfig:
     """Everything about sampling that changes the demonstrations (so it is part of the cache key)."""
 
     max_new_tokens: int = 64
-    temperature: float = 1.0
+    # Sampling fields set for every method (e.g. ("temperature", 0.5)); unset fields keep each method's own.
+    sampling_overrides: tuple[tuple[str, float], ...] = ()
     samples_per_demo: int = 3  # bound: at most samples_per_demo * n samples are drawn per instruction
     # Extra samples drawn up front per missing demo, since many fail to parse. Speed only: demos are the first
     # n that parse in sample order, whatever the batch shape, so this never changes a vector.
@@ -139,31 +141,43 @@ class InstructionEncoder:
         """Run both stages once (nothing cached): the prompt head's KV cache and the kernels' first-call set-up
         are then paid at start-up rather than by the first request."""
         text = "Turn on the lights"
-        self._sample([text], [0], max_new_tokens=2)
+        self._sample([text], [0], PAPER, max_new_tokens=2)
         extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
         self.lm.hidden_states_at(extraction.text, extraction.arrow_ends)
 
     def close(self) -> None:
         self._model_thread.shutdown()
 
+    def sampling(self, imagination: Imagination) -> Sampling:
+        """A method's sampling with the service's overrides applied."""
+        return dataclasses.replace(SAMPLING_PRESETS[imagination.sampling], **dict(self.generation.sampling_overrides))
+
     def key(self, text: str, options: EncodeOptions) -> str:
-        demo = options.method in DEMO_METHODS
-        projected = options.method in PROJECTED_METHODS
-        sentence = options.method == "sentence"
-        g = self.generation
+        if options.method == "sentence":
+            return cache_key(text=text, method="sentence", embedder="all-MiniLM-L6-v2")
+        spec = METHODS[options.method]
         return cache_key(
             text=text,
             method=options.method,
-            model=None if sentence else [self.lm.name, self.lm.revision],
-            embedder="all-MiniLM-L6-v2" if sentence else None,
-            prompt=prompts.PROMPT_VERSION if demo else None,
-            n=options.n if demo else None,
-            seed=options.seed if demo else None,
-            generation=[g.max_new_tokens, g.temperature, g.samples_per_demo, g.share_batches, self.lm.sampler_id]
-            if demo
-            else None,
-            k=options.k if projected else None,
-            projection_seed=options.projection_seed if projected else None,
+            spec=dataclasses.asdict(spec),
+            model=[self.lm.name, self.lm.revision],
+            demos=self.demos_key(text, options.n, options.seed, spec.imagination) if spec.imagination else None,
+            k=options.k if spec.projection else None,
+            projection_seed=options.projection_seed if spec.projection else None,
+        )
+
+    def demos_key(self, text: str, n: int, seed: int, imagination: Imagination) -> str:
+        """Key of a text's imagined demos: methods that imagine alike share them."""
+        g = self.generation
+        return cache_key(
+            kind="demos",
+            text=text,
+            model=[self.lm.name, self.lm.revision, self.lm.sampler_id],
+            prompt=[prompts.PROMPT_VERSION, imagination.prompt, imagination.on_topic],
+            sampling=self.sampling(imagination).id,
+            n=n,
+            seed=seed,
+            generation=[g.max_new_tokens, g.samples_per_demo, g.share_batches],
         )
 
     async def encode(
@@ -192,12 +206,20 @@ class InstructionEncoder:
         try:
             if mine:
                 text_of = dict(zip(keys, texts, strict=True))
-                results = await loop.run_in_executor(
-                    self._model_thread, self._compute, [text_of[k] for k in mine], options, timings
-                )
-                computed = dict(zip(mine, results, strict=True))
+                todo = [text_of[k] for k in mine]
+                demos_keys = self._demos_keys(todo, options)
                 start = time.perf_counter()
-                await asyncio.to_thread(self.cache.set_many, {k: e.to_bytes() for k, e in computed.items()})
+                blobs = await asyncio.to_thread(self.cache.get_many, list(demos_keys.values()))
+                timings.cache_s += time.perf_counter() - start
+                known = {t: _demos_from_bytes(b) for t, b in zip(demos_keys, blobs, strict=True) if b is not None}
+                results = await loop.run_in_executor(self._model_thread, self._compute, todo, options, timings, known)
+                computed = dict(zip(mine, results, strict=True))
+                stored = {k: e.to_bytes() for k, e in computed.items()}
+                for text, e in zip(todo, results, strict=True):
+                    if text in demos_keys and text not in known:
+                        stored[demos_keys[text]] = _demos_to_bytes(e)
+                start = time.perf_counter()
+                await asyncio.to_thread(self.cache.set_many, stored)
                 timings.cache_s += time.perf_counter() - start
                 for k, e in computed.items():
                     self._inflight.pop(k).set_result(e)
@@ -224,44 +246,69 @@ class InstructionEncoder:
 
     # --- model work (runs on the model thread) ----------------------------------------------------------------
 
-    def _compute(self, texts: list[str], options: EncodeOptions, timings: Timings) -> list[Encoded]:
-        method = options.method
-        if method == "sentence":
+    def _demos_keys(self, texts: list[str], options: EncodeOptions) -> dict[str, str]:
+        spec = METHODS.get(options.method)
+        if spec is None or spec.imagination is None:
+            return {}
+        return {t: self.demos_key(t, options.n, options.seed, spec.imagination) for t in texts}
+
+    def _compute(
+        self, texts: list[str], options: EncodeOptions, timings: Timings, known: dict[str, "Imagined"]
+    ) -> list[Encoded]:
+        """Vectors of `texts`; `known` holds demos already imagined (cached) for some of them."""
+        if options.method == "sentence":
             start = time.perf_counter()
             vectors = self._sentence_embedder().embed(texts)
             timings.extract_s += time.perf_counter() - start
             return [Encoded(v) for v in vectors]
 
-        if method in DEMO_METHODS:
+        spec = METHODS[options.method]
+        layer = layer_index(spec, self.lm.num_layers)
+        if spec.imagination is None:  # llm, llm-rp: the instruction alone, its last token's state
             start = time.perf_counter()
-            imagined = self._imagine(texts, options.n, options.seed)
-            timings.generate_s += time.perf_counter() - start
-            start = time.perf_counter()
-            states = []
-            for text, (demos, _) in zip(texts, imagined, strict=True):
-                extraction = prompts.extraction_text(text, demos)
-                states.append(self.lm.hidden_states_at(extraction.text, extraction.arrow_ends))
-            timings.extract_s += time.perf_counter() - start
-            start = time.perf_counter()
-            theta = np.stack([h[-1] if method == "inclet-last" else h.mean(axis=0) for h in states])
-        else:  # llm, llm-rp: the instruction alone, its last token's final-layer state
-            start = time.perf_counter()
-            theta = np.stack([self.lm.hidden_states_at(t, [len(t)])[0] for t in texts])
+            theta = np.stack([self.lm.hidden_states_at(t, [len(t)], layer)[0] for t in texts])
             timings.extract_s += time.perf_counter() - start
             imagined = [([], (0, 0, 0))] * len(texts)
+        else:
             start = time.perf_counter()
-        vectors = project(theta, options.k, options.projection_seed) if method in PROJECTED_METHODS else theta
+            new = [t for t in texts if t not in known]
+            imagined_now = self.imagine(new, options.n, options.seed, spec.imagination)
+            known = {**known, **dict(zip(new, imagined_now, strict=True))}
+            imagined = [known[t] for t in texts]
+            timings.generate_s += time.perf_counter() - start
+            start = time.perf_counter()
+            theta = np.stack([self._read(t, demos, spec, layer) for t, (demos, _) in zip(texts, imagined, strict=True)])
+            timings.extract_s += time.perf_counter() - start
+        start = time.perf_counter()
+        if spec.projection is not None:
+            theta = project(theta, options.k, options.projection_seed, spec.projection)
         timings.project_s += time.perf_counter() - start
-        return [
-            Encoded(v.astype(np.float32), demos, *stats) for v, (demos, stats) in zip(vectors, imagined, strict=True)
-        ]
+        return [Encoded(v.astype(np.float32), demos, *stats) for v, (demos, stats) in zip(theta, imagined, strict=True)]
 
-    def _imagine(self, texts: list[str], n: int, seed: int) -> list[tuple[list[prompts.DemoText], tuple]]:
-        """Per text: its n demos (the first n samples that parse, in sample order) and (parsed, resampled,
-        fallback) counts. Sample j of a text is seeded from (seed, text, j) alone."""
+    def _read(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
+        """theta of one instruction: its demos' states (one per demo) fused."""
+        extraction = prompts.extraction_text(text, demos)
+        if spec.read == "arrow":
+            per_demo = self.lm.hidden_states_at(extraction.text, extraction.arrow_ends, layer)
+        else:  # the mean state over each terminal state's tokens
+            ends = self.lm.token_ends(extraction.text)
+            spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
+            spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
+            flat = sorted({e for span in spans for e in span})
+            states = dict(zip(flat, self.lm.hidden_states_at(extraction.text, flat, layer), strict=True))
+            per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
+        return per_demo[-1] if spec.fusion == "last" else per_demo.mean(axis=0)
+
+    def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
+        """Per text: its n demos (the first n samples that count, in sample order) and (parsed, resampled,
+        fallback) counts. Sample j of a text is seeded from (seed, text, j) alone. Runs on the model thread."""
         config = self.generation
         limit = config.samples_per_demo * n
         samples: list[list[str]] = [[] for _ in texts]
+
+        def counts(i: int, completion: str) -> bool:
+            return _accept(completion, texts[i], imagination) is not None
+
         parsed: list[list[tuple[int, prompts.DemoText]]] = [[] for _ in texts]
         while True:
             rows: list[tuple[int, int]] = []  # (text index, sample index)
@@ -280,8 +327,9 @@ class InstructionEncoder:
                 generations += self._sample(
                     [texts[i] for i, _ in group],
                     [_sample_seed(seed, texts[i], j) for i, j in group],
+                    imagination,
                     max_new_tokens=config.max_new_tokens,
-                    abandon=lambda finished, group=group: _settled_rows(group, finished, parsed, n),
+                    abandon=lambda finished, group=group: _settled_rows(group, finished, parsed, n, counts),
                 )
             rows = [r for group in groups for r in group]
             self.metrics.demo_samples.inc(len(rows))
@@ -290,7 +338,7 @@ class InstructionEncoder:
                 if not generation.complete:  # settled: after this text's n-th parsed sample
                     continue
                 samples[i].append(generation.text)
-                demo = prompts.parse_demo(generation.text)
+                demo = _accept(generation.text, texts[i], imagination)
                 if demo is not None and len(parsed[i]) < n:
                     parsed[i].append((j, demo))
 
@@ -311,17 +359,24 @@ class InstructionEncoder:
         return results
 
     def _sample(
-        self, texts: list[str], seeds: list[int], *, max_new_tokens: int, abandon: Callable | None = None
+        self,
+        texts: list[str],
+        seeds: list[int],
+        imagination: Imagination,
+        *,
+        max_new_tokens: int,
+        abandon: Callable | None = None,
     ) -> list[Generation]:
         """One demonstration sample per (instruction, seed), kept to the format by the guide."""
+        style = imagination.prompt
         return self.lm.generate(
-            [prompts.generation_prompt(t) for t in texts],
+            [prompts.generation_prompt(t, style) for t in texts],
             seeds,
             max_new_tokens=max_new_tokens,
-            temperature=self.generation.temperature,
+            sampling=self.sampling(imagination),
             guide=prompts.guide_demo,
-            response_prefix=prompts.RESPONSE_PREFIX,
-            prompt_head=prompts.GENERATION_HEAD,
+            response_prefix=[prompts.response_prefix(t, style) for t in texts],
+            prompt_head=prompts.generation_head(style),
             abandon=abandon,
         )
 
@@ -331,9 +386,36 @@ class InstructionEncoder:
         return self._embedder
 
 
-def _settled_rows(rows: list[tuple[int, int]], finished: list[str | None], parsed: list[list], n: int) -> set[int]:
-    """Running rows no longer needed: a text's demos are its first n parsed samples, so once every sample up to
-    its n-th parsed one has finished, its later samples cannot change the result."""
+Imagined = tuple[list[prompts.DemoText], tuple[int, int, int]]  # demos, (parsed, resampled, fallback)
+
+
+def _demos_to_bytes(encoded: Encoded) -> bytes:
+    stats = [encoded.demos_parsed, encoded.demos_resampled, encoded.demos_fallback]
+    return json.dumps({"demos": [[d.initial, d.terminal, d.parsed] for d in encoded.demos], "stats": stats}).encode()
+
+
+def _demos_from_bytes(blob: bytes) -> Imagined:
+    data = json.loads(blob)
+    return [prompts.DemoText(*d) for d in data["demos"]], tuple(data["stats"])
+
+
+def _accept(completion: str, instruction: str, imagination: Imagination) -> prompts.DemoText | None:
+    """The demo a sample gives, or None when it does not count (unparsable, or off-topic when asked)."""
+    demo = prompts.parse_demo(completion)
+    if demo is not None and imagination.on_topic and not prompts.mentions_task(demo, instruction):
+        return None
+    return demo
+
+
+def _settled_rows(
+    rows: list[tuple[int, int]],
+    finished: list[str | None],
+    parsed: list[list],
+    n: int,
+    counts: Callable[[int, str], bool] = lambda i, completion: prompts.parse_demo(completion) is not None,
+) -> set[int]:
+    """Running rows no longer needed: a text's demos are its first n samples that count (`counts(text index,
+    completion)`), so once every sample up to its n-th counted one has finished, later ones cannot change it."""
     settled = set()
     for i in dict.fromkeys(i for i, _ in rows):
         positions = [k for k, (text, _) in enumerate(rows) if text == i]  # in sample order
@@ -341,7 +423,7 @@ def _settled_rows(rows: list[tuple[int, int]], finished: list[str | None], parse
         for place, k in enumerate(positions):
             if finished[k] is None:
                 break
-            have += prompts.parse_demo(finished[k]) is not None
+            have += counts(i, finished[k])
             if have >= n:
                 settled.update(p for p in positions[place + 1 :] if finished[p] is None)
                 break

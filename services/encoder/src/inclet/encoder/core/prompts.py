@@ -6,6 +6,7 @@ from dataclasses import dataclass
 # Bump whenever a template or the demo format changes: it is part of every cache key.
 PROMPT_VERSION = "inclet-a3-v2"
 
+# The paper's generation prompt (App. A.3).
 GENERATION_TEMPLATE = (
     "I'll provide you with a task description. Please help me imagine a scenario and create both the initial "
     "state and terminal state for the task. Please help me generate 1 pair of initial state and terminal state "
@@ -16,7 +17,31 @@ GENERATION_TEMPLATE = (
     "Please provide only one example in your response."
 )
 
-# The part of every generation prompt before the instruction (computed once by backends that cache it).
+_OBJECTS = (
+    "Describe each state in one short sentence about the objects named in the task. Please help me generate 1 pair"
+)
+# Not the paper's: A.3 asking for short states about the task's objects (small models otherwise write stories).
+OBJECTS_TEMPLATE = GENERATION_TEMPLATE.replace("Please help me generate 1 pair", _OBJECTS)
+# Not the paper's: that, plus one worked example of an unrelated task (measured: a 135M model copies it).
+EXAMPLE = ("Put the book on the top shelf", "The book lies on the desk and the top shelf is empty.",
+           "The book stands on the top shelf.")  # fmt: skip
+EXAMPLE_TEMPLATE = OBJECTS_TEMPLATE.replace(
+    "The task is:",
+    f'For example, for the task "{EXAMPLE[0]}" an answer is:\n'
+    f"Initial state: {EXAMPLE[1]}\nTerminal state: {EXAMPLE[2]}\nThe task is:",
+)
+
+# style -> generation prompt template. "a3" is the paper's; "a3-restate" is A.3 with the instruction written
+# again at the start of the answer (see `response_prefix`), right before the model imagines the states.
+GENERATION_PROMPTS = {
+    "a3": GENERATION_TEMPLATE,
+    "a3-objects": OBJECTS_TEMPLATE,
+    "a3-example": EXAMPLE_TEMPLATE,
+    "a3-restate": GENERATION_TEMPLATE,
+    "a3-objects-restate": OBJECTS_TEMPLATE,
+    "a3-example-restate": EXAMPLE_TEMPLATE,
+}
+# The part of the paper's generation prompt before the instruction (computed once by backends that cache it).
 GENERATION_HEAD = GENERATION_TEMPLATE.split("{instruction}")[0]
 
 EXTRACTION_PREFIX = (
@@ -39,8 +64,92 @@ class DemoText:
     parsed: bool
 
 
-def generation_prompt(instruction: str) -> str:
-    return GENERATION_TEMPLATE.format(instruction=instruction)
+def generation_prompt(instruction: str, style: str = "a3") -> str:
+    return GENERATION_PROMPTS[style].format(instruction=instruction)
+
+
+def generation_head(style: str = "a3") -> str:
+    """The part of a style's prompt before the instruction (computed once by backends that cache it)."""
+    return GENERATION_PROMPTS[style].split("{instruction}")[0]
+
+
+# Words that say nothing about which task is meant (politeness, question frames, articles).
+_FILLER = frozenset(
+    [
+        "a",
+        "an",
+        "the",
+        "and",
+        "or",
+        "of",
+        "to",
+        "in",
+        "on",
+        "at",
+        "by",
+        "for",
+        "with",
+        "into",
+        "onto",
+        "from",
+        "up",
+        "down",
+        "off",
+        "so",
+        "that",
+        "this",
+        "these",
+        "those",
+        "it",
+        "its",
+        "is",
+        "are",
+        "be",
+        "can",
+        "could",
+        "would",
+        "will",
+        "you",
+        "your",
+        "me",
+        "my",
+        "i",
+        "we",
+        "us",
+        "please",
+        "mind",
+        "help",
+        "want",
+        "need",
+        "let",
+        "make",
+        "sure",
+        "there",
+        "any",
+        "some",
+        "which",
+        "what",
+        "do",
+        "does",
+        "did",
+    ]
+)
+
+
+def task_words(instruction: str) -> frozenset[str]:
+    """The instruction's content words, cut to a 4-letter stem so that 'turning' meets 'turned'."""
+    return frozenset(w[:4] for w in re.findall(r"[a-z]+", instruction.lower()) if w not in _FILLER and len(w) > 2)
+
+
+# Words of the worked example: a demo that only shares these with the instruction copied the example.
+_EXAMPLE_WORDS = task_words(" ".join(EXAMPLE))
+
+
+def mentions_task(demo: "DemoText", instruction: str) -> bool:
+    """Whether a demo names at least one of the instruction's content words (in either state) that the prompt's
+    worked example does not."""
+    words = task_words(instruction) - _EXAMPLE_WORDS
+    return not words.isdisjoint(task_words(demo.initial + " " + demo.terminal))
 
 
 def _clean(text: str) -> str:
@@ -51,6 +160,11 @@ def _clean(text: str) -> str:
 
 # The answer starts with this, written for the model, so that samples keep to the format instead of preambles.
 RESPONSE_PREFIX = "Initial state:"
+
+
+def response_prefix(instruction: str, style: str = "a3") -> str:
+    """What the model's answer starts with: the label, after the instruction itself for the restating styles."""
+    return f"Task: {instruction}\n{RESPONSE_PREFIX}" if style.endswith("-restate") else RESPONSE_PREFIX
 
 
 TERMINAL_LABEL = "Terminal state:"
@@ -69,7 +183,7 @@ def guide_demo(completion: str) -> bool | str:
     if terminal is not None:
         line, newline, _ = completion[terminal.end() :].lstrip().partition("\n")
         return (bool(newline) and bool(line.strip())) or len(line) > MAX_STATE_CHARS
-    initial = _INITIAL.match(completion)
+    initial = _INITIAL.search(completion)
     body = completion[initial.end() :] if initial else completion
     if len(body) > MAX_STATE_CHARS:
         return "\n" + TERMINAL_LABEL
@@ -96,8 +210,12 @@ def parse_demo(completion: str) -> DemoText | None:
 
 
 def fallback_demo(completion: str) -> DemoText:
-    """A demo from a completion that never parsed: its first sentence as the initial state, the rest terminal."""
-    label = _INITIAL.match(completion)
+    """A demo from a completion that did not count: its own states when it parses (it was off-topic), else its
+    first sentence as the initial state and the rest as the terminal one."""
+    demo = parse_demo(completion)
+    if demo is not None:
+        return DemoText(demo.initial, demo.terminal, parsed=False)
+    label = _INITIAL.search(completion)
     text = _clean(completion[label.end() :] if label else completion) or "nothing"
     parts = re.split(r"(?<=[.!?])\s+", text, maxsplit=1)
     initial = parts[0]
@@ -107,10 +225,12 @@ def fallback_demo(completion: str) -> DemoText:
 
 @dataclass(frozen=True)
 class ExtractionText:
-    """The extraction prompt and the character offset just past each demo's arrow."""
+    """The extraction prompt, the character offset just past each demo's arrow, and each demo's terminal state
+    as a (start, end) character span (its tokens are those ending in start+1..end)."""
 
     text: str
     arrow_ends: list[int]
+    terminal_spans: list[tuple[int, int]]
 
 
 def extraction_text(instruction: str, demos: list[DemoText]) -> ExtractionText:
@@ -120,9 +240,10 @@ def extraction_text(instruction: str, demos: list[DemoText]) -> ExtractionText:
     keeps '>' a token of its own: BPE vocabularies merge it with a following quote, '=' or '>' (e.g. `>"`).
     """
     text = EXTRACTION_PREFIX.format(instruction=instruction)
-    arrow_ends = []
+    arrow_ends, spans = [], []
     for demo in demos:
         text += "\n" + demo.initial + ARROW
         arrow_ends.append(len(text))
         text += " " + demo.terminal
-    return ExtractionText(text, arrow_ends)
+        spans.append((arrow_ends[-1], len(text)))
+    return ExtractionText(text, arrow_ends, spans)

@@ -1,0 +1,52 @@
+"""What each representation method computes: how its demonstrations are imagined and how its vector is read.
+
+The paper's methods (`inclet` and its ablations, `llm`, `llm-rp`, `sentence`) keep the paper's definition; methods
+that are not the paper's have names of their own. Every field of a spec is part of the method's cache key.
+"""
+
+from dataclasses import dataclass
+from typing import Literal
+
+from inclet.encoder.backends.base import Sampling
+
+SAMPLING_PRESETS: dict[str, Sampling] = {
+    # The paper's: plain sampling at T=1 over the full vocabulary (chosen for an 8B model).
+    "paper": Sampling(),
+    # A 135M model at T=1 reaches deep into the tail and its states turn to noise; this keeps to its head.
+    "focused": Sampling(temperature=0.7, top_p=0.9),
+}
+
+
+@dataclass(frozen=True)
+class Imagination:
+    """How a method's n demonstrations are imagined."""
+
+    prompt: str = "a3"  # a key of prompts.GENERATION_PROMPTS; "a3" is the paper's (App. A.3)
+    sampling: str = "paper"  # a key of SAMPLING_PRESETS
+    on_topic: bool = False  # a demo counts only if it names one of the instruction's content words
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    # None: no demonstrations; the instruction alone is read (`llm`, `llm-rp`).
+    imagination: Imagination | None
+    # Which tokens' states: the demos' arrows (the paper), or the mean over each demo's terminal-state tokens.
+    read: Literal["arrow", "terminal"] = "arrow"
+    depth: float = 1.0  # layer as a share of the model's depth: 1.0 the final layer (after the final norm)
+    fusion: Literal["mean", "last"] = "mean"
+    projection: Literal["gaussian", "uniform"] | None = "gaussian"
+
+
+PAPER = Imagination()
+METHODS: dict[str, MethodSpec] = {
+    "inclet": MethodSpec(PAPER),
+    "inclet-last": MethodSpec(PAPER, fusion="last"),
+    "inclet-norp": MethodSpec(PAPER, projection=None),
+    "llm": MethodSpec(None, projection=None),
+    "llm-rp": MethodSpec(None),
+}
+
+
+def layer_index(spec: MethodSpec, num_layers: int) -> int:
+    """The layer a spec reads, for a model of `num_layers` blocks (0 the embeddings, num_layers the final)."""
+    return max(1, round(spec.depth * num_layers))
