@@ -90,13 +90,6 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
-def loo_accuracy(x: np.ndarray, y: np.ndarray) -> float:
-    """1-NN (cosine) of each train vector against the other train vectors."""
-    similarity = _unit(x) @ _unit(x).T
-    np.fill_diagonal(similarity, -np.inf)
-    return float(np.mean(y[np.argmax(similarity, axis=1)] == y))
-
-
 def imagine(models: Models, env: str, generation: str, seed: int, n: int = N) -> dict[str, dict]:
     """{instruction: {"demos": [...], "stats": [...]}} for every set, kept on disk."""
     suffix = "" if n == N else f"-n{n}"
@@ -157,14 +150,6 @@ def all_layer_states(lm: TransformersLM, text: str, char_ends: list[int], layers
     return {layer: stack[layer][positions].float().numpy() for layer in layers}
 
 
-def score_row(vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> dict:
-    row = scores(vectors, labels)
-    mean, std = vectors["train"].mean(0), np.maximum(vectors["train"].std(0), 1e-6)
-    row["raw"]["1nn_train_loo"] = loo_accuracy(vectors["train"], labels["train"])
-    row["standardised"]["1nn_train_loo"] = loo_accuracy((vectors["train"] - mean) / std, labels["train"])
-    return row
-
-
 def record(row: dict) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     with (OUT / "rows.jsonl").open("a") as f:
@@ -183,12 +168,12 @@ def run_baselines(models: Models, env: str, layers: list[int]) -> None:
             s: np.stack([lm.hidden_states_at(i.text, [len(i.text)], layer)[0] for i in v]) for s, v in sets.items()
         }
         tag = "" if layer == lm.num_layers else f" layer {layer}"
-        record({"env": env, "method": f"llm{tag}", **score_row(theta, labels)})
+        record({"env": env, "method": f"llm{tag}", **scores(theta, labels)})
         proj = {s: project(x, K, 0).astype(np.float64) for s, x in theta.items()}
-        record({"env": env, "method": f"llm-rp{tag}", **score_row(proj, labels)})
+        record({"env": env, "method": f"llm-rp{tag}", **scores(proj, labels)})
     sentence = load_sentence_embedder()
     vectors = {s: sentence.embed([i.text for i in v]).astype(np.float64) for s, v in sets.items()}
-    record({"env": env, "method": "sentence", **score_row(vectors, labels)})
+    record({"env": env, "method": "sentence", **scores(vectors, labels)})
 
 
 def run_generation(
@@ -230,7 +215,7 @@ def run_generation(
             label = f"{projection or 'unprojected'}" + (f" k={k}" if projection and k != K else "")
             tag = f"{generation} s{seed}" + ("" if n == N else f" n={n}")
             record({**base, "n": n, "method": f"{tag}: {name} {label}", "extraction": name, "projection": label,
-                    **score_row(vectors, labels)})  # fmt: skip
+                    **scores(vectors, labels)})  # fmt: skip
 
 
 def _fuse(per_text: list[np.ndarray], fusion: str) -> np.ndarray:

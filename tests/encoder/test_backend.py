@@ -108,3 +108,40 @@ def test_abandoned_rows_stop_early_and_are_marked(tiny_lm):
     for row, whole in zip(rows[1:], full[1:], strict=True):
         assert row.complete or whole.text.startswith(row.text)  # cut short, or had already finished
     assert rows[0].text == full[0].text
+
+
+def test_sampling_cuts_follow_their_definitions():
+    import torch
+
+    from inclet.encoder.backends.hf import next_token_probs
+
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.15, 0.05]]))
+    np.testing.assert_allclose(next_token_probs(logits, [[]], Sampling()), [[0.5, 0.3, 0.15, 0.05]], atol=1e-6)
+    np.testing.assert_allclose(next_token_probs(logits, [[]], Sampling(top_k=2)), [[0.625, 0.375, 0, 0]], atol=1e-6)
+    # top-p 0.7: the smallest head whose mass reaches 0.7 is {0.5, 0.3}.
+    np.testing.assert_allclose(next_token_probs(logits, [[]], Sampling(top_p=0.7)), [[0.625, 0.375, 0, 0]], atol=1e-6)
+    # min-p 0.2: tokens below 0.2 x 0.5 = 0.1 go.
+    kept = next_token_probs(logits, [[]], Sampling(min_p=0.2))
+    np.testing.assert_allclose(kept, [[0.5, 0.3, 0.15, 0] / np.float32(0.95)], atol=1e-6)
+    cold = next_token_probs(logits, [[]], Sampling(temperature=0.5))
+    assert cold[0, 0] > 0.5 and cold[0, 3] < 0.05
+    # The repetition penalty lowers a row's own earlier tokens only.
+    penalised = next_token_probs(torch.cat([logits, logits]), [[0], []], Sampling(repetition_penalty=2.0))
+    assert penalised[0, 0] < 0.5 and penalised[1, 0] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_a_cold_sampler_draws_from_the_head(tiny_lm):
+    hot = {g.text for g in _generate(tiny_lm, [PROMPTS[0]] * 6, list(range(6)))}
+    cold = {g.text for g in _generate(tiny_lm, [PROMPTS[0]] * 6, list(range(6)), sampling=Sampling(top_k=1))}
+    assert len(cold) == 1 and len(hot) > 1  # top-k 1 is greedy: every seed gives the same text
+
+
+def test_inner_layers_are_read_by_index(tiny_lm):
+    text = "abc->def"
+    final = tiny_lm.hidden_states_at(text, [5])
+    np.testing.assert_array_equal(tiny_lm.hidden_states_at(text, [5], tiny_lm.num_layers), final)
+    inner = tiny_lm.hidden_states_at(text, [5], 1)
+    assert inner.shape == final.shape and not np.allclose(inner, final)
+    with pytest.raises(ValueError, match="outside"):
+        tiny_lm.hidden_states_at(text, [5], tiny_lm.num_layers + 1)
+    assert tiny_lm.token_ends(text)[-1] == len(text) and 5 in tiny_lm.token_ends(text)

@@ -5,10 +5,13 @@ import asyncio
 import numpy as np
 import pytest
 
-from inclet.encoder.backends.base import Generation
+from inclet.encoder.backends.base import Generation, Sampling
+from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import MemoryCache
 from inclet.encoder.core.encoder import EncodeOptions, GenerationConfig, InstructionEncoder, UnparsableDemos
+from inclet.encoder.core.methods import METHODS, PAPER, layer_index
 from inclet.encoder.core.projection import project
+from inclet.shared.schemas import DEMO_METHODS, ENCODER_METHODS, PROJECTED_METHODS
 
 INSTRUCTIONS = [
     "Push the red ball behind the blue ball",
@@ -148,3 +151,46 @@ def test_rows_after_the_nth_parsed_sample_are_settled():
     assert _settled_rows(rows, [None, good, good, None, good, None], [[], []], 2) == set()
     # Parsed demos from an earlier round count; unparsed samples do not.
     assert _settled_rows(rows, [bad, good, None, None, None, None], [[(9, None)], []], 2) == {2, 3}
+
+
+def test_methods_that_imagine_alike_share_their_demos(tiny_lm):
+    counting = CountingLM(tiny_lm)
+    encoder = make_encoder(counting)
+    ((inclet, _),) = encode(encoder, INSTRUCTIONS[:1])[0]
+    rows = counting.rows
+    ((norp, cached),) = encode(encoder, INSTRUCTIONS[:1], EncodeOptions("inclet-norp", 3, 16, 0, 0))[0]
+    assert counting.rows == rows and not cached  # a new vector from the cached demos: nothing sampled
+    assert norp.demos == inclet.demos
+    np.testing.assert_allclose(project(norp.vector[None], 16, 0)[0], inclet.vector, atol=1e-5)
+
+
+def test_sampling_overrides_change_the_demos_and_the_key(tiny_lm):
+    plain, colder = make_encoder(tiny_lm), make_encoder(tiny_lm, sampling_overrides=(("top_k", 1),))
+    assert plain.key(INSTRUCTIONS[0], INCLET) != colder.key(INSTRUCTIONS[0], INCLET)
+    assert colder.sampling(PAPER) == Sampling(top_k=1)
+    ((greedy, _),) = encode(colder, INSTRUCTIONS[:1], EncodeOptions("inclet", 4, 16, 0, 0))[0]
+    assert len({(d.initial, d.terminal) for d in greedy.demos}) == 1  # top-k 1: every seed samples the same
+
+
+def test_grounded_demos_name_the_task_and_are_read_over_the_terminal_state(tiny_lm):
+    on = "Initial state: the lights are off\nTerminal state: the lights are on\n"
+    off = "Initial state: a cat sleeps\nTerminal state: a dog barks\n"
+    counting = CountingLM(tiny_lm, scripted=[off, on, off])
+    encoder = make_encoder(counting, samples_per_demo=3)
+    grounded = EncodeOptions("inclet-grounded", 3, 16, 0, 0)
+    ((result, _),) = encode(encoder, INSTRUCTIONS[2:3], grounded)[0]
+    assert result.vector.shape == (16,)
+    assert all("lights" in d.initial for d in result.demos if d.parsed) and result.demos_resampled > 0
+    # The terminal-token read differs from the paper's arrow read over the same demos.
+    demos = result.demos
+    extraction = prompts.extraction_text(INSTRUCTIONS[2], demos)
+    arrows = tiny_lm.hidden_states_at(extraction.text, extraction.arrow_ends).mean(axis=0)
+    assert not np.allclose(result.vector, project(arrows[None], 16, 0)[0])
+    assert encoder.key(INSTRUCTIONS[2], grounded) != encoder.key(INSTRUCTIONS[2], INCLET)
+
+
+def test_every_method_has_a_spec_and_a_wire_name():
+    assert set(METHODS) | {"sentence"} == set(ENCODER_METHODS)
+    assert {m for m, s in METHODS.items() if s.imagination} == DEMO_METHODS
+    assert {m for m, s in METHODS.items() if s.projection} == PROJECTED_METHODS
+    assert layer_index(METHODS["inclet"], 30) == 30

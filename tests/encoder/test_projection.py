@@ -33,3 +33,11 @@ def test_projection_is_linear_and_row_wise():
     x, y = rng.normal(size=(2, 64)).astype(np.float32)
     np.testing.assert_allclose(project(x + 2 * y, 8, 0), project(x, 8, 0) + 2 * project(y, 8, 0), atol=1e-4)
     np.testing.assert_allclose(project(np.stack([x, y]), 8, 0)[1], project(y, 8, 0), atol=1e-6)
+
+
+def test_uniform_entries_are_bounded_with_the_same_variance():
+    a = projection_matrix(576, 16, 3, "uniform")
+    bound = np.sqrt(3 / 16)
+    assert np.abs(a).max() <= bound + 1e-6 and np.abs(a).max() > 0.95 * bound
+    assert a.var() == pytest.approx(1 / 16, rel=0.05)
+    assert not np.allclose(a, projection_matrix(576, 16, 3, "gaussian"))

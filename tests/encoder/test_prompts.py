@@ -60,3 +60,48 @@ def test_extraction_text_puts_the_task_first_and_marks_each_arrow():
     for end in extraction.arrow_ends:
         assert extraction.text[end - 2 : end] == "->"
     assert len(extraction.arrow_ends) == 2
+
+
+def test_prompt_styles_keep_the_paper_prompt_as_a3():
+    assert prompts.generation_prompt("Open the door", "a3") == prompts.generation_prompt("Open the door")
+    objects = prompts.generation_prompt("Open the door", "a3-objects")
+    assert "objects named in the task" in objects and objects.endswith(
+        "Please provide only one example in your response."
+    )
+    assert prompts.EXAMPLE[1] in prompts.generation_prompt("Open the door", "a3-example")
+    assert prompts.response_prefix("Open the door", "a3") == prompts.RESPONSE_PREFIX
+    assert prompts.response_prefix("Open the door", "a3-restate") == "Task: Open the door\nInitial state:"
+    for style in prompts.GENERATION_PROMPTS:
+        prompt = prompts.generation_prompt("Open the door", style)
+        assert prompt.startswith(prompts.generation_head(style)) and "The task is: Open the door\n" in prompt
+
+
+def test_a_restated_answer_parses_and_is_guided():
+    answer = "Task: Open the door\nInitial state: The door is closed.\n"
+    assert prompts.guide_demo(answer) == "Terminal state:"
+    demo = prompts.parse_demo(answer + "Terminal state: The door is open.\n")
+    assert demo == prompts.DemoText("The door is closed.", "The door is open.", parsed=True)
+
+
+def test_on_topic_needs_a_task_word_the_example_does_not_give():
+    assert prompts.task_words("Could you please turn on the lights?") == {"turn", "ligh"}
+    lamp = prompts.DemoText("The light is off.", "The lights are on.", True)
+    assert prompts.mentions_task(lamp, "Please turn on the lights")
+    assert not prompts.mentions_task(prompts.DemoText("A cat.", "A dog.", True), "Please turn on the lights")
+    copied = prompts.DemoText(prompts.EXAMPLE[1], prompts.EXAMPLE[2], True)
+    assert not prompts.mentions_task(copied, "Open the top cabinet")  # 'top' came from the example
+
+
+def test_fallback_keeps_the_states_of_an_off_topic_sample():
+    assert prompts.fallback_demo("Task: x\nInitial state: a cat.\nTerminal state: a dog.\n") == prompts.DemoText(
+        "a cat.", "a dog.", parsed=False
+    )
+    assert prompts.fallback_demo("Rambling. More rambling.") == prompts.DemoText("Rambling.", "More rambling.", False)
+
+
+def test_extraction_text_gives_each_terminal_span():
+    demos = [prompts.DemoText("off", "on", True), prompts.DemoText("dark", "bright room", True)]
+    extraction = prompts.extraction_text("Turn on the lights", demos)
+    spans = [extraction.text[a:b] for a, b in extraction.terminal_spans]
+    assert spans == [" on", " bright room"]
+    assert [a for a, _ in extraction.terminal_spans] == extraction.arrow_ends

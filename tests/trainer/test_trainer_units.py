@@ -60,7 +60,8 @@ def test_config_rejects(bad: dict) -> None:
 
 
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
-    assert set(METHODS) == {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
+    paper = {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
+    assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp"}
 
 
 def test_merge_overrides_is_deep() -> None:

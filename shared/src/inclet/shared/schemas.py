@@ -7,12 +7,14 @@ from pydantic.json_schema import SkipJsonSchema
 
 from inclet.shared.text import MAX_INSTRUCTION_CHARS, normalise_instruction
 
-Method = Literal["inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence"]
+Method = Literal[
+    "inclet", "inclet-last", "inclet-norp", "inclet-grounded", "inclet-grounded-norp", "llm", "llm-rp", "sentence"
+]
 ENCODER_METHODS: tuple[str, ...] = Method.__args__  # type: ignore[attr-defined]
 # Methods whose vectors come from imagined demonstrations (so n and seed matter).
-DEMO_METHODS = frozenset({"inclet", "inclet-last", "inclet-norp"})
+DEMO_METHODS = frozenset({"inclet", "inclet-last", "inclet-norp", "inclet-grounded", "inclet-grounded-norp"})
 # Methods that end with the random projection (so k and projection_seed matter).
-PROJECTED_METHODS = frozenset({"inclet", "inclet-last", "llm-rp"})
+PROJECTED_METHODS = frozenset({"inclet", "inclet-last", "inclet-grounded", "llm-rp"})
 
 MAX_BATCH = 64
 MAX_DEMOS = 16
@@ -40,7 +42,9 @@ class EncodeRequest(BaseModel):
         "inclet",
         description=(
             "Representation: `inclet` (mean of arrow states, projected), `inclet-last` (last arrow state, "
-            "projected), `inclet-norp` (mean, unprojected, hidden-size dims), `llm` (final-layer state of the "
+            "projected), `inclet-norp` (mean, unprojected, hidden-size dims), `inclet-grounded` (not the paper's: "
+            "demos kept on the instruction's objects, mean over each terminal state's tokens, projected; the "
+            "best with small models), `inclet-grounded-norp` (the same, unprojected), `llm` (final-layer state of the "
             "instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding)."
         ),
     )

@@ -16,12 +16,23 @@ from inclet.envs import instructions as ins
 from inclet.shared.schemas import ENCODER_METHODS
 
 EnvName = Literal["clevr_robot", "franka_kitchen"]
-MethodName = Literal["inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"]
+MethodName = Literal[
+    "inclet",
+    "inclet-last",
+    "inclet-norp",
+    "inclet-grounded",
+    "inclet-grounded-norp",
+    "llm",
+    "llm-rp",
+    "sentence",
+    "onehot",
+    "oracle",
+]
 METHODS: tuple[str, ...] = MethodName.__args__  # type: ignore[attr-defined]
 # Methods that need no LLM: their vectors come from the env's instruction catalogue.
 LOCAL_METHODS = frozenset({"onehot", "oracle"})
 # Methods whose vectors are raw hidden-size embeddings: the policy maps them with a trainable linear layer.
-RAW_METHODS = frozenset({"inclet-norp", "llm", "sentence"})
+RAW_METHODS = frozenset({"inclet-norp", "inclet-grounded-norp", "llm", "sentence"})
 GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}

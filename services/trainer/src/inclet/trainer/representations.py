@@ -2,7 +2,8 @@
 
 For each env and method, the train, test and novel instructions (`inclet.envs.instructions.novel_phrasings`)
 are encoded through a running encoder. Scores, each on the raw vectors and on vectors standardised per
-dimension with train statistics (as the trainer feeds them): 1-NN task accuracy (cosine) of test and novel
+dimension with train statistics (as the trainer feeds them): leave-one-out 1-NN within the train set (the score
+to choose a configuration on), 1-NN task accuracy (cosine) of test and novel
 instructions against the train ones, nearest-centroid accuracy (cosine to each task's mean train vector) and the
 cosine silhouette of all vectors by task. A PCA figure per env (colour = task, marker = split), the demo parse
 rate and a sample of demos per task complete the picture. `inclet-trainer evaluate-vectors` writes it all.
@@ -16,12 +17,11 @@ import numpy as np
 
 from inclet.envs import instructions as ins
 from inclet.shared.client import EncoderClient
-from inclet.shared.schemas import MAX_BATCH
+from inclet.shared.schemas import DEMO_METHODS, MAX_BATCH
 from inclet.trainer.training import write_json
 
 SETS = ("train", "test", "novel")
 EVAL_SETS = ("test", "novel")
-DEMO_METHODS = frozenset({"inclet", "inclet-last", "inclet-norp"})
 DEFAULT_METHODS = ["sentence", "llm", "llm-rp", "inclet"]
 _MARKERS = {"train": "o", "test": "^", "novel": "s"}
 
@@ -34,6 +34,13 @@ def one_nn_accuracy(train: np.ndarray, train_y: np.ndarray, x: np.ndarray, y: np
     """Share of `x` whose most cosine-similar train vector has the same task."""
     nearest = np.argmax(_unit(x) @ _unit(train).T, axis=1)
     return float(np.mean(train_y[nearest] == y))
+
+
+def loo_accuracy(x: np.ndarray, y: np.ndarray) -> float:
+    """Leave-one-out 1-NN (cosine) within one set: the score to choose a configuration on (never the test)."""
+    similarity = _unit(x) @ _unit(x).T
+    np.fill_diagonal(similarity, -np.inf)
+    return float(np.mean(y[np.argmax(similarity, axis=1)] == y))
 
 
 def centroid_accuracy(train: np.ndarray, train_y: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
@@ -64,7 +71,7 @@ def scores(vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> dic
     out: dict[str, dict[str, float]] = {}
     for scaling in ("raw", "standardised"):
         v = vectors if scaling == "raw" else {s: (x - mean) / std for s, x in vectors.items()}
-        row: dict[str, float] = {}
+        row: dict[str, float] = {"1nn_train_loo": loo_accuracy(v["train"], labels["train"])}
         for split in EVAL_SETS:
             row[f"1nn_{split}"] = one_nn_accuracy(v["train"], labels["train"], v[split], labels[split])
             row[f"centroid_{split}"] = centroid_accuracy(v["train"], labels["train"], v[split], labels[split])
@@ -154,14 +161,15 @@ def results_markdown(results: dict[str, Any]) -> str:
         sizes = entry["sizes"]
         lines += [f"## {env} (train {sizes['train']}, test {sizes['test']}, novel {sizes['novel']}; "
                   f"chance {entry['chance']:.3f})", "",
-                  "| method | dim | scaling | 1-NN test | 1-NN novel | centroid test | centroid novel | silhouette "
-                  "| demos parsed |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "| method | dim | scaling | 1-NN train (leave-one-out) | 1-NN test | 1-NN novel | centroid test | "
+                  "centroid novel | silhouette | demos parsed |", "|---" * 10 + "|"]  # fmt: skip
         for method, row in entry["methods"].items():
             parse = f"{row['parse_rate']:.2f}" if row.get("parse_rate") is not None else "-"
             for scaling in ("raw", "standardised"):
                 s = row[scaling]
                 lines.append(
-                    f"| {method} | {row['dim']} | {scaling} | {s['1nn_test']:.2f} | {s['1nn_novel']:.2f} | "
+                    f"| {method} | {row['dim']} | {scaling} | {s['1nn_train_loo']:.2f} | {s['1nn_test']:.2f} | "
+                    f"{s['1nn_novel']:.2f} | "
                     f"{s['centroid_test']:.2f} | {s['centroid_novel']:.2f} | {s['silhouette']:.2f} | {parse} |"
                 )
         lines += ["", f"![PCA of the vectors](pca_{env}.png)", ""]

@@ -38,10 +38,16 @@ class MethodSpec:
 
 
 PAPER = Imagination()
+# Not the paper's (chosen on train leave-one-out in bench/representation_levers.md): demos kept on the
+# instruction's objects (a worked example, the instruction restated in the answer, focused sampling, off-topic
+# samples drawn again), read as the mean state over each terminal state's tokens rather than at the arrow.
+GROUNDED = Imagination(prompt="a3-example-restate", sampling="focused", on_topic=True)
 METHODS: dict[str, MethodSpec] = {
     "inclet": MethodSpec(PAPER),
     "inclet-last": MethodSpec(PAPER, fusion="last"),
     "inclet-norp": MethodSpec(PAPER, projection=None),
+    "inclet-grounded": MethodSpec(GROUNDED, read="terminal"),
+    "inclet-grounded-norp": MethodSpec(GROUNDED, read="terminal", projection=None),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),
 }
