@@ -246,7 +246,8 @@ def main() -> None:
 
 
 def report() -> str:
-    rows = [json.loads(line) for line in (OUT / "rows.jsonl").read_text().splitlines()]
+    # A re-measured row replaces the earlier one of the same name.
+    rows = list({r["method"]: r for r in map(json.loads, (OUT / "rows.jsonl").read_text().splitlines())}.values())
     lines = []
     for env in dict.fromkeys(r["env"] for r in rows):
         lines += [f"## {env}", "", "| representation | parsed | on topic | LOO raw/std | 1-NN test raw/std | "

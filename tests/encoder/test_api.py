@@ -25,6 +25,16 @@ def test_health_ready_info(tiny_encoder_url):
     assert info["prompt_version"] and "inclet-norp" in info["methods"] and info["max_batch"] == 64
 
 
+@pytest.mark.parametrize(("method", "dim"), [("inclet-grounded", 16), ("inclet-grounded-norp", 64)])
+def test_grounded_methods_over_http(tiny_encoder_url, method, dim):
+    body = {"instruction": CLEVR + " (grounded)", "method": method, "n": 2, "return_demos": True}
+    response = post(tiny_encoder_url, body).json()
+    assert response["method"] == method and response["dim"] == dim and len(response["results"][0]["vector"]) == dim
+    assert len(response["results"][0]["demos"]) == 2
+    paper = post(tiny_encoder_url, {**body, "method": "inclet"}).json()
+    assert paper["results"][0]["vector"] != response["results"][0]["vector"]
+
+
 def test_encode_one_then_cached(tiny_encoder_url):
     body = {"instruction": CLEVR + " (api)", "return_demos": True, "n": 2}
     first = post(tiny_encoder_url, body).json()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from inclet.envs import instructions as ins
-from inclet.trainer.representations import centroid_accuracy, one_nn_accuracy, silhouette
+from inclet.trainer.representations import centroid_accuracy, loo_accuracy, one_nn_accuracy, silhouette
 
 BIN = Path(sys.executable).parent
 
@@ -29,6 +29,9 @@ def test_scores_on_separated_and_on_swapped_clusters() -> None:
     assert one_nn_accuracy(train, y, test, swapped) == 0.0 and centroid_accuracy(train, y, test, swapped) == 0.0
     noise = rng.normal(0, 1, (20, 4))
     assert -0.3 < silhouette(noise, y) < 0.3
+    assert loo_accuracy(train, y) == 1.0  # each vector's nearest other one is of its own task
+    twins = np.repeat(rng.normal(0, 1, (10, 4)), 2, axis=0)  # each point twice, the twins labelled apart
+    assert loo_accuracy(twins, np.arange(20) % 2) == 0.0
 
 
 def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> None:
@@ -48,7 +51,8 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
         assert row["dim"] == 16
         for scaling in ("raw", "standardised"):
             values = row[scaling]
-            assert all(0.0 <= values[k] <= 1.0 for k in ("1nn_test", "1nn_novel", "centroid_test", "centroid_novel"))
+            keys = ("1nn_train_loo", "1nn_test", "1nn_novel", "centroid_test", "centroid_novel")
+            assert all(0.0 <= values[k] <= 1.0 for k in keys)
             assert -1.0 <= values["silhouette"] <= 1.0
     assert kitchen["pca_colours"] == {"llm-rp": 4, "inclet": 4}  # one colour per task in each panel
     assert 0.0 <= kitchen["methods"]["inclet"]["parse_rate"] <= 1.0 and "parse_rate" not in kitchen["methods"]["llm-rp"]
