@@ -28,7 +28,7 @@ from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import MemoryCache
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder
-from inclet.encoder.core.methods import Imagination
+from inclet.encoder.core.methods import GROUNDED, Imagination
 from inclet.encoder.core.projection import project
 from inclet.trainer.representations import SETS, instruction_sets, scores
 
@@ -67,7 +67,10 @@ GENERATIONS: dict[str, tuple[str, str, Imagination, GenerationConfig]] = {
         _config(),
     ),
     "example-ontopic-T0.3": ("smollm2", "bfloat16", Imagination("a3-example", on_topic=True), _config(temperature=0.3)),
-    "gemma-objects-restate": ("gemma3-270m", "bfloat16", Imagination("a3-objects-restate", "focused"), _config()),
+    "gemma-grounded": ("gemma3-270m", "bfloat16", GROUNDED, _config()),
+    "grounded-fp32": ("smollm2", "float32", GROUNDED, _config()),
+    "grounded-min-p": ("smollm2", "bfloat16", GROUNDED, _config(temperature=1.0, top_p=1.0, min_p=0.1)),
+    "grounded-rep": ("smollm2", "bfloat16", GROUNDED, _config(repetition_penalty=1.3)),
 }
 
 
@@ -230,13 +233,14 @@ def main() -> None:
     parser.add_argument("--layers", nargs="*", type=int, default=[10, 15, 20, 30])
     parser.add_argument("--extractor", default="smollm2")
     parser.add_argument("--n", type=int, default=N, help="demonstrations per instruction")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--baselines", action="store_true", help="also score llm, llm-rp and sentence")
     parser.add_argument("--report", action="store_true", help="print the table of rows.jsonl and stop")
     args = parser.parse_args()
     if args.report:
         print(report())
         return
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     models = Models()
     if args.baselines:
         run_baselines(models, args.env, args.layers)
