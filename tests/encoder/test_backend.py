@@ -86,7 +86,7 @@ def test_the_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
     from inclet.encoder.core import prompts
 
     def sample(lm, instruction):
-        kw = dict(prompt_head=prompts.GENERATION_HEAD, response_prefix=prompts.RESPONSE_PREFIX)
+        kw = dict(prompt_head=prompts.generation_head("a3"), response_prefix=prompts.RESPONSE_PREFIX)
         return _generate(lm, [prompts.generation_prompt(instruction)] * 2, [4, 5], **kw)
 
     fresh = TransformersLM(load_model("tiny-random"))
@@ -95,7 +95,7 @@ def test_the_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
     sample(fresh, PROMPTS[1])
     assert fresh._prefix is head  # another instruction reused the head's cache
     assert sample(fresh, PROMPTS[0]) == expected
-    assert len(head[0]) >= len(prompts.GENERATION_HEAD) - 5  # byte tokens: nearly the whole head is shared
+    assert len(head[0]) >= len(prompts.generation_head("a3")) - 5  # byte tokens: nearly the whole head is shared
 
 
 def test_abandoned_rows_stop_early_and_are_marked(tiny_lm):

@@ -62,10 +62,10 @@ class LanguageModel(Protocol):
 
         `prompt_head` is text every prompt starts with (a template before its variable part): a backend may
         compute it once and reuse it.
-        `response_prefix` (one for all rows, or one per row) is written as the start of the model's answer; returned
-        texts include it. After each
-        token, `guide(text_so_far)` says what comes next: False, keep sampling; True, stop; a string, write it
-        (then ask again). A row also stops at end of sequence or after max_new_tokens tokens.
+        `response_prefix` (one for all rows, or one per row) is written as the start of the model's answer;
+        returned texts include it. After each token, `guide(text_so_far)` says what comes next: False, keep
+        sampling; True, stop; a string, write it (then ask again). A row also stops at end of sequence or after
+        max_new_tokens tokens.
 
         Whenever rows finish, `abandon(finished)` (finished[i]: row i's text, or None while it runs) may name
         running rows whose result is no longer needed: they stop at once and come back with `complete=False`.

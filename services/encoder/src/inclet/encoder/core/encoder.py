@@ -208,10 +208,12 @@ class InstructionEncoder:
                 text_of = dict(zip(keys, texts, strict=True))
                 todo = [text_of[k] for k in mine]
                 demos_keys = self._demos_keys(todo, options)
-                start = time.perf_counter()
-                blobs = await asyncio.to_thread(self.cache.get_many, list(demos_keys.values()))
-                timings.cache_s += time.perf_counter() - start
-                known = {t: _demos_from_bytes(b) for t, b in zip(demos_keys, blobs, strict=True) if b is not None}
+                known = {}
+                if demos_keys:  # methods with demos: those already imagined (by another method) are reused
+                    start = time.perf_counter()
+                    blobs = await asyncio.to_thread(self.cache.get_many, list(demos_keys.values()))
+                    timings.cache_s += time.perf_counter() - start
+                    known = {t: _demos_from_bytes(b) for t, b in zip(demos_keys, blobs, strict=True) if b is not None}
                 results = await loop.run_in_executor(self._model_thread, self._compute, todo, options, timings, known)
                 computed = dict(zip(mine, results, strict=True))
                 stored = {k: e.to_bytes() for k, e in computed.items()}
@@ -390,13 +392,13 @@ Imagined = tuple[list[prompts.DemoText], tuple[int, int, int]]  # demos, (parsed
 
 
 def _demos_to_bytes(encoded: Encoded) -> bytes:
-    stats = [encoded.demos_parsed, encoded.demos_resampled, encoded.demos_fallback]
-    return json.dumps({"demos": [[d.initial, d.terminal, d.parsed] for d in encoded.demos], "stats": stats}).encode()
+    """A result's demos and counts, stored as a result without its vector."""
+    return dataclasses.replace(encoded, vector=np.zeros(0, dtype=np.float32)).to_bytes()
 
 
 def _demos_from_bytes(blob: bytes) -> Imagined:
-    data = json.loads(blob)
-    return [prompts.DemoText(*d) for d in data["demos"]], tuple(data["stats"])
+    e = Encoded.from_bytes(blob)
+    return e.demos, (e.demos_parsed, e.demos_resampled, e.demos_fallback)
 
 
 def _accept(completion: str, instruction: str, imagination: Imagination) -> prompts.DemoText | None:

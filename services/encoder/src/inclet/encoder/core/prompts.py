@@ -41,8 +41,6 @@ GENERATION_PROMPTS = {
     "a3-objects-restate": OBJECTS_TEMPLATE,
     "a3-example-restate": EXAMPLE_TEMPLATE,
 }
-# The part of the paper's generation prompt before the instruction (computed once by backends that cache it).
-GENERATION_HEAD = GENERATION_TEMPLATE.split("{instruction}")[0]
 
 EXTRACTION_PREFIX = (
     "There is a task: {instruction}. Based on the given examples, generate the corresponding terminal states "
