@@ -26,7 +26,7 @@ from inclet.encoder.backends.hf import TransformersLM, _token_ending_at
 from inclet.encoder.backends.registry import load_sentence_embedder
 from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
-from inclet.encoder.core.cache import MemoryCache
+from inclet.encoder.core.cache import MemoryCache, TieredCache
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder
 from inclet.encoder.core.methods import GROUNDED, Imagination
 from inclet.encoder.core.projection import project
@@ -100,7 +100,8 @@ def imagine(models: Models, env: str, generation: str, seed: int, n: int = N) ->
     if path.exists():
         return json.loads(path.read_text())
     model, dtype, imagination, config = GENERATIONS[generation]
-    encoder = InstructionEncoder(models.lm(model, dtype), MemoryCache(10), embedder_factory=load_sentence_embedder,
+    cache = TieredCache(MemoryCache(10))
+    encoder = InstructionEncoder(models.lm(model, dtype), cache, embedder_factory=load_sentence_embedder,
                                  generation=config)  # fmt: skip
     texts = [s.text for sentences in instruction_sets(env).values() for s in sentences]
     start = time.perf_counter()

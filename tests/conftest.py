@@ -28,6 +28,15 @@ def running_service(
     command: str, env: dict[str, str], *, port: int | None = None, ready_path: str = "/readyz", timeout_s: float = 180
 ) -> Iterator[str]:
     """Start `inclet-<service> serve` on a free port as a real uvicorn process; yield its base URL."""
+    with service_process(command, env, port=port, ready_path=ready_path, timeout_s=timeout_s) as (url, _):
+        yield url
+
+
+@contextmanager
+def service_process(
+    command: str, env: dict[str, str], *, port: int | None = None, ready_path: str = "/readyz", timeout_s: float = 180
+) -> Iterator[tuple[str, subprocess.Popen]]:
+    """`running_service`, yielding the process too (for tests that kill it)."""
     port = port or free_port()
     log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"{command}-{port}.log", "w+b")  # noqa: SIM115
     process = subprocess.Popen(
@@ -51,7 +60,7 @@ def running_service(
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{command} not ready after {timeout_s}s")
             time.sleep(0.2)
-        yield url
+        yield url, process
     finally:
         process.terminate()
         try:

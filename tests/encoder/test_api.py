@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from inclet.shared.client import EncoderClient, EncoderRequestError
-from tests.conftest import TINY_ENCODER_ENV, running_service
 
 CLEVR = "Push the red ball behind the blue ball"
 
@@ -158,23 +157,3 @@ def test_typed_client(tiny_encoder_url):
         with pytest.raises(EncoderRequestError) as error:
             client.encode(["x"], k=1000)
         assert error.value.status_code == 422
-
-
-def test_redis_down_then_up(own_redis):
-    env = {**TINY_ENCODER_ENV, "INCLET_ENCODER_REDIS_URL": own_redis.url}
-    with running_service("inclet-encoder", env) as url:
-        body = {"instruction": "Keep the green ball in front of the purple ball", "n": 1}
-        assert not post(url, body).json()["results"][0]["cached"]
-        assert post(url, body).json()["results"][0]["cached"]
-        own_redis.stop()
-        down = post(url, {**body, "seed": 5})
-        assert down.status_code == 200 and not down.json()["results"][0]["cached"]
-        assert len(down.json()["results"][0]["vector"]) == 16
-        ready = httpx.get(url + "/readyz").json()
-        assert ready["cache_status"] == "degraded" and "redis unreachable" in ready["detail"]
-        assert "inclet_encoder_cache_degraded 1.0" in httpx.get(url + "/metrics").text
-        own_redis.start()
-        assert httpx.get(url + "/readyz").json()["cache_status"] == "ok"
-        assert not post(url, {**body, "seed": 6}).json()["results"][0]["cached"]
-        again = post(url, {**body, "seed": 6}).json()["results"][0]
-        assert again["cached"], "caching resumes once Redis is back"

@@ -53,18 +53,45 @@ def test_redis_cache_round_trip(redis_url):
     cache.set_many({"inclet:test:a": b"xyz"})
     assert cache.get_many(["inclet:test:a", "inclet:test:missing"]) == [b"xyz", None]
     assert cache.status() == (True, None)
+    cache.close()
 
 
-def test_redis_down_degrades_then_recovers(own_redis):
-    cache = RedisCache(own_redis.url, retry_after_s=0.2, timeout_s=0.2)
+def wait_for(condition, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+
+
+def test_redis_down_opens_the_breaker_buffers_stores_and_writes_them_back(own_redis):
+    cache = RedisCache(own_redis.url, probe_every_s=0.05)
     cache.set_many({"k": b"v"})
     own_redis.stop()
-    assert cache.get_many(["k"]) == [None]  # a miss, not an exception
-    cache.set_many({"k2": b"v2"})  # dropped, not raised
+    wait_for(lambda: not cache.available)  # the probe noticed: no request had to
     healthy, reason = cache.status()
     assert not healthy and "redis unreachable" in reason
+    assert cache.get_many(["k"]) == [None]  # a miss at once, not an exception
+    assert cache.claim(["k"], "me", 1.0) == [True], "without Redis a replica computes for itself"
+    cache.set_many({"k2": b"v2"})  # kept for write-back, not raised
     own_redis.start()  # same port, empty (nothing on disk)
-    time.sleep(0.25)
+    wait_for(lambda: cache.available)
     assert cache.status() == (True, None)
-    cache.set_many({"k3": b"v3"})
-    assert cache.get_many(["k3"]) == [b"v3"]
+    assert cache.get_many(["k", "k2"]) == [None, b"v2"], "the store made while down was written back"
+    cache.close()
+
+
+def test_a_claim_is_held_by_one_owner_until_released_or_lapsed(redis_url):
+    first, second = RedisCache(redis_url), RedisCache(redis_url)
+    keys = [cache_key(text="claim me", at=time.time()), cache_key(text="and me", at=time.time())]
+    assert first.claim(keys, "first", 5.0) == [True, True]
+    assert second.claim(keys, "second", 5.0) == [False, False]
+    assert second.claimed(keys) == [True, True]
+    second.release_claims(keys, "second")  # not its claims: nothing happens
+    assert first.claimed(keys) == [True, True]
+    first.release_claims(keys[:1], "first")
+    assert second.claimed(keys) == [False, True]
+    assert second.claim(keys[:1], "second", 0.2) == [True]
+    first.refresh_claims(keys[:1], "first", 5.0)  # not its claim any more: no effect
+    wait_for(lambda: first.claimed(keys[:1]) == [False])  # second's short claim lapsed
+    first.close()
+    second.close()

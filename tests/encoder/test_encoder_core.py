@@ -7,7 +7,7 @@ import pytest
 
 from inclet.encoder.backends.base import Generation, Sampling
 from inclet.encoder.core import prompts
-from inclet.encoder.core.cache import MemoryCache
+from inclet.encoder.core.cache import MemoryCache, TieredCache
 from inclet.encoder.core.encoder import EncodeOptions, GenerationConfig, InstructionEncoder, UnparsableDemos
 from inclet.encoder.core.methods import METHODS, PAPER, layer_index
 from inclet.encoder.core.projection import project
@@ -46,7 +46,7 @@ class CountingLM:
 
 def make_encoder(lm, **generation) -> InstructionEncoder:
     config = GenerationConfig(max_new_tokens=12, **generation)
-    return InstructionEncoder(lm, MemoryCache(), embedder_factory=lambda: None, generation=config)
+    return InstructionEncoder(lm, TieredCache(MemoryCache()), embedder_factory=lambda: None, generation=config)
 
 
 def encode(encoder, texts, options=INCLET, **kw):

@@ -75,6 +75,15 @@ def test_interpolation_defaults_and_overrides() -> None:
     assert token_vars == ("s3cret",) * 3  # the trainer's client sends the encoder's token
 
 
+def test_the_encoder_scales_to_replicas_on_a_port_range(spec: dict) -> None:
+    """`--scale encoder=2` needs no fixed container name and a host port range, one port per replica."""
+    assert "container_name" not in spec["services"]["encoder"]
+    result = compose("config", env={"INCLET_ENCODER_PUBLISH": "127.0.0.1:8000-8001"})
+    assert result.returncode == 0, result.stderr
+    ports = yaml.safe_load(result.stdout)["services"]["encoder"]["ports"]
+    assert ports == ["127.0.0.1:8000-8001:8000/tcp"]
+
+
 @pytest.mark.parametrize("service", SETTINGS)
 def test_every_setting_is_configurable(spec: dict, service: str) -> None:
     """Each settings field has its variable in the service's environment, and no variable is a typo."""

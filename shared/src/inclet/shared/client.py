@@ -1,8 +1,8 @@
 """Typed HTTP client of the encoder service.
 
-Retries transient failures (connection errors, 5xx, 429) with exponential backoff until a deadline, then raises
-`EncoderUnavailable` with the last reason. It never returns a placeholder vector: a caller gets real vectors or an
-exception.
+Retries transient failures (connection errors, 5xx, 429) with exponential backoff until a deadline, waiting at
+least what the service's `Retry-After` asks, then raises `EncoderUnavailable` with the last reason. It never
+returns a placeholder vector: a caller gets real vectors or an exception.
 """
 
 import time
@@ -89,10 +89,11 @@ class EncoderClient:
 
     def _request(self, method: str, path: str, **kwargs: object) -> dict:
         give_up_at = time.monotonic() + self.deadline_s
-        delay = self.backoff_s
+        backoff = self.backoff_s
         attempt = 0
         while True:
             attempt += 1
+            delay = backoff
             try:
                 response = self._http.request(method, path, **kwargs)
             except httpx.HTTPError as exc:  # connection refused, reset, timeout
@@ -103,13 +104,22 @@ class EncoderClient:
                 if response.status_code not in _RETRYABLE_STATUS:
                     raise EncoderRequestError(response.status_code, _detail(response))
                 reason = f"HTTP {response.status_code}: {_detail(response)}"
+                delay = max(delay, _retry_after_s(response))
             if time.monotonic() + delay > give_up_at:
                 raise EncoderUnavailable(
                     f"encoder at {self.base_url} unavailable after {attempt} attempts "
                     f"over {self.deadline_s:.0f}s; last error: {reason}"
                 )
             time.sleep(delay)
-            delay = min(delay * 2, self.max_backoff_s)
+            backoff = min(backoff * 2, self.max_backoff_s)
+
+
+def _retry_after_s(response: httpx.Response) -> float:
+    """The response's `Retry-After` in seconds (0 when absent; the HTTP-date form is not used by the service)."""
+    try:
+        return max(0.0, float(response.headers.get("retry-after", 0)))
+    except ValueError:
+        return 0.0
 
 
 def _detail(response: httpx.Response) -> object:

@@ -10,7 +10,8 @@ from fastapi import FastAPI
 from inclet.encoder.api.routes import api, health
 from inclet.encoder.backends.base import LanguageModel
 from inclet.encoder.backends.registry import load_language_model, load_sentence_embedder
-from inclet.encoder.core.cache import Cache, MemoryCache, RedisCache
+from inclet.encoder.core.admission import Admission
+from inclet.encoder.core.cache import MemoryCache, RedisCache, TieredCache
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder, ModelThread
 from inclet.encoder.settings import EncoderSettings
 from inclet.shared.http import service_app
@@ -18,10 +19,17 @@ from inclet.shared.http import service_app
 log = logging.getLogger("inclet.encoder")
 
 
-def build_cache(settings: EncoderSettings) -> Cache:
+def build_cache(settings: EncoderSettings) -> TieredCache:
+    remote = None
     if settings.redis_url:
-        return RedisCache(settings.redis_url, ttl_s=settings.cache_ttl_s)
-    return MemoryCache(settings.memory_cache_items)
+        remote = RedisCache(
+            settings.redis_url,
+            ttl_s=settings.cache_ttl_s,
+            connect_timeout_s=settings.redis_connect_timeout_s,
+            timeout_s=settings.redis_timeout_s,
+            probe_every_s=settings.redis_probe_s,
+        )
+    return TieredCache(MemoryCache(settings.memory_cache_items), remote)
 
 
 def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) -> FastAPI:
@@ -46,6 +54,8 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             embedder_factory=load_sentence_embedder,
             generation=generation,
             model_thread=model_thread,
+            admission=Admission(settings.max_queued_samples),
+            claim_ttl_s=settings.claim_ttl_s,
         )
         await loop.run_in_executor(model_thread, app.state.encoder.warm_up)
         yield

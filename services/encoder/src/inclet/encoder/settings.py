@@ -37,7 +37,28 @@ class EncoderSettings(ServiceSettings):
         None, description="Redis URL for the shared cache, e.g. redis://localhost:6379/0; unset: in-process."
     )
     cache_ttl_s: int | None = Field(None, ge=1, description="Expiry of Redis cache entries; unset: never.")
-    memory_cache_items: int = Field(100_000, ge=1, description="Capacity of the in-process cache.")
+    memory_cache_items: int = Field(
+        100_000, ge=1, description="Capacity of the in-process cache (in front of Redis, or the only one)."
+    )
+    redis_connect_timeout_s: float = Field(
+        0.1, gt=0, le=10, description="Longest wait to connect to Redis; past it Redis counts as down."
+    )
+    redis_timeout_s: float = Field(0.5, gt=0, le=30, description="Longest wait for one Redis command.")
+    redis_probe_s: float = Field(
+        1.0, gt=0, le=60, description="Redis health probe period: the back-off while down, then resume."
+    )
+    claim_ttl_s: float = Field(
+        30.0, ge=1, le=3600, description="Life of a replica's unrefreshed claim on a miss: a dead one's lapses."
+    )
+    max_queued_samples: int = Field(
+        1024,
+        ge=1,
+        description="Bound on admitted model work, in demonstration samples (instructions x n x samples_per_demo); "
+        "past it new misses get 429 with Retry-After. ~10 min of SmolLM2 decoding on 2 cores.",
+    )
+    request_deadline_s: float = Field(
+        900.0, gt=0, le=86_400, description="Longest a request waits for its vectors before a 503."
+    )
     max_new_tokens: int = Field(64, ge=8, le=2048, description="Token budget of one imagined demonstration.")
     temperature: float | None = Field(
         None, gt=0, le=10, description="Sampling temperature for every method; unset: each method's own."

@@ -2,11 +2,13 @@
 
 import time
 
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from inclet.encoder.api.deps import EncoderDep
-from inclet.encoder.core.encoder import EncodeOptions, UnparsableDemos
+from inclet.encoder.api.deps import EncoderDep, SettingsDep
+from inclet.encoder.core.admission import DeadlineExceeded, Overloaded
+from inclet.encoder.core.encoder import ClientGone, EncodeOptions, UnparsableDemos
 from inclet.encoder.core.prompts import PROMPT_VERSION
 from inclet.shared import schemas
 from inclet.shared.schemas import Demo, EncodeRequest, EncodeResponse, EncodeResult, StageTimings
@@ -14,11 +16,20 @@ from inclet.shared.schemas import Demo, EncodeRequest, EncodeResponse, EncodeRes
 health = APIRouter(tags=["health"])
 api = APIRouter()
 
-_UNPROCESSABLE = {422: {"model": schemas.ErrorResponse, "description": "Invalid request; `detail` says why."}}
+_ERRORS = {
+    422: {"model": schemas.ErrorResponse, "description": "Invalid request; `detail` says why."},
+    429: {
+        "model": schemas.ErrorResponse,
+        "description": "The model's queue is full (cache hits are never refused); retry after `Retry-After` s.",
+    },
+    503: {"model": schemas.ErrorResponse, "description": "The vectors were not ready within the request deadline."},
+}
 
 
-@api.post("/encode", response_model=EncodeResponse, responses=_UNPROCESSABLE, tags=["encode"])
-async def encode(request: EncodeRequest, encoder: EncoderDep) -> EncodeResponse:
+@api.post("/encode", response_model=EncodeResponse, responses=_ERRORS, tags=["encode"])
+async def encode(
+    request: EncodeRequest, encoder: EncoderDep, settings: SettingsDep, http: Request
+) -> EncodeResponse | Response:
     """Turn one instruction or a batch into task vectors (cached)."""
     start = time.perf_counter()
     metrics = encoder.metrics
@@ -28,10 +39,25 @@ async def encode(request: EncodeRequest, encoder: EncoderDep) -> EncodeResponse:
     options = EncodeOptions(request.method, request.n, request.k, request.seed, request.projection_seed)
     texts = request.texts
     try:
-        results, timings = await encoder.encode(texts, options, require_parsed=request.require_parsed)
+        results, timings = await encoder.encode(
+            texts,
+            options,
+            require_parsed=request.require_parsed,
+            deadline_s=settings.request_deadline_s,
+            disconnected=http.is_disconnected,
+        )
     except UnparsableDemos as exc:
         metrics.requests.labels(request.method, "422").inc()
         raise HTTPException(422, str(exc)) from None
+    except Overloaded as exc:
+        metrics.requests.labels(request.method, "429").inc()
+        return _retry_later(429, str(exc), exc.retry_after_s)
+    except DeadlineExceeded as exc:
+        metrics.requests.labels(request.method, "503").inc()
+        return _retry_later(503, str(exc), encoder.admission.retry_after_s())
+    except ClientGone:
+        metrics.requests.labels(request.method, "499").inc()
+        return Response(status_code=499)  # nobody reads it: the connection is gone
     except Exception:
         metrics.requests.labels(request.method, "500").inc()
         raise
@@ -97,6 +123,7 @@ def metrics(encoder: EncoderDep) -> Response:
     """Prometheus metrics: requests, per-stage latency, cache hits/misses, tokens, parse failures."""
     healthy, _ = encoder.cache.status()
     encoder.metrics.cache_degraded.set(0 if healthy else 1)
+    encoder.metrics.queued_samples.set(encoder.admission.queued)
     return Response(generate_latest(encoder.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
@@ -118,6 +145,10 @@ def readyz(encoder: EncoderDep) -> schemas.ReadyResponse:
         cache_status="ok" if healthy else "degraded",
         detail=reason,
     )
+
+
+def _retry_later(status: int, reason: str, retry_after_s: int) -> JSONResponse:
+    return JSONResponse({"detail": reason}, status, headers={"Retry-After": str(retry_after_s)})
 
 
 def _field_error(field: str, message: str, value: object) -> HTTPException:

@@ -22,8 +22,18 @@ class EncoderMetrics:
             buckets=_STAGE_BUCKETS,
             registry=r,
         )
-        self.cache_hits = Counter("inclet_encoder_cache_hits", "Cache hits", registry=r)
+        self.cache_hits = Counter("inclet_encoder_cache_hits", "Cache hits (in-process or Redis)", registry=r)
+        self.l1_hits = Counter("inclet_encoder_cache_l1_hits", "Hits served by the in-process cache", registry=r)
         self.cache_misses = Counter("inclet_encoder_cache_misses", "Cache misses", registry=r)
+        self.computed = Counter(
+            "inclet_encoder_computed_instructions", "Vectors this replica computed itself", registry=r
+        )
+        self.claim_waits = Counter(
+            "inclet_encoder_claim_waits", "Misses served by waiting for another replica's computation", registry=r
+        )
+        self.queued_samples = Gauge(
+            "inclet_encoder_queued_samples", "Samples of model work admitted and not yet finished", registry=r
+        )
         self.cache_degraded = Gauge(
             "inclet_encoder_cache_degraded", "1 while the configured Redis is unreachable", registry=r
         )
