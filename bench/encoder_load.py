@@ -2,7 +2,8 @@
 a Redis outage (its Redis killed, then started again, while 32 clients keep asking).
 
 Starts its own redis-server and `inclet-encoder serve` on free ports (tiny model by default: a cache hit never
-touches the model) and prints a table:
+touches the model) and prints a table. The last rows ask for cached vectors while the model thread decodes a big
+cold request (and a flood of them is refused), the case where a hit must not queue behind model work:
     python bench/encoder_load.py [--model tiny-random] [--seconds 5] [--clients 32] [--json out.json]
 
 The load comes from raw keep-alive HTTP/1.1 connections on one asyncio loop (about 20 us of client CPU a
@@ -17,7 +18,9 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,9 +55,9 @@ class Redis:
         self.process.wait()
 
 
-def start_encoder(model: str, redis_url: str | None) -> tuple[subprocess.Popen, int]:
+def start_encoder(model: str, redis_url: str | None, extra: dict[str, str]) -> tuple[subprocess.Popen, int]:
     port = free_port()
-    env = {**os.environ, "INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning"}
+    env = {**os.environ, "INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning", **extra}
     env.pop("INCLET_ENCODER_REDIS_URL", None)
     if redis_url:
         env["INCLET_ENCODER_REDIS_URL"] = redis_url
@@ -152,6 +155,13 @@ def prepare(port: int, texts: list[str]) -> tuple[list[bytes], list[list[float]]
     return [request_bytes(port, {"instruction": t, "n": 2}) for t in texts], vectors
 
 
+def cold_flood(port: int, count: int) -> None:
+    """`count` concurrent cold requests of 16 instructions x n=16 (all but the first are refused or queued)."""
+    body = {"instructions": [f"Imagine ball {i} on the far side" for i in range(16)], "n": 16, "seed": 99}
+    with ThreadPoolExecutor(count) as pool:
+        list(pool.map(lambda _: httpx.post(f"http://127.0.0.1:{port}/encode", json=body, timeout=3600), range(count)))
+
+
 def outage(redis: Redis, seconds: float):
     """Kill `redis` after `seconds`, start it again (empty) `seconds` later."""
 
@@ -168,6 +178,44 @@ def fmt(row: dict[str, float]) -> str:
     return f"{row['requests']} | {row['rps']:.0f} | {row['p50_ms']:.2f} | {row['p99_ms']:.2f} | {row['bad']}"
 
 
+def per_hit_costs(redis_url: str, texts: list[str]) -> dict[str, float]:
+    """Microseconds of the pieces of a hit: a Redis MGET round trip, decoding a stored result, the JSON response."""
+    import numpy as np
+    import redis as redis_py
+
+    from inclet.encoder.core.encoder import Encoded
+    from inclet.encoder.core.prompts import DemoText
+    from inclet.shared.schemas import EncodeResponse, EncodeResult, StageTimings
+
+    encoded = Encoded(np.random.default_rng(0).standard_normal(16).astype(np.float32), [DemoText("a", "b", True)] * 5)
+    blob = encoded.to_bytes()
+    client = redis_py.Redis.from_url(redis_url)
+    client.set("bench:hit", blob)
+    result = EncodeResult(instruction=texts[0], vector=encoded.vector.tolist(), cached=True, demos_parsed=5)
+    timings = StageTimings(cache_ms=0, generate_ms=0, extract_ms=0, project_ms=0, total_ms=0)
+    response = EncodeResponse(model="m", revision="r", method="inclet", dim=16, results=[result], timings=timings)
+
+    def us(fn, repeat: int = 2000) -> float:
+        start = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        return (time.perf_counter() - start) / repeat * 1e6
+
+    return {
+        "Redis MGET of one key (round trip)": us(lambda: client.mget(["bench:hit"])),
+        "decode a stored result (JSON -> vector)": us(lambda: Encoded.from_bytes(blob)),
+        "serialise a one-result response (pydantic -> JSON)": us(response.model_dump_json),
+    }
+
+
+# (name, uses Redis, extra encoder settings). An L1 of one item sends every hit of 64 distinct ones to Redis.
+CONFIGURATIONS = [
+    ("redis + in-process L1", True, {}),
+    ("redis alone (L1 of 1 item)", True, {"INCLET_ENCODER_MEMORY_CACHE_ITEMS": "1"}),
+    ("in-process only", False, {}),
+]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="tiny-random")
@@ -181,19 +229,26 @@ def main() -> None:
 
     redis = Redis()
     redis.start()
-    for cache in ("redis", "memory"):
-        process, port = start_encoder(args.model, redis.url if cache == "redis" else None)
+    costs = per_hit_costs(redis.url, texts)
+    for name, uses_redis, extra in CONFIGURATIONS:
+        process, port = start_encoder(args.model, redis.url if uses_redis else None, extra)
         try:
             requests, expected = prepare(port, texts)
             for clients in (1, args.clients):
                 load = asyncio.run(run_load(port, clients, args.seconds, requests, expected))
-                rows[f"{cache}, {clients} client(s)"] = load.window(0.5, args.seconds)  # skip connection set-up
-            if cache == "redis":
+                rows[f"{name}, {clients} client(s)"] = load.window(0.5, args.seconds)  # skip connection set-up
+            if name == "in-process only":
+                threading.Thread(target=cold_flood, args=(port, 6), daemon=True).start()
+                time.sleep(0.5)
+                for clients in (1, args.clients):
+                    load = asyncio.run(run_load(port, clients, args.seconds, requests, expected))
+                    rows[f"{name}, {clients} client(s), model decoding cold requests"] = load.window(0.5, args.seconds)
+            if name == "redis + in-process L1":
                 third, during = args.seconds, outage(redis, args.seconds)
                 load = asyncio.run(run_load(port, args.clients, 3 * third, requests, expected, during=during))
-                rows[f"redis, {args.clients} clients: before the outage"] = load.window(0.5, third)
-                rows[f"redis, {args.clients} clients: Redis down"] = load.window(third, 2 * third)
-                rows[f"redis, {args.clients} clients: after restart"] = load.window(2 * third, 3 * third)
+                rows[f"{name}, {args.clients} clients: before the outage"] = load.window(0.5, third)
+                rows[f"{name}, {args.clients} clients: Redis down"] = load.window(third, 2 * third)
+                rows[f"{name}, {args.clients} clients: after restart"] = load.window(2 * third, 3 * third)
         finally:
             process.terminate()
             process.wait()
@@ -203,8 +258,11 @@ def main() -> None:
     print("| case | requests | req/s | p50 ms | p99 ms | bad |\n|---|---|---|---|---|---|")
     for name, row in rows.items():
         print(f"| {name} | {fmt(row)} |")
+    print("\n| piece of a hit | us |\n|---|---|")
+    for name, value in costs.items():
+        print(f"| {name} | {value:.0f} |")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+        args.json.write_text(json.dumps({"load": rows, "per_hit_us": costs}, indent=2))
 
 
 if __name__ == "__main__":

@@ -71,6 +71,12 @@ GENERATIONS: dict[str, tuple[str, str, Imagination, GenerationConfig]] = {
     "grounded-fp32": ("smollm2", "float32", GROUNDED, _config()),
     "grounded-min-p": ("smollm2", "bfloat16", GROUNDED, _config(temperature=1.0, top_p=1.0, min_p=0.1)),
     "grounded-rep": ("smollm2", "bfloat16", GROUNDED, _config(repetition_penalty=1.3)),
+    "grounded-min-p-rep": (
+        "smollm2",
+        "bfloat16",
+        GROUNDED,
+        _config(temperature=1.0, top_p=1.0, min_p=0.1, repetition_penalty=1.3),
+    ),
 }
 
 

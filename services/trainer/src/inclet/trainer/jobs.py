@@ -19,7 +19,7 @@ from inclet.shared.client import EncoderClient, EncoderError
 from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
 from inclet.trainer.main import encoder_options
 from inclet.trainer.report import Reference, write_report
-from inclet.trainer.runs import RunStore, execute_run, request_stop
+from inclet.trainer.runs import STOP_FILE, RunBusy, RunStore, execute_run, request_stop, run_lock
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import Hooks, read_json
 
@@ -127,8 +127,14 @@ def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides
         run_dir = args.resume.resolve()
         store = RunStore(run_dir.parent)
         config = RunConfig.model_validate(merge_overrides(read_json(run_dir / "config.json"), overrides))
-        (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
-        store.update(run_dir.name, status="PENDING", total_steps=config.total_steps)
+        try:
+            with run_lock(run_dir):  # not while a service's worker trains it
+                (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
+                (run_dir / STOP_FILE).unlink(missing_ok=True)  # an old stop request is not this resume's
+                store.update(run_dir.name, status="PENDING", total_steps=config.total_steps)
+        except RunBusy as exc:
+            print(f"train: {exc}", file=sys.stderr)
+            return 2
         run_id = run_dir.name
     else:
         base = {

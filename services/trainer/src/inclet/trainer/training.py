@@ -81,11 +81,16 @@ class RunPaths:
         return max(found, key=lambda item: item[1]) if found else None
 
 
-def write_json(path: Path, data: Any) -> None:
-    """Atomic write: readers (the API) never see half a file."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
+def write_atomic(path: Path, write: Callable[[Path], Any]) -> None:
+    """`write` a temporary file, then rename it over `path`: a reader (the API) or a run resumed after a kill sees
+    the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
     os.replace(tmp, path)
+
+
+def write_json(path: Path, data: Any) -> None:
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
 
 
 def read_json(path: Path, default: Any = None) -> Any:
@@ -266,15 +271,19 @@ class RunCallback(BaseCallback):
         elapsed = time.monotonic() - self._start_time
         return (self.num_timesteps - self._start_steps) / elapsed if elapsed > 0 else 0.0
 
+    def evaluation_due(self, steps: int) -> bool:
+        """Step 0 and the first rollout boundary at or past each multiple of `eval_every`. Decided by the step alone,
+        so a run resumed from a checkpoint whose evaluation a kill cut short makes that evaluation up."""
+        every = self.config.eval_every
+        return bool(every) and (steps == 0 or steps // every > (steps - self.config.ppo.rollout_size) // every)
+
     def _on_rollout_start(self) -> None:
         # Every step so far has been trained on: a checkpoint or evaluation here reflects a whole update.
         previous, self.trained_steps = self.trained_steps, self.num_timesteps
         every = self.config.checkpoint_every
         if self.trained_steps // every > previous // every:
             save_checkpoint(self.model, self.paths, self.trained_steps)
-        every = self.config.eval_every
-        due = every and (self.trained_steps == 0 or self.trained_steps // every > previous // every)
-        if due and not self.evaluator.done_at(self.trained_steps):
+        if self.evaluation_due(self.trained_steps) and not self.evaluator.done_at(self.trained_steps):
             self.evaluator(self.model, self.trained_steps)
         if self.trained_steps:
             self._log_rollout()
@@ -307,12 +316,13 @@ class RunCallback(BaseCallback):
 
 
 def save_checkpoint(model: PPO, paths: RunPaths, steps: int) -> Path:
+    """Each file atomically, the policy (whose file makes a checkpoint) last: a kill leaves every checkpoint whole."""
     paths.checkpoints.mkdir(parents=True, exist_ok=True)
     path = paths.checkpoints / f"ppo_{steps}.zip"
-    model.save(path)
     env = model.get_env()
     if isinstance(env, VecNormalize):  # the return statistics, so a resumed run scales rewards as before
-        env.save(str(reward_stats_path(path)))
+        write_atomic(reward_stats_path(path), lambda tmp: env.save(str(tmp)))
+    write_atomic(path, model.save)
     log.info("checkpoint %s", path.name)
     return path
 
@@ -387,8 +397,9 @@ def train(
         callback.trained_steps = model.num_timesteps
         remaining = config.total_steps - model.num_timesteps
         hooks.stage("training")
-        if remaining > 0:
-            model.learn(remaining, callback=callback, reset_num_timesteps=not resumed, tb_log_name="ppo")
+        # Even with nothing left to train: learn() sets up the logger the final evaluation writes to (a run killed
+        # between its last checkpoint and that evaluation resumes here).
+        model.learn(max(remaining, 0), callback=callback, reset_num_timesteps=not resumed, tb_log_name="ppo")
         if callback.stopped:
             model.num_timesteps = callback.trained_steps  # the unfinished rollout is dropped
             save_checkpoint(model, paths, callback.trained_steps)
@@ -399,7 +410,7 @@ def train(
             evaluator(model, steps)
         final = next(r for r in evaluator.records if r["steps"] == steps)
         write_json(paths.final_evaluation, final)
-        model.save(paths.model)
+        write_atomic(paths.model, model.save)
         hooks.progress(steps, config.total_steps, callback.steps_per_s() if remaining > 0 else 0.0)
         log.info("finished: %d steps, model saved to %s", steps, paths.model)
         return "SUCCEEDED"

@@ -1,4 +1,4 @@
-"""Typed dependencies of the routes."""
+"""Typed dependencies of the routes. `async`, so that FastAPI calls them on the loop, not via a thread pool hop."""
 
 from typing import Annotated
 
@@ -8,11 +8,11 @@ from inclet.encoder.core.encoder import InstructionEncoder
 from inclet.encoder.settings import EncoderSettings
 
 
-def _encoder(request: Request) -> InstructionEncoder:
+async def _encoder(request: Request) -> InstructionEncoder:
     return request.app.state.encoder
 
 
-def _settings(request: Request) -> EncoderSettings:
+async def _settings(request: Request) -> EncoderSettings:
     return request.app.state.settings
 
 

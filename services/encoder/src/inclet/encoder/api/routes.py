@@ -71,7 +71,7 @@ async def encode(
     ):
         metrics.stage_seconds.labels(stage).observe(seconds)
     metrics.requests.labels(request.method, "200").inc()
-    return EncodeResponse(
+    response = EncodeResponse(
         model=encoder.lm.name,
         revision=encoder.lm.revision,
         method=request.method,
@@ -98,6 +98,8 @@ async def encode(
             total_ms=total * 1e3,
         ),
     )
+    # Serialised here: returning the model would have FastAPI validate it a second time (the hot path's cost).
+    return Response(response.model_dump_json(), media_type="application/json")
 
 
 @api.get("/info", response_model=schemas.InfoResponse, tags=["info"])

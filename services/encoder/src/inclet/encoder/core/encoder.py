@@ -8,6 +8,7 @@ Redis so that replicas compute each instruction once, and dropped when nobody wa
 
 import asyncio
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -167,6 +168,8 @@ class InstructionEncoder:
         self._embedder: TextEmbedder | None = None
         self._model_thread = model_thread or ModelThread()
         self._inflight: dict[str, _Job] = {}
+        # A key is a pure function of (text, options) and costs two JSON dumps and hashes: memoised for hits.
+        self.key = functools.lru_cache(maxsize=65_536)(self._key)
 
     def warm_up(self) -> None:
         """Run both stages once (nothing cached): the prompt head's KV cache and the kernels' first-call set-up
@@ -184,7 +187,8 @@ class InstructionEncoder:
         """A method's sampling with the service's overrides applied."""
         return dataclasses.replace(SAMPLING_PRESETS[imagination.sampling], **dict(self.generation.sampling_overrides))
 
-    def key(self, text: str, options: EncodeOptions) -> str:
+    def _key(self, text: str, options: EncodeOptions) -> str:
+        """The cache key of one instruction's result (`key` is its memoised form)."""
         if options.method == "sentence":
             return cache_key(text=text, method="sentence", embedder="all-MiniLM-L6-v2")
         spec = METHODS[options.method]

@@ -1,4 +1,4 @@
-"""Typed dependencies of the routes."""
+"""Typed dependencies of the routes. `async`, so that FastAPI calls them on the loop, not via a thread pool hop."""
 
 from typing import Annotated
 
@@ -8,11 +8,11 @@ from inclet.trainer.runs import RunManager
 from inclet.trainer.settings import TrainerSettings
 
 
-def _manager(request: Request) -> RunManager:
+async def _manager(request: Request) -> RunManager:
     return request.app.state.manager
 
 
-def _settings(request: Request) -> TrainerSettings:
+async def _settings(request: Request) -> TrainerSettings:
     return request.app.state.settings
 
 

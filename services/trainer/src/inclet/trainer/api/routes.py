@@ -73,7 +73,10 @@ def create_runs(request: RunRequest, manager: ManagerDep, settings: SettingsDep)
     if request.check_encoder:
         for url in {c.encoder_url for c in configs if c.encoder_url}:
             _check_encoder(url)
-    return [manager.submit(c) for c in configs]
+    try:
+        return [manager.submit(c) for c in configs]
+    except OSError as exc:  # a full disk or an unwritable runs folder: say so, do not 500
+        raise HTTPException(507, f"cannot create the run folder: {type(exc).__name__}: {exc}") from None
 
 
 @api.get("/runs", response_model=list[RunState])
@@ -99,7 +102,10 @@ def get_run(run_id: str, manager: ManagerDep) -> RunState:
 def stop_run(run_id: str, manager: ManagerDep) -> RunState:
     """Stop a queued run now, or ask a running one to checkpoint and stop; stopping a finished run changes nothing."""
     _get(manager, run_id)
-    return manager.stop(run_id)
+    try:
+        return manager.stop(run_id)
+    except RunBusy as exc:
+        raise HTTPException(409, str(exc)) from None
 
 
 @api.post("/runs/{run_id}/resume", response_model=RunState, status_code=202)
