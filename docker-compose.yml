@@ -41,6 +41,7 @@ services:
       INCLET_ENCODER_PORT: 8000
       # Empty means "no token": the encoder then requires none.
       INCLET_ENCODER_API_TOKEN: ${INCLET_API_TOKEN:-}
+      INCLET_ENCODER_GENERATOR_MODEL:
       INCLET_ENCODER_BACKEND:
       INCLET_ENCODER_DEVICE:
       INCLET_ENCODER_DTYPE:

@@ -5,6 +5,7 @@ from collections.abc import Iterator
 
 import pytest
 import redis
+import torch
 
 from inclet.encoder.backends.hf import TransformersLM
 from inclet.encoder.backends.sources import load_model
@@ -61,3 +62,17 @@ def own_redis() -> Iterator[RedisProcess]:
     yield server
     if server.process and server.process.poll() is None:
         server.stop()
+
+
+@pytest.fixture(scope="session")
+def other_tiny_dir(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """A second tiny Llama (other weights, same tokenizer) saved as a model directory: another LLM to plug in."""
+    loaded = load_model("tiny-random")
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for parameter in loaded.model.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.2)
+    path = tmp_path_factory.mktemp("models") / "tiny-other"
+    loaded.model.save_pretrained(path)
+    loaded.tokenizer.save_pretrained(path)
+    return str(path)

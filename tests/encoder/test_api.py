@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from inclet.shared.client import EncoderClient, EncoderRequestError
+from tests.conftest import TINY_ENCODER_ENV, running_service
 
 CLEVR = "Push the red ball behind the blue ball"
 
@@ -157,3 +158,16 @@ def test_typed_client(tiny_encoder_url):
         with pytest.raises(EncoderRequestError) as error:
             client.encode(["x"], k=1000)
         assert error.value.status_code == 422
+
+
+def test_a_generator_of_its_own_by_configuration(other_tiny_dir):
+    env = {**TINY_ENCODER_ENV, "INCLET_ENCODER_GENERATOR_MODEL": other_tiny_dir}
+    with running_service("inclet-encoder", env) as url:
+        info = httpx.get(url + "/info").json()
+        assert (info["model"], info["generator"]) == ("tiny-random-llama", "tiny-other")
+        body = {"instruction": CLEVR, "n": 2, "return_demos": True}
+        split = post(url, body).json()["results"][0]
+    with running_service("inclet-encoder", {**TINY_ENCODER_ENV, "INCLET_ENCODER_MODEL": other_tiny_dir}) as url:
+        alone = post(url, body).json()["results"][0]
+    assert split["demos"] == alone["demos"], "the configured generator imagined the demos"
+    assert len(split["vector"]) == 16 and split["vector"] != alone["vector"]

@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from inclet.encoder.backends.base import Generation, Sampling
+from inclet.encoder.backends.hf import TransformersLM
+from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import MemoryCache, TieredCache
 from inclet.encoder.core.encoder import EncodeOptions, GenerationConfig, InstructionEncoder, UnparsableDemos
@@ -194,3 +196,21 @@ def test_every_method_has_a_spec_and_a_wire_name():
     assert {m for m, s in METHODS.items() if s.imagination} == DEMO_METHODS
     assert {m for m, s in METHODS.items() if s.projection} == PROJECTED_METHODS
     assert layer_index(METHODS["inclet"], 30) == 30
+
+
+def test_a_generator_imagines_and_the_extractor_reads(tiny_lm, other_tiny_dir):
+    other = TransformersLM(load_model(other_tiny_dir), max_batch_rows=64)
+    config = GenerationConfig(max_new_tokens=12)
+    split = InstructionEncoder(tiny_lm, generator=other, embedder_factory=lambda: None, generation=config)
+    alone = make_encoder(other)  # the generator on its own: same demos, its own vectors
+    text = INSTRUCTIONS[:1]
+    norp = EncodeOptions("inclet-norp", n=3, k=16, seed=0, projection_seed=0)
+    [(mine, _)], _ = encode(split, text, norp)
+    [(theirs, _)], _ = encode(alone, text, norp)
+    assert mine.demos == theirs.demos, "the generator imagined them"
+    extraction = prompts.extraction_text(text[0], mine.demos)
+    read = tiny_lm.hidden_states_at(extraction.text, extraction.arrow_ends).mean(axis=0)
+    np.testing.assert_allclose(mine.vector, read, rtol=1e-5, atol=1e-6)  # the extractor read them
+    assert not np.allclose(mine.vector, theirs.vector)
+    assert split.info().generator == "tiny-other" and split.info().name == tiny_lm.name
+    assert split.key(text[0], INCLET) != make_encoder(tiny_lm).key(text[0], INCLET), "the key names the generator"

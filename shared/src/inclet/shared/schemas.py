@@ -142,8 +142,10 @@ class EncodeResponse(BaseModel):
 
 
 class InfoResponse(BaseModel):
-    model: str = Field(description="The model that produces the vectors.")
+    model: str = Field(description="The model that produces the vectors (the extractor).")
     revision: str = Field(description="Revision (content hash) of that model; part of every cache key.")
+    generator: str = Field(description="The model that imagines the demonstrations (by default the same).")
+    generator_revision: str = Field(description="Revision of the generator; part of the demonstrations' cache key.")
     backend: str = Field(description="Backend that runs the model, e.g. `transformers`.")
     hidden_size: int = Field(description="Hidden size d of the model: the upper bound of k.")
     k: int = Field(description="Default projected dimension.")

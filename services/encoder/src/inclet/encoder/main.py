@@ -9,7 +9,7 @@ from fastapi import FastAPI
 
 from inclet.encoder.api.routes import api, health
 from inclet.encoder.backends.base import LanguageModel
-from inclet.encoder.backends.registry import load_language_model, load_sentence_embedder
+from inclet.encoder.backends.registry import load_models, load_sentence_embedder
 from inclet.encoder.core.admission import Admission
 from inclet.encoder.core.cache import MemoryCache, RedisCache, TieredCache
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder, ModelThread
@@ -33,14 +33,21 @@ def build_cache(settings: EncoderSettings) -> TieredCache:
 
 
 def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) -> FastAPI:
-    """The app; the model is loaded at start-up (once per process) unless one is given."""
+    """The app; the models are loaded at start-up (once per process) unless one is given (it then does both)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         model_thread = ModelThread()  # loading, warm-up and every request's model work: all on this thread
         loop = asyncio.get_running_loop()
-        model = lm if lm is not None else await loop.run_in_executor(model_thread, load_language_model, settings)
-        log.info("model %s (%s) loaded, hidden size %d", model.name, model.revision, model.hidden_size)
+        if lm is not None:
+            extractor, generator = lm, None
+        else:
+            extractor, generator = await loop.run_in_executor(model_thread, load_models, settings)
+        log.info("model %s (%s) loaded, hidden size %d", extractor.name, extractor.revision, extractor.hidden_size)
+        if generator is not None:
+            log.info(
+                "generator %s (%s) loaded: it imagines, %s reads", generator.name, generator.revision, extractor.name
+            )
         generation = GenerationConfig(
             max_new_tokens=settings.max_new_tokens,
             sampling_overrides=settings.sampling_overrides(),
@@ -49,8 +56,9 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             share_batches=settings.share_batches,
         )
         app.state.encoder = InstructionEncoder(
-            model,
+            extractor,
             build_cache(settings),
+            generator=generator,
             embedder_factory=load_sentence_embedder,
             generation=generation,
             model_thread=model_thread,

@@ -18,7 +18,12 @@ class EncoderSettings(ServiceSettings):
 
     model: str = Field(
         "smollm2",
-        description="LLM: `smollm2`, `gemma3-270m`, `tiny-random`, a .gguf file, a model directory or a HF id.",
+        description="LLM: `smollm2`, `gemma3-270m`, `tiny-random`, a .gguf file, a model directory or a HF id. "
+        "It computes the vectors (the extractor) and, unless `generator_model` is set, imagines the demos.",
+    )
+    generator_model: str | None = Field(
+        None,
+        description="Another LLM (same forms as `model`) to imagine the demonstrations; unset: `model` does.",
     )
     backend: Literal["transformers"] = Field("transformers", description="Backend that runs the LLM.")
     device: str = Field(

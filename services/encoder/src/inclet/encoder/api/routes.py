@@ -33,9 +33,10 @@ async def encode(
     """Turn one instruction or a batch into task vectors (cached)."""
     start = time.perf_counter()
     metrics = encoder.metrics
-    if request.k > encoder.lm.hidden_size:
+    model = encoder.info()
+    if request.k > model.hidden_size:
         metrics.requests.labels(request.method, "422").inc()
-        raise _field_error("k", f"k must be at most the model's hidden size {encoder.lm.hidden_size}", request.k)
+        raise _field_error("k", f"k must be at most the model's hidden size {model.hidden_size}", request.k)
     options = EncodeOptions(request.method, request.n, request.k, request.seed, request.projection_seed)
     texts = request.texts
     try:
@@ -72,8 +73,8 @@ async def encode(
         metrics.stage_seconds.labels(stage).observe(seconds)
     metrics.requests.labels(request.method, "200").inc()
     response = EncodeResponse(
-        model=encoder.lm.name,
-        revision=encoder.lm.revision,
+        model=model.name,
+        revision=model.revision,
         method=request.method,
         dim=len(results[0][0].vector),
         results=[
@@ -105,11 +106,14 @@ async def encode(
 @api.get("/info", response_model=schemas.InfoResponse, tags=["info"])
 def info(encoder: EncoderDep) -> schemas.InfoResponse:
     """The model, its hidden size, the defaults and the prompt-template version."""
+    model = encoder.info()
     return schemas.InfoResponse(
-        model=encoder.lm.name,
-        revision=encoder.lm.revision,
-        backend=encoder.lm.backend,
-        hidden_size=encoder.lm.hidden_size,
+        model=model.name,
+        revision=model.revision,
+        generator=model.generator,
+        generator_revision=model.generator_revision,
+        backend=model.backend,
+        hidden_size=model.hidden_size,
         k=schemas.DEFAULT_K,
         n=schemas.DEFAULT_N,
         seed=schemas.DEFAULT_SEED,

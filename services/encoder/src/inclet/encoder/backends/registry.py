@@ -6,17 +6,26 @@ from inclet.encoder.backends.base import LanguageModel, TextEmbedder
 from inclet.encoder.settings import EncoderSettings
 
 
-def load_language_model(settings: EncoderSettings) -> LanguageModel:
+def load_language_model(settings: EncoderSettings, model: str | None = None) -> LanguageModel:
+    """`model` (default: the settings' own) on the configured backend."""
     torch.set_num_threads(settings.torch_threads)
     if settings.backend == "transformers":
         from inclet.encoder.backends.hf import TransformersLM
         from inclet.encoder.backends.sources import load_model
 
-        loaded = load_model(settings.model, dtype=getattr(torch, settings.dtype), device=settings.device)
+        loaded = load_model(model or settings.model, dtype=getattr(torch, settings.dtype), device=settings.device)
         return TransformersLM(
             loaded, max_batch_rows=settings.batch_rows, generation_dtype=getattr(torch, settings.generation_dtype)
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
+
+
+def load_models(settings: EncoderSettings) -> tuple[LanguageModel, LanguageModel | None]:
+    """(extractor, generator): the generator is None when the extractor also imagines (the paper's set-up)."""
+    extractor = load_language_model(settings)
+    if settings.generator_model in (None, settings.model):
+        return extractor, None
+    return extractor, load_language_model(settings, settings.generator_model)
 
 
 def load_sentence_embedder() -> TextEmbedder:

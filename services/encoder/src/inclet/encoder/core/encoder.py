@@ -90,6 +90,16 @@ class Encoded:
         return self.demos, (self.demos_parsed, self.demos_resampled, self.demos_fallback)
 
 
+@dataclass(frozen=True)
+class ModelInfo:
+    name: str  # the extractor: the model whose hidden states the vectors are
+    revision: str
+    backend: str
+    hidden_size: int
+    generator: str  # the model that imagines the demonstrations
+    generator_revision: str
+
+
 @dataclass
 class Timings:
     cache_s: float = 0.0
@@ -147,9 +157,10 @@ class _Job:
 class InstructionEncoder:
     def __init__(
         self,
-        lm: LanguageModel,
+        extractor: LanguageModel,
         cache: TieredCache | None = None,
         *,
+        generator: LanguageModel | None = None,
         embedder_factory: Callable[[], TextEmbedder],
         generation: GenerationConfig | None = None,
         metrics: EncoderMetrics | None = None,
@@ -157,7 +168,8 @@ class InstructionEncoder:
         admission: Admission | None = None,
         claim_ttl_s: float = 30.0,
     ) -> None:
-        self.lm = lm
+        self.extractor = extractor  # one forward pass: the hidden states that become the vector
+        self.generator = generator or extractor  # samples the imagined demonstrations (by default the same model)
         self.cache = cache or TieredCache(MemoryCache())
         self.generation = generation or GenerationConfig()
         self.metrics = metrics or EncoderMetrics()
@@ -177,7 +189,12 @@ class InstructionEncoder:
         text = "Turn on the lights"
         self._sample([text], [0], PAPER, max_new_tokens=2)
         extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
-        self.lm.hidden_states_at(extraction.text, extraction.arrow_ends)
+        self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends)
+
+    def info(self) -> ModelInfo:
+        """What the routes may tell about the models."""
+        e, g = self.extractor, self.generator
+        return ModelInfo(e.name, e.revision, e.backend, e.hidden_size, g.name, g.revision)
 
     def close(self) -> None:
         self._model_thread.shutdown()
@@ -196,7 +213,7 @@ class InstructionEncoder:
             text=text,
             method=options.method,
             spec=dataclasses.asdict(spec),
-            model=[self.lm.name, self.lm.revision],
+            model=[self.extractor.name, self.extractor.revision],
             demos=self.demos_key(text, options.n, options.seed, spec.imagination) if spec.imagination else None,
             k=options.k if spec.projection else None,
             projection_seed=options.projection_seed if spec.projection else None,
@@ -208,7 +225,7 @@ class InstructionEncoder:
         return cache_key(
             kind="demos",
             text=text,
-            model=[self.lm.name, self.lm.revision, self.lm.sampler_id],
+            model=[self.generator.name, self.generator.revision, self.generator.sampler_id],
             prompt=[prompts.PROMPT_VERSION, imagination.prompt, imagination.on_topic],
             sampling=self.sampling(imagination).id,
             n=n,
@@ -439,10 +456,10 @@ class InstructionEncoder:
             return [Encoded(v) for v in vectors]
 
         spec = METHODS[options.method]
-        layer = layer_index(spec, self.lm.num_layers)
+        layer = layer_index(spec, self.extractor.num_layers)
         if spec.imagination is None:  # llm, llm-rp: the instruction alone, its last token's state
             start = time.perf_counter()
-            theta = np.stack([self.lm.hidden_states_at(t, [len(t)], layer)[0] for t in texts])
+            theta = np.stack([self.extractor.hidden_states_at(t, [len(t)], layer)[0] for t in texts])
             timings.extract_s += time.perf_counter() - start
             imagined = [([], (0, 0, 0))] * len(texts)
         else:
@@ -465,13 +482,13 @@ class InstructionEncoder:
         """theta of one instruction: its demos' states (one per demo) fused."""
         extraction = prompts.extraction_text(text, demos)
         if spec.read == "arrow":
-            per_demo = self.lm.hidden_states_at(extraction.text, extraction.arrow_ends, layer)
+            per_demo = self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends, layer)
         else:  # the mean state over each terminal state's tokens
-            ends = self.lm.token_ends(extraction.text)
+            ends = self.extractor.token_ends(extraction.text)
             spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
             spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
             flat = sorted({e for span in spans for e in span})
-            states = dict(zip(flat, self.lm.hidden_states_at(extraction.text, flat, layer), strict=True))
+            states = dict(zip(flat, self.extractor.hidden_states_at(extraction.text, flat, layer), strict=True))
             per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
         return per_demo[-1] if spec.fusion == "last" else per_demo.mean(axis=0)
 
@@ -545,7 +562,7 @@ class InstructionEncoder:
     ) -> list[Generation]:
         """One demonstration sample per (instruction, seed), kept to the format by the guide."""
         style = imagination.prompt
-        return self.lm.generate(
+        return self.generator.generate(
             [prompts.generation_prompt(t, style) for t in texts],
             seeds,
             max_new_tokens=max_new_tokens,
