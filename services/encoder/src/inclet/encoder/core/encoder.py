@@ -313,6 +313,9 @@ class InstructionEncoder:
         become one new job, admitted first."""
         jobs = list(dict.fromkeys(self._inflight[k] for k in misses if k in self._inflight))
         new = [k for k in misses if k not in self._inflight]
+        # A job may have finished while this request looked in Redis: its results are in the L1 by now.
+        done = {k: v for k, v in zip(new, self.cache.local(new), strict=True) if v is not None}
+        new = [k for k in new if k not in done]
         if new:
             cost = len(new) * self.cost(options)
             self.admission.admit(cost)
@@ -330,7 +333,7 @@ class InstructionEncoder:
                 job.waiters -= 1
                 if not job.waiters:
                     self._abandon(job)
-        merged = {k: e for result in results for k, e in result.items()}
+        merged = {**done, **{k: e for result in results for k, e in result.items()}}
         return {k: merged[k] for k in misses}
 
     def _abandon(self, job: "_Job") -> None:
