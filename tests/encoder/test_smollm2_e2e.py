@@ -84,15 +84,17 @@ def test_a_batch_gives_the_vectors_of_single_calls(smollm2_url):
         np.testing.assert_allclose(batched["vector"], expected, atol=1e-5)
 
 
-@pytest.mark.parametrize(("method", "dim"), [("inclet-grounded", 16), ("inclet-grounded-norp", 576)])
-def test_grounded_demos_stay_on_the_instruction(smollm2_url, method, dim):
-    """The real model, with the grounded prompt and on-topic re-sampling (focused sampling for the 16-d form,
-    min-p and a repetition penalty for the unprojected one): its parsed demos name the task."""
-    body = {"instruction": "Please turn on the light switch", "method": method, "n": 3, "return_demos": True}
+def test_grounded_demos_stay_on_the_instruction(smollm2_url):
+    """The real model, with `inclet-grounded`'s prompt and on-topic re-sampling: its parsed demos name the task."""
+    body = {"instruction": "Please turn on the light switch", "method": "inclet-grounded", "n": 3, "return_demos": True}
     response = httpx.post(smollm2_url + "/encode", json=body, timeout=300).json()
     (result,) = response["results"]
-    assert response["dim"] == dim and np.isfinite(result["vector"]).all()
+    assert response["dim"] == 16 and np.isfinite(result["vector"]).all()
     parsed = [d for d in result["demos"] if d["parsed"]]
     assert len(parsed) >= 2, result["demos"]
     for demo in parsed:
         assert prompts.mentions_task(prompts.DemoText(demo["initial"], demo["terminal"], True), body["instruction"])
+    norp = httpx.post(smollm2_url + "/encode", json={**body, "method": "inclet-grounded-norp"}, timeout=60).json()
+    assert norp["dim"] == 576 and norp["results"][0]["demos"] == result["demos"]  # the same (cached) demos
+    projected = project(np.asarray([norp["results"][0]["vector"]], dtype=np.float32), 16, 0)[0]
+    np.testing.assert_allclose(projected, result["vector"], rtol=1e-4, atol=1e-4)

@@ -44,9 +44,8 @@ class EncodeRequest(BaseModel):
             "Representation: `inclet` (mean of arrow states, projected), `inclet-last` (last arrow state, "
             "projected), `inclet-norp` (mean, unprojected, hidden-size dims), `inclet-grounded` (not the paper's: "
             "demos kept on the instruction's objects, mean over each terminal state's tokens, projected; the "
-            "best with small models), `inclet-grounded-norp` (the same read, unprojected, its demos sampled with "
-            "min-p and a repetition penalty), `llm` (final-layer state of the instruction alone), `llm-rp` "
-            "(`llm` projected), `sentence` (MiniLM sentence embedding)."
+            "best with small models), `inclet-grounded-norp` (the same, unprojected), `llm` (final-layer state of the "
+            "instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding)."
         ),
     )
     n: int = Field(DEFAULT_N, ge=1, le=MAX_DEMOS, description="Imagined demonstrations per instruction (demo methods).")

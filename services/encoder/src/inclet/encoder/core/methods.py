@@ -14,8 +14,6 @@ SAMPLING_PRESETS: dict[str, Sampling] = {
     "paper": Sampling(),
     # A 135M model at T=1 reaches deep into the tail and its states turn to noise; this keeps to its head.
     "focused": Sampling(temperature=0.7, top_p=0.9),
-    # T=1 with a relative floor (min-p) instead of a cut of the tail mass, and no repeating of a sample's own words.
-    "min-p-rep": Sampling(min_p=0.1, repetition_penalty=1.3),
 }
 
 
@@ -44,16 +42,12 @@ PAPER = Imagination()
 # instruction's objects (a worked example, the instruction restated in the answer, focused sampling, off-topic
 # samples drawn again), read as the mean state over each terminal state's tokens rather than at the arrow.
 GROUNDED = Imagination(prompt="a3-example-restate", sampling="focused", on_topic=True)
-# The unprojected form scores higher on leave-one-out with min-p and a repetition penalty (1.00 / .985 raw / std
-# over 2 seeds, against .935 / .96 with focused sampling); the 16-d form does not (.875 / .80 against .915 / .925),
-# so each keeps the sampling it scores best with.
-GROUNDED_MIN_P = Imagination(prompt="a3-example-restate", sampling="min-p-rep", on_topic=True)
 METHODS: dict[str, MethodSpec] = {
     "inclet": MethodSpec(PAPER),
     "inclet-last": MethodSpec(PAPER, fusion="last"),
     "inclet-norp": MethodSpec(PAPER, projection=None),
     "inclet-grounded": MethodSpec(GROUNDED, read="terminal"),
-    "inclet-grounded-norp": MethodSpec(GROUNDED_MIN_P, read="terminal", projection=None),
+    "inclet-grounded-norp": MethodSpec(GROUNDED, read="terminal", projection=None),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),
 }
