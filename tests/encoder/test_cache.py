@@ -1,3 +1,4 @@
+import asyncio
 import time
 
 import pytest
@@ -51,7 +52,7 @@ def test_memory_cache_is_a_bounded_lru():
 def test_redis_cache_round_trip(redis_url):
     cache = RedisCache(redis_url)
     cache.set_many({"inclet:test:a": b"xyz"})
-    assert cache.get_many(["inclet:test:a", "inclet:test:missing"]) == [b"xyz", None]
+    assert asyncio.run(cache.get_many(["inclet:test:a", "inclet:test:missing"])) == [b"xyz", None]
     assert cache.status() == (True, None)
     cache.close()
 
@@ -64,20 +65,25 @@ def wait_for(condition, timeout_s: float = 5.0) -> None:
 
 
 def test_redis_down_opens_the_breaker_buffers_stores_and_writes_them_back(own_redis):
-    cache = RedisCache(own_redis.url, probe_every_s=0.05)
-    cache.set_many({"k": b"v"})
-    own_redis.stop()
-    wait_for(lambda: not cache.available)  # the probe noticed: no request had to
-    healthy, reason = cache.status()
-    assert not healthy and "redis unreachable" in reason
-    assert cache.get_many(["k"]) == [None]  # a miss at once, not an exception
-    assert cache.claim(["k"], "me", 1.0) == [True], "without Redis a replica computes for itself"
-    cache.set_many({"k2": b"v2"})  # kept for write-back, not raised
-    own_redis.start()  # same port, empty (nothing on disk)
-    wait_for(lambda: cache.available)
-    assert cache.status() == (True, None)
-    assert cache.get_many(["k", "k2"]) == [None, b"v2"], "the store made while down was written back"
-    cache.close()
+    async def scenario() -> None:  # one event loop for the cache's async client throughout
+        cache = RedisCache(own_redis.url, probe_every_s=0.05)
+        cache.set_many({"k": b"v"})
+        assert await cache.get_many(["k"]) == [b"v"]
+        own_redis.stop()
+        assert await cache.get_many(["k"]) == [None]  # a miss, not an exception; the breaker opens
+        await asyncio.to_thread(wait_for, lambda: not cache.available)
+        healthy, reason = cache.status()
+        assert not healthy and "redis unreachable" in reason
+        assert await cache.get_many(["k"]) == [None]  # at once: the breaker is open
+        assert cache.claim(["k"], "me", 1.0) == [True], "without Redis a replica computes for itself"
+        cache.set_many({"k2": b"v2"})  # kept for write-back, not raised
+        own_redis.start()  # same port, empty (nothing on disk)
+        await asyncio.to_thread(wait_for, lambda: cache.available)
+        assert cache.status() == (True, None)
+        assert await cache.get_many(["k", "k2"]) == [None, b"v2"], "the store made while down was written back"
+        cache.close()
+
+    asyncio.run(scenario())
 
 
 def test_a_claim_is_held_by_one_owner_until_released_or_lapsed(redis_url):

@@ -17,6 +17,8 @@ import threading
 from collections import OrderedDict
 
 import redis
+import redis.asyncio
+from redis.asyncio.retry import Retry as AsyncRetry
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
@@ -96,6 +98,13 @@ class RedisCache:
             socket_connect_timeout=connect_timeout_s,
             retry=Retry(NoBackoff(), 0),
         )
+        # Look-ups on the hot path run on the event loop (no thread hop); stores, claims and the probe use threads.
+        self._aredis = redis.asyncio.Redis.from_url(
+            url,
+            socket_timeout=timeout_s,
+            socket_connect_timeout=connect_timeout_s,
+            retry=AsyncRetry(NoBackoff(), 0),
+        )
         self._refresh = self._redis.register_script(_REFRESH)
         self._release = self._redis.register_script(_RELEASE)
         self.ttl_s = ttl_s
@@ -148,12 +157,13 @@ class RedisCache:
 
     # --- values ---------------------------------------------------------------------------------------------
 
-    def get_many(self, keys: list[str]) -> list[bytes | None]:
-        """Values, or None per key; all None at once while the breaker is open."""
+    async def get_many(self, keys: list[str]) -> list[bytes | None]:
+        """Values, or None per key; all None at once while the breaker is open. On the event loop: the async
+        client binds to the first loop that uses it (the service's)."""
         if self._open or not keys:
             return [None] * len(keys)
         try:
-            return self._redis.mget(keys)
+            return await self._aredis.mget(keys)
         except redis.RedisError as exc:
             self._failed(exc)
             return [None] * len(keys)
@@ -226,8 +236,8 @@ class RedisCache:
 class TieredCache:
     """The L1 (decoded values, this process) in front of the optional L2 (bytes, Redis).
 
-    `local` is the hot path: no I/O, safe to call on the event loop. `remote` and `set_many` may do network I/O
-    (bounded by the breaker's timeouts) and belong on a worker thread.
+    `local` is the hot path: no I/O, safe to call on the event loop. `remote` awaits Redis on the loop; `set_many`
+    may do network I/O (bounded by the breaker's timeouts) and belongs on a worker thread.
     """
 
     def __init__(self, local: MemoryCache, remote: RedisCache | None = None) -> None:
@@ -238,8 +248,8 @@ class TieredCache:
     def local(self, keys: list[str]) -> list:
         return self.l1.get_many(keys)
 
-    def remote(self, keys: list[str]) -> list[bytes | None]:
-        return self.l2.get_many(keys) if self.l2 is not None else [None] * len(keys)
+    async def remote(self, keys: list[str]) -> list[bytes | None]:
+        return await self.l2.get_many(keys) if self.l2 is not None else [None] * len(keys)
 
     def keep(self, values: dict[str, object]) -> None:
         """Into the L1 only (values just read from the L2)."""

@@ -277,12 +277,12 @@ class InstructionEncoder:
     # --- the cache, the queue and the other replicas (event loop) -------------------------------------------
 
     async def _lookup(self, keys: list[str]) -> dict[str, Encoded]:
-        """Cached values of `keys`: the L1 on the loop, then the L2 (if any) for the rest on a thread."""
+        """Cached values of `keys`: the L1, then the L2 (if any) for the rest, both on the loop."""
         found = {k: v for k, v in zip(keys, self.cache.local(keys), strict=True) if v is not None}
         self.metrics.l1_hits.inc(len(found))
         rest = [k for k in keys if k not in found]
         if rest and self.cache.l2 is not None and self.cache.l2.available:
-            blobs = await asyncio.to_thread(self.cache.remote, rest)
+            blobs = await self.cache.remote(rest)
             fetched = {k: Encoded.from_bytes(b) for k, b in zip(rest, blobs, strict=True) if b is not None}
             self.cache.keep(fetched)
             found.update(fetched)
