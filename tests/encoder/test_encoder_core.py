@@ -212,5 +212,5 @@ def test_a_generator_imagines_and_the_extractor_reads(tiny_lm, other_tiny_dir):
     read = tiny_lm.hidden_states_at(extraction.text, extraction.arrow_ends).mean(axis=0)
     np.testing.assert_allclose(mine.vector, read, rtol=1e-5, atol=1e-6)  # the extractor read them
     assert not np.allclose(mine.vector, theirs.vector)
-    assert split.info().generator == "tiny-other" and split.info().name == tiny_lm.name
+    assert split.info.generator == "tiny-other" and split.info.name == tiny_lm.name
     assert split.key(text[0], INCLET) != make_encoder(tiny_lm).key(text[0], INCLET), "the key names the generator"

@@ -33,7 +33,7 @@ async def encode(
     """Turn one instruction or a batch into task vectors (cached)."""
     start = time.perf_counter()
     metrics = encoder.metrics
-    model = encoder.info()
+    model = encoder.info
     if request.k > model.hidden_size:
         metrics.requests.labels(request.method, "422").inc()
         raise _field_error("k", f"k must be at most the model's hidden size {model.hidden_size}", request.k)
@@ -106,7 +106,7 @@ async def encode(
 @api.get("/info", response_model=schemas.InfoResponse, tags=["info"])
 def info(encoder: EncoderDep) -> schemas.InfoResponse:
     """The model, its hidden size, the defaults and the prompt-template version."""
-    model = encoder.info()
+    model = encoder.info
     return schemas.InfoResponse(
         model=model.name,
         revision=model.revision,

@@ -92,19 +92,10 @@ class RedisCache:
         probe_every_s: float = 1.0,
         write_back_items: int = 10_000,
     ) -> None:
-        self._redis = redis.Redis.from_url(
-            url,
-            socket_timeout=timeout_s,
-            socket_connect_timeout=connect_timeout_s,
-            retry=Retry(NoBackoff(), 0),
-        )
+        timeouts = {"socket_timeout": timeout_s, "socket_connect_timeout": connect_timeout_s}
+        self._redis = redis.Redis.from_url(url, retry=Retry(NoBackoff(), 0), **timeouts)
         # Look-ups on the hot path run on the event loop (no thread hop); stores, claims and the probe use threads.
-        self._aredis = redis.asyncio.Redis.from_url(
-            url,
-            socket_timeout=timeout_s,
-            socket_connect_timeout=connect_timeout_s,
-            retry=AsyncRetry(NoBackoff(), 0),
-        )
+        self._aredis = redis.asyncio.Redis.from_url(url, retry=AsyncRetry(NoBackoff(), 0), **timeouts)
         self._refresh = self._redis.register_script(_REFRESH)
         self._release = self._redis.register_script(_RELEASE)
         self.ttl_s = ttl_s
@@ -113,7 +104,6 @@ class RedisCache:
         self._reason: str | None = None
         self._write_back = MemoryCache(write_back_items)
         self._stop = threading.Event()
-        self.errors = 0
         self._prober = threading.Thread(target=self._probe_loop, name="redis-probe", daemon=True)
         self._prober.start()
 
@@ -129,7 +119,6 @@ class RedisCache:
         self._stop.set()
 
     def _failed(self, exc: Exception) -> None:
-        self.errors += 1
         if not self._open:
             log.warning("Redis unavailable, serving from the in-process cache: %s", exc)
         self._reason = f"redis unreachable: {exc}"

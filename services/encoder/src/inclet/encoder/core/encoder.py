@@ -191,8 +191,9 @@ class InstructionEncoder:
         extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
         self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends)
 
+    @functools.cached_property
     def info(self) -> ModelInfo:
-        """What the routes may tell about the models."""
+        """What the routes may tell about the models (fixed for the encoder's life)."""
         e, g = self.extractor, self.generator
         return ModelInfo(e.name, e.revision, e.backend, e.hidden_size, g.name, g.revision)
 
@@ -281,8 +282,8 @@ class InstructionEncoder:
         found = {k: v for k, v in zip(keys, self.cache.local(keys), strict=True) if v is not None}
         self.metrics.l1_hits.inc(len(found))
         rest = [k for k in keys if k not in found]
-        if rest and self.cache.l2 is not None and self.cache.l2.available:
-            blobs = await self.cache.remote(rest)
+        if rest:
+            blobs = await self.cache.remote(rest)  # all None at once without Redis or while its breaker is open
             fetched = {k: Encoded.from_bytes(b) for k, b in zip(rest, blobs, strict=True) if b is not None}
             self.cache.keep(fetched)
             found.update(fetched)
@@ -341,10 +342,14 @@ class InstructionEncoder:
         and its results are cached, which is worth more than the cores it would free)."""
         if job.task.done() or (job.model_work is not None and not job.model_work.cancel()):
             return
+        self._forget(job)  # now, so that no request joins a job being cancelled
+        job.task.cancel()
+
+    def _forget(self, job: "_Job") -> None:
+        """Identical misses no longer join `job`."""
         for k in job.keys:
             if self._inflight.get(k) is job:
                 del self._inflight[k]
-        job.task.cancel()
 
     async def _run(
         self, job: "_Job", todo: dict[str, str], options: EncodeOptions, timings: Timings
@@ -366,12 +371,16 @@ class InstructionEncoder:
 
     def _finished(self, job: "_Job") -> None:
         """A job's end, however it ended (a task cancelled before it started runs no `finally`)."""
-        for k in job.keys:
-            if self._inflight.get(k) is job:
-                del self._inflight[k]
+        self._forget(job)
         self.admission.done(job.cost)
         if not job.task.cancelled():
             job.task.exception()  # seen: its waiters may all have left before it failed
+
+    def _demos_keys(self, texts: list[str], options: EncodeOptions) -> dict[str, str]:
+        spec = METHODS.get(options.method)
+        if spec is None or spec.imagination is None:
+            return {}
+        return {t: self.demos_key(t, options.n, options.seed, spec.imagination) for t in texts}
 
     async def _compute_here(
         self, job: "_Job", todo: dict[str, str], options: EncodeOptions, timings: Timings
@@ -421,32 +430,27 @@ class InstructionEncoder:
         remote = self.cache.l2
         assert remote is not None
         got: dict[str, Encoded] = {}
+
+        async def collect() -> None:  # what has been stored, moved from `todo` to `got`
+            for key, value in (await self._lookup(list(todo))).items():
+                got[key] = value
+                del todo[key]
+
         delay = 0.01
         while todo and remote.available:
             await asyncio.sleep(delay)
             delay = min(2 * delay, 0.25)
-            for key, value in (await self._lookup(list(todo))).items():
-                got[key] = value
-                del todo[key]
+            await collect()
             if not todo:
                 break
             held = await asyncio.to_thread(remote.claimed, list(todo))
             if not all(held):
-                # The owner stores before it releases: a claim gone means stored, or the owner died.
-                for key, value in (await self._lookup(list(todo))).items():
-                    got[key] = value
-                    del todo[key]
+                await collect()  # the owner stores before it releases: a claim gone means stored, or the owner died
                 break
         self.metrics.claim_waits.inc(len(got))
         return got
 
     # --- model work (runs on the model thread) ----------------------------------------------------------------
-
-    def _demos_keys(self, texts: list[str], options: EncodeOptions) -> dict[str, str]:
-        spec = METHODS.get(options.method)
-        if spec is None or spec.imagination is None:
-            return {}
-        return {t: self.demos_key(t, options.n, options.seed, spec.imagination) for t in texts}
 
     def _compute(
         self, texts: list[str], options: EncodeOptions, timings: Timings, known: dict[str, "Imagined"]
