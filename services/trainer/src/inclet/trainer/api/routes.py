@@ -6,6 +6,7 @@ import httpx
 from fastapi import APIRouter, HTTPException, Query, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from inclet.shared.schemas import ErrorResponse
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
 from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides
 from inclet.trainer.runs import RunBusy, RunState
@@ -66,7 +67,11 @@ def _check_encoder(url: str) -> None:
         ) from None
 
 
-@api.post("/runs", status_code=201, response_model=list[RunState])
+_FULL = {507: {"model": ErrorResponse, "description": "The runs folder cannot take a new run (full, unwritable)."}}
+_BUSY = {409: {"model": ErrorResponse, "description": "Another process still writes the run, or its state forbids it."}}
+
+
+@api.post("/runs", status_code=201, response_model=list[RunState], responses=_FULL)
 def create_runs(request: RunRequest, manager: ManagerDep, settings: SettingsDep) -> list[RunState]:
     """Queue one run per seed; they train in worker processes, `max_concurrent_runs` at a time."""
     configs = [_config(request, seed, settings) for seed in request.seeds]
@@ -98,7 +103,7 @@ def get_run(run_id: str, manager: ManagerDep) -> RunState:
     return _get(manager, run_id)
 
 
-@api.post("/runs/{run_id}/stop", response_model=RunState, status_code=202)
+@api.post("/runs/{run_id}/stop", response_model=RunState, status_code=202, responses=_BUSY)
 def stop_run(run_id: str, manager: ManagerDep) -> RunState:
     """Stop a queued run now, or ask a running one to checkpoint and stop; stopping a finished run changes nothing."""
     _get(manager, run_id)
@@ -108,7 +113,7 @@ def stop_run(run_id: str, manager: ManagerDep) -> RunState:
         raise HTTPException(409, str(exc)) from None
 
 
-@api.post("/runs/{run_id}/resume", response_model=RunState, status_code=202)
+@api.post("/runs/{run_id}/resume", response_model=RunState, status_code=202, responses=_BUSY)
 def resume_run(run_id: str, manager: ManagerDep) -> RunState:
     """Queue a STOPPED or FAILED run again; it continues from its latest checkpoint."""
     _get(manager, run_id)
