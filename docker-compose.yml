@@ -4,6 +4,13 @@
 # Every setting comes from the environment (or a `.env` file beside this one). A variable listed here without a
 # value is passed through when it is set and left out otherwise, so the service's own default applies (see the
 # configuration table in README.md). No secrets live in this file: the optional shared API token is INCLET_API_TOKEN.
+# With no container registry, build on base images made from Debian's packages (README, "Building offline"):
+#   docker/build-local-bases.sh && docker compose --env-file docker/local.env up --build
+
+# The base images and the torch index every image build uses (the defaults are the public ones).
+x-build-args: &build-args
+  PYTHON_IMAGE: ${INCLET_PYTHON_IMAGE:-python:3.11-slim}
+  TORCH_INDEX_URL: ${INCLET_TORCH_INDEX_URL-https://download.pytorch.org/whl/cpu}
 
 x-logging: &logging
   driver: json-file
@@ -13,7 +20,7 @@ x-logging: &logging
 
 services:
   redis:
-    image: redis:7-alpine
+    image: ${INCLET_REDIS_IMAGE:-redis:7-alpine}
     command: ["redis-server", "--appendonly", "yes"]
     volumes:
       - redis-data:/data
@@ -29,6 +36,7 @@ services:
     build:
       context: .
       dockerfile: services/encoder/Dockerfile
+      args: *build-args
     image: inclet-encoder:latest
     depends_on:
       redis:
@@ -90,6 +98,7 @@ services:
     build:
       context: .
       dockerfile: services/trainer/Dockerfile
+      args: *build-args
     image: inclet-trainer:latest
     depends_on:
       encoder:
@@ -130,6 +139,7 @@ services:
     build:
       context: .
       dockerfile: services/trainer/Dockerfile
+      args: *build-args
     entrypoint: ["tensorboard", "--logdir", "/data/runs", "--host", "0.0.0.0", "--port", "6006"]
     volumes:
       - runs:/data/runs:ro

@@ -1,11 +1,14 @@
-"""Real servers for the stack tests: both services with a shared API token and a small body limit."""
+"""Real servers for the stack tests: both services with a shared API token and a small body limit; the figures
+the compose stack test measured, in pytest's summary."""
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from tests.conftest import TINY_ENCODER_ENV, running_service
+from tests.stack._engine import FACTS
 
 TOKEN = "stack-test-token"
 BODY_LIMIT = 65_536  # small enough to test cheaply, large enough for every valid request the fuzzer makes
@@ -37,3 +40,9 @@ def trainer_url(encoder_url: str, tmp_path_factory: pytest.TempPathFactory) -> I
     }
     with running_service("inclet-trainer", env, ready_path="/healthz") as url:
         yield url
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    if FACTS:
+        terminalreporter.write_sep("-", "compose stack: measured")
+        terminalreporter.write_line(json.dumps(FACTS, indent=2))

@@ -75,6 +75,25 @@ def test_interpolation_defaults_and_overrides() -> None:
     assert token_vars == ("s3cret",) * 3  # the trainer's client sends the encoder's token
 
 
+def test_base_images_public_by_default_local_by_env_file() -> None:
+    def resolved(*args: str) -> dict:
+        result = compose(*args, "config")
+        assert result.returncode == 0, result.stderr
+        return yaml.safe_load(result.stdout)["services"]
+
+    def bases(services: dict) -> tuple[str, dict, dict]:
+        return services["redis"]["image"], services["encoder"]["build"]["args"], services["trainer"]["build"]["args"]
+
+    public = {"PYTHON_IMAGE": "python:3.11-slim", "TORCH_INDEX_URL": "https://download.pytorch.org/whl/cpu"}
+    assert bases(resolved()) == ("redis:7-alpine", public, public)
+    local = {"PYTHON_IMAGE": "inclet-local/python:3.11-slim", "TORCH_INDEX_URL": ""}
+    assert bases(resolved("--env-file", "docker/local.env")) == ("inclet-local/redis:7", local, local)
+    # the images docker/local.env names are the ones docker/build-local-bases.sh builds
+    script = (ROOT / "docker" / "build-local-bases.sh").read_text()
+    assert "build inclet-local/python:3.11-slim python.Dockerfile" in script
+    assert "build inclet-local/redis:7 redis.Dockerfile" in script
+
+
 def test_the_encoder_scales_to_replicas_on_a_port_range(spec: dict) -> None:
     """`--scale encoder=2` needs no fixed container name and a host port range, one port per replica."""
     assert "container_name" not in spec["services"]["encoder"]
@@ -114,7 +133,6 @@ def test_trainer_reaches_the_encoder_by_service_name(spec: dict) -> None:
 
 def test_dependencies_wait_for_health(spec: dict) -> None:
     services = spec["services"]
-    assert services["redis"]["image"] == "redis:7-alpine"
     assert "redis-cli" in services["redis"]["healthcheck"]["test"]
     assert services["encoder"]["depends_on"] == {"redis": {"condition": "service_healthy"}}
     assert services["trainer"]["depends_on"] == {"encoder": {"condition": "service_healthy"}}
