@@ -91,6 +91,17 @@ class Compose:
     def exec(self, service: str, *command: str) -> str:
         return self("exec", "-T", service, *command)
 
+    def events(self, since: float, until: float) -> list[tuple[int, str, str]]:
+        """The engine's container events of this project between two wall-clock times: (ns, service, action)."""
+        args = ["--since", f"{since:.3f}", "--until", f"{until + 1:.3f}", "--format", "{{json .}}"]
+        lines = run([self.docker, "events", *args, "--filter", f"label=com.docker.compose.project={self.project}"])
+        out = []
+        for event in map(json.loads, lines.splitlines()):
+            if event.get("Type") == "container":
+                service = event["Actor"]["Attributes"].get("com.docker.compose.service", "")
+                out.append((event["timeNano"], service, event["Action"]))
+        return sorted(out)
+
     def volumes(self) -> set[str]:
         """The project's volumes, by their name in the compose file."""
         project = f"label=com.docker.compose.project={self.project}"

@@ -40,15 +40,24 @@ SMALL_RUN = {
 class Stack:
     def __init__(self, compose: Compose, token: str, encoder_port: int, trainer_port: int) -> None:
         self.compose = compose
+        self.events: list[tuple[int, str, str]] = []  # the engine's events of the last `up`
+        self.first_up: list[tuple[int, str, str]] = []  # ... and of the first one
         headers = {"Authorization": f"Bearer {token}"}
         self.encoder = httpx.Client(base_url=f"http://127.0.0.1:{encoder_port}", headers=headers, timeout=600)
         self.trainer = httpx.Client(base_url=f"http://127.0.0.1:{trainer_port}", headers=headers, timeout=60)
 
     def up(self, *services: str) -> dict[str, float]:
-        """Start (or restart) services; seconds until each is healthy."""
-        started = time.monotonic()
+        """Start (or restart) services and wait until they are healthy; seconds from each container's start to its
+        first healthy report, from the engine's events (kept in `self.events`)."""
+        since = time.time()
         self.compose(*(("restart", *services) if services else ("up", "-d")), timeout=300)
-        return self.compose.wait_healthy(list(services) or SERVICES, started)
+        self.compose.wait_healthy(list(services) or SERVICES, time.monotonic())
+        self.events = self.compose.events(since, time.time())
+        first = first_events(self.events)
+        return {
+            service: round((first[(service, "health_status: healthy")] - first[(service, "start")]) / 1e9, 1)
+            for service in (services or SERVICES)
+        }
 
     def encoder_metric(self, name: str) -> float:
         text = self.encoder.get("/metrics").text
@@ -73,6 +82,15 @@ class Stack:
         logs = "\n".join(self.trainer.get(f"/runs/{run_id}/logs", params={"tail": 40}).json()["lines"])
         assert state["status"] == "SUCCEEDED", f"{state}\n{logs}"
         return state
+
+
+def first_events(events: list[tuple[int, str, str]]) -> dict[tuple[str, str], int]:
+    """When each (service, action) first happened, counting a health report only after its container started."""
+    first: dict[tuple[str, str], int] = {}
+    for when, service, action in events:
+        if action == "start" or (service, "start") in first:
+            first.setdefault((service, action), when)
+    return first
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +119,8 @@ def stack() -> Iterator[Stack]:
         FACTS["build_s"][service] = round(time.monotonic() - started, 1)
     stack = Stack(compose, token, encoder_port, trainer_port)
     try:
-        FACTS["healthy_after_up_s"] = stack.up()
+        FACTS["start_to_healthy_s"] = stack.up()
+        stack.first_up = stack.events
         yield stack
     finally:
         compose("down", "-v", "--remove-orphans")
@@ -130,6 +149,14 @@ def test_images_run_as_their_users_and_turn_healthy(stack: Stack) -> None:
     }
 
 
+def test_services_start_in_the_order_compose_declares(stack: Stack) -> None:
+    """Each service's container started only after the one it depends on reported healthy (the engine's events)."""
+    first = first_events(stack.first_up)
+    assert first[("redis", "health_status: healthy")] < first[("encoder", "start")]
+    assert first[("encoder", "health_status: healthy")] < first[("trainer", "start")]
+    assert ("trainer", "health_status: healthy") in first
+
+
 def test_encode_over_the_published_port(stack: Stack) -> None:
     assert httpx.get(f"{stack.encoder.base_url}/info").status_code == 401  # the token set by INCLET_API_TOKEN
     assert stack.encoder.get("/info").json()["model"].startswith("SmolLM2")
@@ -153,7 +180,10 @@ def test_oracle_and_inclet_runs_through_the_stack(stack: Stack) -> None:
         evaluation = state["latest_evaluation"]
         assert evaluation["steps"] == 1024
         assert 0 <= evaluation["train"]["success_rate"] <= 1 and 0 <= evaluation["test"]["success_rate"] <= 1
-    FACTS["evaluations"] = {method: state["latest_evaluation"] for method, state in finals.items()}
+    FACTS["success_train_test"] = {
+        method: [state["latest_evaluation"][split]["success_rate"] for split in ("train", "test")]
+        for method, state in finals.items()
+    }
     # The InCLET run's vectors came from the encoder container: all 18 of the task's instructions were asked for,
     # one of them already computed by the test above, and Redis holds every vector.
     texts = {s.text for s in ins.instructions("clevr_robot", "all", TASK)}
@@ -164,7 +194,7 @@ def test_oracle_and_inclet_runs_through_the_stack(stack: Stack) -> None:
 
 
 def test_restarted_redis_and_encoder_keep_the_vectors(stack: Stack) -> None:
-    FACTS["healthy_after_restart_s"] = {**stack.up("redis"), **stack.up("encoder")}
+    FACTS["restart_to_healthy_s"] = {**stack.up("redis"), **stack.up("encoder")}
     # a fresh encoder process: nothing computed, nothing in its in-process cache
     assert stack.encoder_metric("inclet_encoder_computed_instructions") == 0
     state = stack.wait(stack.submit("inclet", seed=1)["id"])
