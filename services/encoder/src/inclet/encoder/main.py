@@ -9,9 +9,10 @@ from fastapi import FastAPI
 
 from inclet.encoder.api.routes import api, health
 from inclet.encoder.backends.base import LanguageModel
-from inclet.encoder.backends.registry import load_models, load_sentence_embedder
+from inclet.encoder.backends.registry import load_models, load_sentence_embedder, thread_count_setter
 from inclet.encoder.core.admission import Admission
 from inclet.encoder.core.cache import MemoryCache, RedisCache, TieredCache
+from inclet.encoder.core.cpu import FreeCores
 from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder, ModelThread
 from inclet.encoder.settings import EncoderSettings
 from inclet.shared.http import service_app
@@ -37,7 +38,9 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        model_thread = ModelThread()  # loading, warm-up and every request's model work: all on this thread
+        free_cores = FreeCores(settings.torch_threads) if settings.adaptive_threads else None
+        # loading, warm-up and every request's model work: all on this thread, each item on the cores free then
+        model_thread = ModelThread(thread_count_setter(free_cores.threads) if free_cores else None)
         loop = asyncio.get_running_loop()
         if lm is not None:
             extractor, generator = lm, None
@@ -68,6 +71,8 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
         await loop.run_in_executor(model_thread, app.state.encoder.warm_up)
         yield
         app.state.encoder.close()
+        if free_cores is not None:
+            free_cores.close()
 
     return service_app(
         title="InCLET encoder",

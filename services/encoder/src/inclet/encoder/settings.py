@@ -38,6 +38,12 @@ class EncoderSettings(ServiceSettings):
     torch_threads: int = Field(
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."
     )
+    adaptive_threads: bool = Field(
+        True,
+        description="Run each batch on the cores other processes leave free (measured every 0.5 s), at least 1 "
+        "and at most TORCH_THREADS: on a host shared with busy PPO workers a full-width thread pool is many times "
+        "slower.",
+    )
     redis_url: str | None = Field(
         None, description="Redis URL for the shared cache, e.g. redis://localhost:6379/0; unset: in-process."
     )

@@ -1,5 +1,7 @@
 """Backend selection by configuration: the only place that maps a setting to a backend class."""
 
+from collections.abc import Callable
+
 import torch
 
 from inclet.encoder.backends.base import LanguageModel, TextEmbedder
@@ -18,6 +20,17 @@ def load_language_model(settings: EncoderSettings, model: str | None = None) -> 
             loaded, max_batch_rows=settings.batch_rows, generation_dtype=getattr(torch, settings.generation_dtype)
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
+
+
+def thread_count_setter(threads: Callable[[], int]) -> Callable[[], None]:
+    """Sets torch's intra-op threads to `threads()` on the calling thread (OpenMP's count is per calling thread)."""
+
+    def apply() -> None:
+        wanted = threads()
+        if torch.get_num_threads() != wanted:
+            torch.set_num_threads(wanted)
+
+    return apply
 
 
 def load_models(settings: EncoderSettings) -> tuple[LanguageModel, LanguageModel | None]:

@@ -113,7 +113,8 @@ class ModelThread(Executor):
     OpenMP pool, and two pools spinning on 2 cores halve the speed of both. A daemon, unlike ThreadPoolExecutor's
     workers, so a service told to stop in the middle of a long batch stops."""
 
-    def __init__(self) -> None:
+    def __init__(self, before_each: Callable[[], None] | None = None) -> None:
+        self._before_each = before_each  # e.g. fit the thread count to the cores free now
         self._work: queue.SimpleQueue = queue.SimpleQueue()
         threading.Thread(target=self._run, name="model", daemon=True).start()
 
@@ -130,6 +131,8 @@ class ModelThread(Executor):
             future, fn, args, kwargs = item
             if future.set_running_or_notify_cancel():
                 try:
+                    if self._before_each is not None:
+                        self._before_each()
                     future.set_result(fn(*args, **kwargs))
                 except BaseException as exc:
                     future.set_exception(exc)
