@@ -39,10 +39,10 @@ class EncoderSettings(ServiceSettings):
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."
     )
     adaptive_threads: bool = Field(
-        True,
+        False,
         description="Run each batch on the cores other processes leave free (measured every 0.5 s), at least 1 "
         "and at most TORCH_THREADS: on a host shared with busy PPO workers a full-width thread pool is many times "
-        "slower.",
+        "slower. Off by default: a different thread count changes the vectors' last bits (~1e-6 relative).",
     )
     redis_url: str | None = Field(
         None, description="Redis URL for the shared cache, e.g. redis://localhost:6379/0; unset: in-process."
