@@ -22,8 +22,8 @@ from inclet.envs.instructions import instruction_texts
 
 # name -> the encoder's environment
 CONFIGS = {
-    "adaptive": {"INCLET_ENCODER_ADAPTIVE_THREADS": "true"},  # the cores free at each batch
-    "fixed": {"INCLET_ENCODER_ADAPTIVE_THREADS": "false"},  # the default: all cores, always
+    "adaptive": {"INCLET_ENCODER_ADAPTIVE_THREADS": "true"},  # the default: the cores free at each batch
+    "fixed": {"INCLET_ENCODER_ADAPTIVE_THREADS": "false"},  # all cores, always
     "fixed-passive": {"INCLET_ENCODER_ADAPTIVE_THREADS": "false", "OMP_WAIT_POLICY": "PASSIVE"},  # threads sleep
     "one-thread": {"INCLET_ENCODER_ADAPTIVE_THREADS": "false", "INCLET_ENCODER_TORCH_THREADS": "1"},
 }

@@ -98,3 +98,17 @@ def test_grounded_demos_stay_on_the_instruction(smollm2_url):
     assert norp["dim"] == 576 and norp["results"][0]["demos"] == result["demos"]  # the same (cached) demos
     projected = project(np.asarray([norp["results"][0]["vector"]], dtype=np.float32), 16, 0)[0]
     np.testing.assert_allclose(projected, result["vector"], rtol=1e-4, atol=1e-4)
+
+
+def test_the_vector_does_not_depend_on_the_thread_count():
+    """Replicas on hosts of different sizes (or one whose adaptive threads narrowed) give the same bits: the
+    service runs MKL in its strict reproducible mode, so a GEMM's result does not depend on its thread count."""
+    body = {"instruction": INSTRUCTION, "method": "inclet-norp", "n": 2, "seed": 7}
+    vectors = []
+    for threads in ("1", "2"):
+        env = {"INCLET_ENCODER_MODEL": "smollm2", "INCLET_ENCODER_TORCH_THREADS": threads}
+        with running_service("inclet-encoder", env) as url:
+            result = httpx.post(url + "/encode", json=body, timeout=600).json()["results"][0]
+            assert not result["cached"]
+            vectors.append(np.asarray(result["vector"], dtype=np.float32))
+    assert np.array_equal(vectors[0], vectors[1]), np.abs(vectors[0] - vectors[1]).max()

@@ -39,10 +39,10 @@ class EncoderSettings(ServiceSettings):
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."
     )
     adaptive_threads: bool = Field(
-        False,
+        True,
         description="Run each batch on the cores other processes leave free (measured every 0.5 s), at least 1 "
         "and at most TORCH_THREADS: on a host shared with busy PPO workers a full-width thread pool is many times "
-        "slower. Off by default: a different thread count changes the vectors' last bits (~1e-6 relative).",
+        "slower. The vectors keep their bits (MKL runs in its strict reproducible mode).",
     )
     redis_url: str | None = Field(
         None, description="Redis URL for the shared cache, e.g. redis://localhost:6379/0; unset: in-process."
