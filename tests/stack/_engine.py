@@ -69,24 +69,21 @@ class Compose:
         state = self.inspect(service)["State"]
         return state["Health"]["Status"] if "Health" in state else state["Status"]
 
-    def wait_healthy(self, services: list[str], started: float, timeout_s: float = 600) -> dict[str, float]:
-        """Poll until every service is healthy; seconds from `started` to each one's first healthy report."""
-        healthy: dict[str, float] = {}
+    def wait_healthy(self, services: list[str], timeout_s: float = 600) -> None:
+        """Poll until every service is healthy; a failure with its logs if one dies or the wait runs out."""
+        waiting = list(services)
         deadline = time.monotonic() + timeout_s
-        while len(healthy) < len(services):
-            for service in services:
-                if service in healthy:
-                    continue
+        while waiting:
+            for service in list(waiting):
                 status = self.health(service)
                 if status == "healthy":
-                    healthy[service] = round(time.monotonic() - started, 1)
+                    waiting.remove(service)
                 elif status in ("unhealthy", "exited", "dead"):
                     pytest.fail(f"{service} is {status}:\n{self('logs', '--tail', '40', service)}")
-            if time.monotonic() > deadline:
-                logs = {s: self("logs", "--tail", "20", s) for s in services if s not in healthy}
+            if waiting and time.monotonic() > deadline:
+                logs = {s: self("logs", "--tail", "20", s) for s in waiting}
                 pytest.fail(f"not healthy after {timeout_s}s: {logs}")
             time.sleep(0.5)
-        return healthy
 
     def exec(self, service: str, *command: str) -> str:
         return self("exec", "-T", service, *command)

@@ -10,6 +10,7 @@ import yaml
 
 from inclet.encoder.settings import EncoderSettings
 from inclet.trainer.settings import TrainerSettings
+from tests.stack._engine import compose_env
 from tests.stack._static import ROOT, Dockerfile
 
 COMPOSE = ROOT / "docker-compose.yml"
@@ -25,10 +26,9 @@ def compose(*args: str, env: dict[str, str] | None = None) -> subprocess.Complet
         if os.environ.get("INCLET_STACK_REQUIRE_COMPOSE"):
             pytest.fail("docker-compose is not installed (.ci/run installs Debian's package)")
         pytest.skip("docker-compose not installed (apt-get install docker-compose)")
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("INCLET_")}
     return subprocess.run(
         [binary, "-f", str(COMPOSE), *args],
-        env={**clean, **(env or {})},
+        env=compose_env(**(env or {})),
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -40,20 +40,21 @@ SMALL_RUN = {
 class Stack:
     def __init__(self, compose: Compose, token: str, encoder_port: int, trainer_port: int) -> None:
         self.compose = compose
-        self.events: list[tuple[int, str, str]] = []  # the engine's events of the last `up`
-        self.first_up: list[tuple[int, str, str]] = []  # ... and of the first one
+        self.first_up: list[tuple[int, str, str]] = []  # the engine's events of the first `up`
         headers = {"Authorization": f"Bearer {token}"}
         self.encoder = httpx.Client(base_url=f"http://127.0.0.1:{encoder_port}", headers=headers, timeout=600)
         self.trainer = httpx.Client(base_url=f"http://127.0.0.1:{trainer_port}", headers=headers, timeout=60)
 
     def up(self, *services: str) -> dict[str, float]:
         """Start (or restart) services and wait until they are healthy; seconds from each container's start to its
-        first healthy report, from the engine's events (kept in `self.events`)."""
+        first healthy report, from the engine's events (those of the first `up` kept in `self.first_up`)."""
         since = time.time()
         self.compose(*(("restart", *services) if services else ("up", "-d")), timeout=300)
-        self.compose.wait_healthy(list(services) or SERVICES, time.monotonic())
-        self.events = self.compose.events(since, time.time())
-        first = first_events(self.events)
+        self.compose.wait_healthy(list(services) or SERVICES)
+        events = self.compose.events(since, time.time())
+        if not services:
+            self.first_up = events
+        first = first_events(events)
         return {
             service: round((first[(service, "health_status: healthy")] - first[(service, "start")]) / 1e9, 1)
             for service in (services or SERVICES)
@@ -120,7 +121,6 @@ def stack() -> Iterator[Stack]:
     stack = Stack(compose, token, encoder_port, trainer_port)
     try:
         FACTS["start_to_healthy_s"] = stack.up()
-        stack.first_up = stack.events
         yield stack
     finally:
         compose("down", "-v", "--remove-orphans")

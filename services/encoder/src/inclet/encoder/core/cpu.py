@@ -34,10 +34,6 @@ class FreeCores:
         self.max_threads = max_threads
         self._threads = max_threads
         self._stop = threading.Event()
-        try:
-            _host_busy_s()
-        except (OSError, ValueError, IndexError):
-            return  # no /proc/stat (not Linux): always max_threads
         threading.Thread(target=self._sample, args=(every_s,), name="free-cores", daemon=True).start()
 
     def threads(self) -> int:
@@ -47,7 +43,10 @@ class FreeCores:
         self._stop.set()
 
     def _sample(self, every_s: float) -> None:
-        busy, cores = _host_busy_s()
+        try:
+            busy, cores = _host_busy_s()
+        except (OSError, ValueError, IndexError):
+            return  # no /proc/stat (not Linux): always max_threads
         own, wall = _own_cpu_s(), time.monotonic()
         while not self._stop.wait(every_s):
             busy_now, cores = _host_busy_s()
