@@ -19,17 +19,22 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import inclet.envs  # noqa: F401
 from inclet.envs import instructions as ins
-from inclet.trainer.conditioning import InstructionConditioned, OracleVectors
+from inclet.trainer.conditioning import (
+    EncoderVectors,
+    InstructionConditioned,
+    OneHotVectors,
+    OracleVectors,
+    VectorProvider,
+)
 from inclet.trainer.config import RunConfig
 from inclet.trainer.evaluation import evaluate_split
-from inclet.trainer.policy import InstructionFeatures
+from inclet.trainer.training import build_ppo
 
 TALAR = {"n_envs": 2, "ppo": {"learning_rate": 3e-4, "batch_size": 512, "n_minibatches": 2, "ent_coef": 0.0}}
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -40,16 +45,42 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "lr-3e-4-ent-0.1": {"ppo": {"learning_rate": 3e-4, "ent_coef": 0.1}},
     "lr-3e-4-raw-rewards": {"ppo": {"learning_rate": 3e-4, "normalize_reward": False}},
     "raw-rewards": {"ppo": {"normalize_reward": False}},
+    # Policy input: how the net reads the task vector (for vectors that are not one-hot goals).
+    "vector-mlp-64": {"vector_layers": [64]},
+    "vector-mlp-64x2": {"vector_layers": [64, 64]},
+    "wide-256": {"ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256]}},
+    "vector-unit": {"vector_scaling": "unit"},
+    "vector-unit-mlp-64": {"vector_scaling": "unit", "vector_layers": [64]},
+    # Harness only (not a trainer option): observations normalised by running statistics.
+    "norm-obs": {"harness": {"norm_obs": True}},
 }
 EPISODES = 48  # 6 per goal
 
 
-def train_variant(name: str, seed: int, steps: int, eval_every: int, out: Path) -> list[dict[str, Any]]:
+def load_vectors(table: Path | None, *, unit: bool = False) -> VectorProvider:
+    """Oracle vectors, or a `{instruction: vector}` table (an experiment's `vectors/<method>.json`, raw when its
+    name is a raw method's) standardised on the train instructions as the trainer does."""
+    if table is None:
+        return OracleVectors("clevr_robot")
+    if str(table) == "onehot":
+        return OneHotVectors("clevr_robot")
+    vectors = EncoderVectors("http://unused", {"method": table.stem})  # the name only decides `raw`
+    vectors.load_table(table)
+    vectors.standardize([s.text for s in ins.instructions("clevr_robot", "train")], unit=unit)
+    return vectors
+
+
+def train_variant(
+    name: str, seed: int, steps: int, eval_every: int, out: Path, table: Path | None = None
+) -> list[dict[str, Any]]:
+    variant = dict(VARIANTS[name])
+    harness = variant.pop("harness", {})
     config = RunConfig.model_validate(
-        {"env": "clevr_robot", "method": "oracle", "total_steps": steps, "seed": seed, **VARIANTS[name]}
+        {"env": "clevr_robot", "method": "oracle", "total_steps": steps, "seed": seed, **variant}
     )
     torch.set_num_threads(1)
-    vectors = OracleVectors("clevr_robot")
+    vectors = load_vectors(table, unit=config.vector_scaling == "unit")
+    name = f"{name}@{table.stem}" if table else name
     p = config.ppo
 
     def make(split: str = "train") -> gym.Env:
@@ -58,24 +89,23 @@ def train_variant(name: str, seed: int, steps: int, eval_every: int, out: Path) 
     env = DummyVecEnv([lambda: Monitor(make())] * config.n_envs)
     env.seed(seed)
     if p.normalize_reward:
-        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=p.gamma)
-    model = PPO(
-        "MlpPolicy", env, learning_rate=p.learning_rate, n_steps=config.n_steps, batch_size=p.batch_size,
-        n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range, ent_coef=p.ent_coef,
-        vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm, seed=seed, device="cpu",
-        policy_kwargs={
-            "features_extractor_class": InstructionFeatures, "features_extractor_kwargs": {"state_dim": 10},
-            "share_features_extractor": False, "net_arch": {"pi": p.pi_layers, "vf": p.vf_layers},
-            "activation_fn": torch.nn.Tanh,
-        },
-    )  # fmt: skip
+        env = VecNormalize(env, norm_obs=harness.get("norm_obs", False), norm_reward=True, gamma=p.gamma)
+    model = build_ppo(config, env, vectors, state_dim=10, tb_dir=out.parent / "tb")
     task_ids = [t.id for t in ins.tasks("clevr_robot")]
     records: list[dict[str, Any]] = []
     start = time.perf_counter()
 
+    class Normalised:  # the policy as it sees observations during training (norm-obs)
+        def predict(self, obs: np.ndarray, deterministic: bool = False) -> Any:
+            return model.predict(
+                env.normalize_obs(obs) if harness.get("norm_obs") else obs, deterministic=deterministic
+            )
+
     def evaluate(steps: int) -> None:
         scores = {
-            mode: evaluate_split(model, make, "train", task_ids, EPISODES, seed=10**6, deterministic=mode == "greedy")
+            mode: evaluate_split(
+                Normalised(), make, "train", task_ids, EPISODES, seed=10**6, deterministic=mode == "greedy"
+            )
             for mode in ("sampled", "greedy")
         }
         recent = model.ep_success_buffer
@@ -137,6 +167,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300_000)
     parser.add_argument("--eval-every", type=int, default=50_000)
     parser.add_argument("--out", type=Path, default=Path("ppo_study.jsonl"))
+    parser.add_argument(
+        "--vectors", type=Path, help="`onehot`, or an experiment's vectors/<method>.json (default: oracle)."
+    )
     args = parser.parse_args()
     unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
     if unknown:
@@ -144,7 +177,7 @@ def main() -> None:
     records = []
     for variant in args.variants.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
-            records += train_variant(variant, seed, args.steps, args.eval_every, args.out)
+            records += train_variant(variant, seed, args.steps, args.eval_every, args.out, args.vectors)
     print("\nsuccess on train instructions, sampled / greedy actions, mean over seeds\n")
     print(table(records, args.eval_every))
 

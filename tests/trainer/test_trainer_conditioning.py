@@ -65,6 +65,17 @@ def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) 
     assert len(stats["mean"]) == 16
 
 
+def test_unit_scaling_gives_every_dimension_the_norm_of_a_one_hot(tiny_encoder_url: str) -> None:
+    provider = EncoderVectors(tiny_encoder_url, OPTIONS)
+    texts = [s.text for s in ins.instructions("clevr_robot", "train")]
+    provider.prefetch(texts)
+    provider.standardize(texts, unit=True)
+    stacked = np.stack([provider.vector(t, 0) for t in texts])
+    np.testing.assert_allclose(stacked.mean(axis=0), 0, atol=1e-5)
+    np.testing.assert_allclose(stacked.std(axis=0), 1 / np.sqrt(16), atol=1e-4)
+    assert np.mean(np.sum(stacked**2, axis=1)) == pytest.approx(1.0, abs=1e-3)
+
+
 def test_encoder_down_raises_after_the_deadline_never_a_placeholder() -> None:
     provider = EncoderVectors(f"http://127.0.0.1:{free_port()}", OPTIONS, deadline_s=1.5)
     with pytest.raises(EncoderUnavailable, match="unavailable"):

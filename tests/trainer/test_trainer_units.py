@@ -111,7 +111,22 @@ def test_raw_embeddings_go_through_a_trainable_linear_layer() -> None:
     torch.testing.assert_close(out[:, :10], obs[:, :10])  # the state passes through
     assert raw.linear is not None and raw.linear.weight.requires_grad
     projected = InstructionFeatures(gym.spaces.Box(-np.inf, np.inf, shape=(26,)), state_dim=10)
-    assert projected.features_dim == 26 and projected.linear is None
+    assert projected.features_dim == 26 and projected.linear is None and projected.vector_mlp is None
+
+
+def test_vector_layers_map_the_task_vector_before_the_nets() -> None:
+    space = gym.spaces.Box(-np.inf, np.inf, shape=(10 + 16,), dtype=np.float32)
+    features = InstructionFeatures(space, state_dim=10, vector_layers=[64, 32])
+    assert features.features_dim == 10 + 32
+    obs = torch.randn(4, 26)
+    out = features(obs)
+    torch.testing.assert_close(out[:, :10], obs[:, :10])
+    assert out[:, 10:].abs().max() < 1  # tanh codes
+    moved = obs.clone()
+    moved[:, 10:] += 1.0
+    assert not torch.allclose(features(moved)[:, 10:], out[:, 10:])  # the code depends on the vector
+    raw = InstructionFeatures(gym.spaces.Box(-np.inf, np.inf, shape=(10 + 576,)), 10, linear_dim=16, vector_layers=[8])
+    assert raw.features_dim == 18 and raw.linear is not None and raw.linear.out_features == 16
 
 
 def test_wilson_interval() -> None:

@@ -130,16 +130,19 @@ class EncoderVectors:
             self.dim = len(next(iter(self._table.values())))
         log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, path)
 
-    def standardize(self, texts: Sequence[str]) -> dict[str, list[float]]:
+    def standardize(self, texts: Sequence[str], *, unit: bool = False) -> dict[str, list[float]]:
         """From now on, serve vectors standardised per dimension with the mean and std over `texts`.
 
         LLM hidden states share a large common component and their projections run to tens per dimension,
         which saturates the tanh nets; the task information is in the differences. Fit on the train
-        instructions only, so test instructions are scaled by what training saw.
+        instructions only, so test instructions are scaled by what training saw. `unit` also divides by
+        sqrt(dim), so a vector's expected norm is 1 whatever its size, as the oracle's one-hot: a 16- or 576-d
+        vector then does not drown the state at the start of training, when its coordinates are noise to the
+        policy (measured in `bench/ppo_study.md`).
         """
         stacked = np.stack([self._table[t] for t in texts])
         self._shift = stacked.mean(axis=0)
-        self._scale = np.maximum(stacked.std(axis=0), 1e-6)
+        self._scale = np.maximum(stacked.std(axis=0), 1e-6) * (np.sqrt(stacked.shape[1]) if unit else 1.0)
         return {"mean": self._shift.tolist(), "std": self._scale.tolist()}
 
     def vector(self, text: str, task_index: int) -> np.ndarray:

@@ -125,11 +125,15 @@ class RunConfig(BaseModel):
         "repeats a push that moves nothing (a ball against a wall) until the episode ends.",
     )
     checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
-    vector_scaling: Literal["standardize", "none"] = Field(
+    vector_scaling: Literal["standardize", "unit", "none"] = Field(
         "standardize",
-        description="Encoder vectors: standardise each dimension with train-instruction statistics, or as is.",
+        description="Encoder vectors: standardise each dimension with train-instruction statistics; `unit`: "
+        "then divide by sqrt(dim), so every method's vector has norm about 1 like the oracle's one-hot; or as is.",
     )
     linear_dim: int = Field(16, ge=1, description="Output size of the trainable linear layer for raw embeddings.")
+    vector_layers: list[int] = Field(
+        [], description="Tanh layers on the task vector (after the linear layer of raw embeddings), before the nets."
+    )
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     encoder: EncoderOptions = Field(default_factory=EncoderOptions)
     encoder_url: str | None = Field(

@@ -1,25 +1,45 @@
 """Policy input: `[state, vector]`, with a trainable linear layer on raw high-dimensional embeddings (paper §5.1)."""
 
+from collections.abc import Sequence
+
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 
 class InstructionFeatures(BaseFeaturesExtractor):
-    """Splits the observation into state and task vector; maps the vector linearly when `linear_dim` is set.
+    """Splits the observation into state and task vector and maps the vector before the policy's layers.
 
-    Projected and one-hot vectors pass through unchanged (the paper feeds Z to the nets as is); the BERT/LLM
-    baselines' embeddings go through a fully connected layer trained with the policy.
+    `linear_dim` set: a fully connected layer trained with the policy (the BERT/LLM baselines' raw embeddings,
+    paper §5.1). `vector_layers`: tanh layers on the (linearly mapped) vector, so the nets get a learned task code
+    rather than the vector's raw coordinates. Neither: the vector passes through unchanged (the paper feeds Z to
+    the nets as is).
     """
 
-    def __init__(self, observation_space: spaces.Box, state_dim: int, linear_dim: int | None = None) -> None:
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        state_dim: int,
+        linear_dim: int | None = None,
+        vector_layers: Sequence[int] = (),
+    ) -> None:
         vector_dim = int(observation_space.shape[0]) - state_dim
-        super().__init__(observation_space, features_dim=state_dim + (linear_dim or vector_dim))
+        width = linear_dim or vector_dim
+        layers: list[torch.nn.Module] = []
+        for size in vector_layers:
+            layers += [torch.nn.Linear(width, size), torch.nn.Tanh()]
+            width = size
+        super().__init__(observation_space, features_dim=state_dim + width)
         self.state_dim = state_dim
         self.linear = torch.nn.Linear(vector_dim, linear_dim) if linear_dim else None
+        self.vector_mlp = torch.nn.Sequential(*layers) if layers else None
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        if self.linear is None:
+        if self.linear is None and self.vector_mlp is None:
             return observations
         state, vector = observations[:, : self.state_dim], observations[:, self.state_dim :]
-        return torch.cat((state, self.linear(vector)), dim=1)
+        if self.linear is not None:
+            vector = self.linear(vector)
+        if self.vector_mlp is not None:
+            vector = self.vector_mlp(vector)
+        return torch.cat((state, vector), dim=1)

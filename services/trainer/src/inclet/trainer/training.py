@@ -166,6 +166,7 @@ def build_ppo(config: RunConfig, env: VecEnv, provider: VectorProvider, state_di
         "features_extractor_kwargs": {
             "state_dim": state_dim,
             "linear_dim": config.linear_dim if provider.raw else None,
+            "vector_layers": list(config.vector_layers),
         },
         "share_features_extractor": False,  # policy and value nets fully separate (Table 2)
         "net_arch": {"pi": list(p.pi_layers), "vf": list(p.vf_layers)},
@@ -370,8 +371,9 @@ def train(
     if config.vector_table and isinstance(provider, EncoderVectors):
         provider.load_table(Path(config.vector_table))
     provider.prefetch(split_texts(config, "train"))
-    if isinstance(provider, EncoderVectors) and config.vector_scaling == "standardize":
-        write_json(paths.root / "vector_scaling.json", provider.standardize(split_texts(config, "train")))
+    if isinstance(provider, EncoderVectors) and config.vector_scaling != "none":
+        scaling = provider.standardize(split_texts(config, "train"), unit=config.vector_scaling == "unit")
+        write_json(paths.root / "vector_scaling.json", scaling)
 
     hooks.stage("starting envs")
     env = make_vec_env(config, provider)
