@@ -1,11 +1,14 @@
-"""PPO study on CLEVR-Robot with the oracle task vector: which settings learn at the paper's pace.
+"""PPO study on CLEVR-Robot: which settings learn at the paper's pace, with the oracle's or any method's vectors.
 
-Each variant trains plain SB3 PPO in one process (DummyVecEnv, one torch thread) on the project's env, policy
-features and oracle vectors, and every `--eval-every` steps scores 48 episodes with sampled actions and the same
-48 with greedy ones (the two evaluation modes), plus the success of the last 100 training episodes. One JSON line
+Each variant trains SB3 PPO, built as the trainer builds it, in one process (DummyVecEnv, one torch thread) on
+the project's env with the oracle's vectors, per-instruction one-hots (`--vectors onehot`) or a vector table an
+experiment fetched (`--vectors <experiment>/vectors/<method>.json`, standardised as the trainer does), and
+every `--eval-every` steps scores 48 episodes with sampled actions and the same 48 with greedy ones (the two
+evaluation modes), plus the success of the last 100 training episodes. One JSON line
 per evaluation goes to `--out`; a markdown table of success at each step is printed at the end.
 
     .venv/bin/python bench/ppo_study.py --variants default,paper-table2 --seeds 0,1 --steps 300000
+    .venv/bin/python bench/ppo_study.py --variants default,vector-unit --vectors fig3/vectors/sentence.json
 
 Variants are override sets on top of the trainer's defaults (`inclet.trainer.config`); see `VARIANTS`.
 """

@@ -83,6 +83,10 @@ def test_auth_health_and_validation(trainer: httpx.Client) -> None:
     for bad in ({"env": "atari"}, {"method": "gpt-5"}, {"budget": 0}, {"budget": -5}, {"overrides": {"n_envs": 7}}):
         response = trainer.post("/runs", json={**good, **bad})
         assert response.status_code == 422, (bad, response.text)
+    # An override may not say again what the request's own fields say (three identical runs otherwise).
+    response = trainer.post("/runs", json={**good, "seeds": [0, 1, 2], "overrides": {"seed": 5, "total_steps": 9}})
+    assert response.status_code == 422
+    assert "'seed' (use 'seeds')" in response.text and "'total_steps' (use 'budget')" in response.text
     dead = f"http://127.0.0.1:{free_port()}"
     response = trainer.post("/runs", json={**good, "method": "inclet", "overrides": {"encoder_url": dead}})
     assert response.status_code == 422

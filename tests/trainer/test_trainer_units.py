@@ -8,6 +8,7 @@ from pydantic import ValidationError
 
 import inclet.envs  # noqa: F401
 from inclet.envs import instructions as ins
+from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
 from inclet.trainer.config import METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
@@ -127,6 +128,14 @@ def test_vector_layers_map_the_task_vector_before_the_nets() -> None:
     assert not torch.allclose(features(moved)[:, 10:], out[:, 10:])  # the code depends on the vector
     raw = InstructionFeatures(gym.spaces.Box(-np.inf, np.inf, shape=(10 + 576,)), 10, linear_dim=16, vector_layers=[8])
     assert raw.features_dim == 18 and raw.linear is not None and raw.linear.out_features == 16
+
+
+def test_gymnasium_ids_name_the_env_everywhere() -> None:
+    assert RunRequest(env="inclet/ClevrRobot-v0", budget=1).env == "clevr_robot"
+    assert RunRequest(env="inclet/FrankaKitchen-v0", budget=1).env == "franka_kitchen"
+    assert RunConfig(env="inclet/ClevrRobot-v0", method="oracle", total_steps=1).env == "clevr_robot"
+    with pytest.raises(ValidationError):
+        RunRequest(env="CartPole-v1", budget=1)
 
 
 def test_wilson_interval() -> None:

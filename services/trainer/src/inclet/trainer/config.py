@@ -7,15 +7,16 @@ values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards) stay o
 `preset="paper-table2"`.
 """
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID
 from inclet.envs import instructions as ins
 from inclet.shared.schemas import ENCODER_METHODS
 
-EnvName = Literal["clevr_robot", "franka_kitchen"]
+# An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
+EnvName = Annotated[Literal["clevr_robot", "franka_kitchen"], BeforeValidator(lambda v: ENV_OF_ID.get(v, v))]
 MethodName = Literal[
     "inclet",
     "inclet-last",
@@ -155,11 +156,6 @@ class RunConfig(BaseModel):
         if isinstance(data, dict) and data.get("preset") in PRESETS:
             return merge_overrides(PRESETS[data["preset"]], data)
         return data
-
-    @field_validator("env", mode="before")
-    @classmethod
-    def _accept_gym_id(cls, value: Any) -> Any:
-        return ENV_OF_ID.get(value, value)
 
     @model_validator(mode="after")
     def _check(self) -> "RunConfig":

@@ -4,7 +4,7 @@ from typing import Any
 
 import httpx
 from fastapi import APIRouter, HTTPException, Query, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from inclet.shared.schemas import ErrorResponse
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
@@ -16,12 +16,16 @@ health = APIRouter(tags=["health"])
 api = APIRouter(tags=["runs"])
 
 
+# RunConfig fields that a request sets with its own fields, and those fields.
+_REQUEST_FIELDS = {"env": "env", "method": "method", "total_steps": "budget", "seed": "seeds"}
+
+
 class RunRequest(BaseModel):
     """A training request: one run per seed."""
 
     model_config = ConfigDict(extra="forbid")
 
-    env: EnvName = Field(description="`clevr_robot` or `franka_kitchen`.")
+    env: EnvName = Field(description="`clevr_robot` or `franka_kitchen` (Gymnasium ids are accepted too).")
     method: MethodName = Field("inclet", description="Task representation (an encoder method, `onehot`, `oracle`).")
     budget: int = Field(gt=0, description="Environment steps per run.")
     seeds: list[int] = Field([0], min_length=1, max_length=32, description="One run per seed.")
@@ -29,6 +33,16 @@ class RunRequest(BaseModel):
         default_factory=dict, description="Any `RunConfig` field, e.g. {'n_envs': 8, 'ppo': {'ent_coef': 0.05}}."
     )
     check_encoder: bool = Field(True, description="Refuse (422) when the encoder does not answer now.")
+
+    @field_validator("overrides")
+    @classmethod
+    def _no_second_say(cls, value: dict[str, Any]) -> dict[str, Any]:
+        # `{"seed": 5}` beside `seeds: [0, 1, 2]` would train three identical runs: the request's own fields decide.
+        clash = sorted(set(value) & set(_REQUEST_FIELDS))
+        if clash:
+            fields = ", ".join(f"{name!r} (use {_REQUEST_FIELDS[name]!r})" for name in clash)
+            raise ValueError(f"overrides may not set {fields}: the request's own field sets it")
+        return value
 
 
 class LogsResponse(BaseModel):
