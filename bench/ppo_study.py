@@ -54,6 +54,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "wide-256": {"ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256]}},
     "vector-unit": {"vector_scaling": "unit"},
     "vector-unit-mlp-64": {"vector_scaling": "unit", "vector_layers": [64]},
+    "vector-unit-wide-256": {"vector_scaling": "unit", "ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256]}},
     # Harness only (not a trainer option): observations normalised by running statistics.
     "norm-obs": {"harness": {"norm_obs": True}},
 }

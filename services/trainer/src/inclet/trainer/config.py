@@ -1,8 +1,9 @@
 """The run configuration: what to train and how.
 
-The PPO defaults are the ones measured to learn CLEVR-Robot at the paper's pace on this project's environment
-(`bench/ppo_study.md`): learning rate 1e-3, rollouts of 2,048 (16 envs x 128 steps), minibatch 256, 10 epochs,
-entropy 0.01, returns normalised (VecNormalize, rewards only) and stochastic evaluation. The paper's Table 2
+The PPO and input defaults are the ones measured to learn CLEVR-Robot at the paper's pace on this project's
+environment (`bench/ppo_study.md`): learning rate 1e-3, rollouts of 2,048 (16 envs x 128 steps), minibatch 256,
+10 epochs, entropy 0.01, returns normalised (VecNormalize, rewards only), stochastic evaluation, and encoder
+vectors standardised with train statistics and scaled to norm ~1 (`vector_scaling="unit"`). The paper's Table 2
 values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards) stay one name away:
 `preset="paper-table2"`.
 """
@@ -127,7 +128,7 @@ class RunConfig(BaseModel):
     )
     checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
     vector_scaling: Literal["standardize", "unit", "none"] = Field(
-        "standardize",
+        "unit",
         description="Encoder vectors: standardise each dimension with train-instruction statistics; `unit`: "
         "then divide by sqrt(dim), so every method's vector has norm about 1 like the oracle's one-hot; or as is.",
     )
