@@ -52,7 +52,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "vector-mlp-64": {"vector_layers": [64]},
     "vector-mlp-64x2": {"vector_layers": [64, 64]},
     "wide-256": {"ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256]}},
-    "vector-unit": {"vector_scaling": "unit"},
+    "vector-standardize": {"vector_scaling": "standardize"},  # the default before 2026-12-14 (rows "default@...")
+    "vector-unit": {"vector_scaling": "unit"},  # the default since
     "vector-unit-mlp-64": {"vector_scaling": "unit", "vector_layers": [64]},
     "vector-unit-wide-256": {"vector_scaling": "unit", "ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256]}},
     # Harness only (not a trainer option): observations normalised by running statistics.
