@@ -134,8 +134,9 @@ def test_gymnasium_ids_name_the_env_everywhere() -> None:
     assert RunRequest(env="inclet/ClevrRobot-v0", budget=1).env == "clevr_robot"
     assert RunRequest(env="inclet/FrankaKitchen-v0", budget=1).env == "franka_kitchen"
     assert RunConfig(env="inclet/ClevrRobot-v0", method="oracle", total_steps=1).env == "clevr_robot"
-    with pytest.raises(ValidationError):
-        RunRequest(env="CartPole-v1", budget=1)
+    for bad in ("CartPole-v1", {}, ["clevr_robot"], None):  # a validation error, never a TypeError (a 500)
+        with pytest.raises(ValidationError):
+            RunRequest(env=bad, budget=1)
 
 
 def test_wilson_interval() -> None:

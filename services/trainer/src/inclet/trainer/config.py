@@ -17,7 +17,10 @@ from inclet.envs import instructions as ins
 from inclet.shared.schemas import ENCODER_METHODS
 
 # An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
-EnvName = Annotated[Literal["clevr_robot", "franka_kitchen"], BeforeValidator(lambda v: ENV_OF_ID.get(v, v))]
+EnvName = Annotated[
+    Literal["clevr_robot", "franka_kitchen"],
+    BeforeValidator(lambda v: ENV_OF_ID.get(v, v) if isinstance(v, str) else v),
+]
 MethodName = Literal[
     "inclet",
     "inclet-last",
