@@ -62,16 +62,17 @@ VARIANTS: dict[str, dict[str, Any]] = {
 EPISODES = 48  # 6 per goal
 
 
-def load_vectors(table: Path | None, *, unit: bool = False) -> VectorProvider:
+def load_vectors(table: Path | None, scaling: str) -> VectorProvider:
     """Oracle vectors, or a `{instruction: vector}` table (an experiment's `vectors/<method>.json`, raw when its
-    name is a raw method's) standardised on the train instructions as the trainer does."""
+    name is a raw method's) scaled on the train instructions as the trainer does (`RunConfig.vector_scaling`)."""
     if table is None:
         return OracleVectors("clevr_robot")
     if str(table) == "onehot":
         return OneHotVectors("clevr_robot")
     vectors = EncoderVectors("http://unused", {"method": table.stem})  # the name only decides `raw`
     vectors.load_table(table)
-    vectors.standardize([s.text for s in ins.instructions("clevr_robot", "train")], unit=unit)
+    if scaling != "none":
+        vectors.standardize([s.text for s in ins.instructions("clevr_robot", "train")], unit=scaling == "unit")
     return vectors
 
 
@@ -84,7 +85,7 @@ def train_variant(
         {"env": "clevr_robot", "method": "oracle", "total_steps": steps, "seed": seed, **variant}
     )
     torch.set_num_threads(1)
-    vectors = load_vectors(table, unit=config.vector_scaling == "unit")
+    vectors = load_vectors(table, config.vector_scaling)
     name = f"{name}@{table.stem}" if table else name
     p = config.ppo
 

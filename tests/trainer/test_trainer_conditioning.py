@@ -65,7 +65,7 @@ def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) 
     assert len(stats["mean"]) == 16
 
 
-def test_unit_scaling_gives_every_dimension_the_norm_of_a_one_hot(tiny_encoder_url: str) -> None:
+def test_unit_scaling_gives_vectors_the_norm_of_a_one_hot(tiny_encoder_url: str) -> None:
     provider = EncoderVectors(tiny_encoder_url, OPTIONS)
     texts = [s.text for s in ins.instructions("clevr_robot", "train")]
     provider.prefetch(texts)

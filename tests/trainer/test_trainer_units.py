@@ -12,6 +12,7 @@ from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
 from inclet.trainer.config import METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
+from inclet.trainer.experiment import ExperimentSpec
 from inclet.trainer.policy import InstructionFeatures
 
 
@@ -137,6 +138,14 @@ def test_gymnasium_ids_name_the_env_everywhere() -> None:
     for bad in ("CartPole-v1", {}, ["clevr_robot"], None):  # a validation error, never a TypeError (a 500)
         with pytest.raises(ValidationError):
             RunRequest(env=bad, budget=1)
+
+
+def test_an_experiment_grid_refuses_overrides_its_own_fields_set() -> None:
+    with pytest.raises(ValidationError, match=r"'seed' \(use 'seeds'\)"):
+        ExperimentSpec(total_steps=1000, seeds=[0, 1], overrides={"seed": 5})
+    with pytest.raises(ValidationError, match=r"'method' \(use 'methods'\)"):
+        ExperimentSpec(total_steps=1000, overrides={"method": "oracle"})
+    assert ExperimentSpec(total_steps=1000, overrides={"n_envs": 8}).run_config("oracle", 1).seed == 1
 
 
 def test_wilson_interval() -> None:

@@ -196,3 +196,16 @@ def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str
         else:
             merged[key] = value
     return merged
+
+
+def refuse_owned_fields(overrides: dict[str, Any], owners: dict[str, str]) -> dict[str, Any]:
+    """`overrides` as given, or a ValueError when they set a `RunConfig` field that a request's own field sets.
+
+    `owners` maps each such field to the request field that sets it: `{"seed": 5}` beside `seeds: [0, 1, 2]`
+    would otherwise train the same run three times.
+    """
+    clash = sorted(set(overrides) & set(owners))
+    if clash:
+        fields = ", ".join(f"{name!r} (use {owners[name]!r})" for name in clash)
+        raise ValueError(f"overrides may not set {fields}: the request's own field sets it")
+    return overrides

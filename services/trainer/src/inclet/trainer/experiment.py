@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from tqdm import tqdm
 
-from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides
+from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides, refuse_owned_fields
 from inclet.trainer.runs import RunStore, execute_run
 from inclet.trainer.training import Hooks, read_json, write_json
 
@@ -32,7 +32,8 @@ class ExperimentMismatch(ValueError):
 
 
 class ExperimentSpec(BaseModel):
-    """The grid; saved as `experiment.json`. `overrides` apply to every run (any `RunConfig` field)."""
+    """The grid; saved as `experiment.json`. `overrides` apply to every run (any `RunConfig` field but those the
+    grid's own fields set)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -41,6 +42,12 @@ class ExperimentSpec(BaseModel):
     seeds: list[int] = Field(default_factory=lambda: list(DEFAULT_SEEDS), min_length=1)
     total_steps: int = Field(gt=0)
     overrides: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("overrides")
+    @classmethod
+    def _no_second_say(cls, value: dict[str, Any]) -> dict[str, Any]:
+        owners = {"env": "env", "method": "methods", "total_steps": "total_steps", "seed": "seeds"}
+        return refuse_owned_fields(value, owners)
 
     def run_config(self, method: str, seed: int, **fields: Any) -> RunConfig:
         base = {"env": self.env, "method": method, "total_steps": self.total_steps, "seed": seed}

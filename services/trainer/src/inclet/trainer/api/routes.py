@@ -8,16 +8,19 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from inclet.shared.schemas import ErrorResponse
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
-from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides
+from inclet.trainer.config import (
+    LOCAL_METHODS,
+    EnvName,
+    MethodName,
+    RunConfig,
+    merge_overrides,
+    refuse_owned_fields,
+)
 from inclet.trainer.runs import RunBusy, RunState
 from inclet.trainer.settings import TrainerSettings
 
 health = APIRouter(tags=["health"])
 api = APIRouter(tags=["runs"])
-
-
-# RunConfig fields that a request sets with its own fields, and those fields.
-_REQUEST_FIELDS = {"env": "env", "method": "method", "total_steps": "budget", "seed": "seeds"}
 
 
 class RunRequest(BaseModel):
@@ -30,19 +33,16 @@ class RunRequest(BaseModel):
     budget: int = Field(gt=0, description="Environment steps per run.")
     seeds: list[int] = Field([0], min_length=1, max_length=32, description="One run per seed.")
     overrides: dict[str, Any] = Field(
-        default_factory=dict, description="Any `RunConfig` field, e.g. {'n_envs': 8, 'ppo': {'ent_coef': 0.05}}."
+        default_factory=dict,
+        description="Any `RunConfig` field but those the request's own fields set (env, method, total_steps, seed), "
+        "e.g. {'n_envs': 8, 'ppo': {'ent_coef': 0.05}}.",
     )
     check_encoder: bool = Field(True, description="Refuse (422) when the encoder does not answer now.")
 
     @field_validator("overrides")
     @classmethod
     def _no_second_say(cls, value: dict[str, Any]) -> dict[str, Any]:
-        # `{"seed": 5}` beside `seeds: [0, 1, 2]` would train three identical runs: the request's own fields decide.
-        clash = sorted(set(value) & set(_REQUEST_FIELDS))
-        if clash:
-            fields = ", ".join(f"{name!r} (use {_REQUEST_FIELDS[name]!r})" for name in clash)
-            raise ValueError(f"overrides may not set {fields}: the request's own field sets it")
-        return value
+        return refuse_owned_fields(value, {"env": "env", "method": "method", "total_steps": "budget", "seed": "seeds"})
 
 
 class LogsResponse(BaseModel):
