@@ -36,7 +36,9 @@ from inclet.trainer.conditioning import (
     VectorProvider,
 )
 from inclet.trainer.config import RunConfig
+from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.evaluation import evaluate_split
+from inclet.trainer.run_folder import read_json
 from inclet.trainer.training import build_ppo
 
 TALAR = {"n_envs": 2, "ppo": {"learning_rate": 3e-4, "batch_size": 512, "n_minibatches": 2, "ent_coef": 0.0}}
@@ -69,8 +71,9 @@ def load_vectors(table: Path | None, scaling: str) -> VectorProvider:
         return OracleVectors("clevr_robot")
     if str(table) == "onehot":
         return OneHotVectors("clevr_robot")
-    vectors = EncoderVectors("http://unused", {"method": table.stem})  # the name only decides `raw`
-    vectors.load_table(table)
+    nowhere = EncoderConnection(url="http://unused", deadline_s=1, timeout_s=1)  # every vector is in the table
+    vectors = EncoderVectors(nowhere, {"method": table.stem})  # the name only decides `raw`
+    vectors.load_table(read_json(table), str(table))
     if scaling != "none":
         vectors.standardize([s.text for s in ins.instructions("clevr_robot", "train")], unit=scaling == "unit")
     return vectors

@@ -91,3 +91,19 @@ def tiny_encoder_url(redis_url: str) -> Iterator[str]:
     """A real encoder server with the tiny random Llama and the real Redis cache."""
     with running_service("inclet-encoder", {**TINY_ENCODER_ENV, "INCLET_ENCODER_REDIS_URL": redis_url}) as url:
         yield url
+
+
+@pytest.fixture(scope="session")
+def ray_cluster() -> Iterator[str]:
+    """A real Ray cluster of two nodes (2 CPUs each) on this machine, shared by every test that asks for a long-lived
+    cluster; yields its address (what INCLET_TRAINER_RAY_ADDRESS takes)."""
+    from ray.cluster_utils import Cluster
+
+    node = {"num_cpus": 2, "object_store_memory": 100 * 2**20}
+    cluster = Cluster(initialize_head=True, connect=False, head_node_args={**node, "include_dashboard": False})
+    cluster.add_node(**node)
+    cluster.wait_for_nodes()
+    try:
+        yield cluster.address
+    finally:
+        cluster.shutdown()

@@ -72,18 +72,17 @@ def test_trainer_client_sends_the_token(encoder_url: str, monkeypatch: pytest.Mo
     from inclet.shared.settings import load_settings
     from inclet.trainer.conditioning import build_provider
     from inclet.trainer.config import RunConfig
-    from inclet.trainer.main import encoder_options
     from inclet.trainer.settings import TrainerSettings
 
     config = RunConfig(env="clevr_robot", method="inclet", total_steps=1, encoder_url=encoder_url)
     text = "Push the red ball behind the blue ball"
     monkeypatch.setenv("INCLET_TRAINER_ENCODER_TOKEN", TOKEN)
-    options = encoder_options(load_settings(TrainerSettings))
-    provider = build_provider(config, token=options["encoder_token"], deadline_s=30, timeout_s=60)
+    connection = load_settings(TrainerSettings).encoder()
+    provider = build_provider(config, connection)
     provider.prefetch([text])
     assert provider.vector(text, 0).shape == (config.encoder.k,)
 
-    anonymous = build_provider(config, token=None, deadline_s=30, timeout_s=60)
+    anonymous = build_provider(config, connection.model_copy(update={"token": None}))
     with pytest.raises(EncoderRequestError) as refused:
         anonymous.prefetch([text])
     assert refused.value.status_code == 401

@@ -8,7 +8,9 @@ from pathlib import Path
 
 from inclet.trainer.config import RunConfig
 from inclet.trainer.report import Reference, write_report
-from inclet.trainer.runs import RunManager, RunStore
+from inclet.trainer.runs import RunStore
+from inclet.trainer.scheduler import RayRuns
+from inclet.trainer.settings import TrainerSettings
 
 BIN = Path(sys.executable).parent
 SMALL = [
@@ -55,18 +57,20 @@ def test_cli_rejects_a_bad_override(tmp_path: Path) -> None:
     assert bad.returncode != 0 and "n_envs=7 must divide" in bad.stderr
 
 
-def test_restart_marks_interrupted_runs_failed_and_requeues_pending_ones(tmp_path: Path) -> None:
+def test_restart_marks_interrupted_runs_failed_and_submits_pending_ones_again(tmp_path: Path, ray_cluster: str) -> None:
     store = RunStore(tmp_path)
-    config = RunConfig(env="clevr_robot", method="oracle", total_steps=512)
+    config = RunConfig(env="clevr_robot", method="oracle", total_steps=512, n_envs=2, vec_env="dummy")
     interrupted = store.update(store.create(config).id, status="RUNNING")
     (store.dir(interrupted.id) / "checkpoints").mkdir()
     (store.dir(interrupted.id) / "checkpoints" / "ppo_512.zip").write_bytes(b"")
     pending = store.create(config)
-    manager = RunManager(store, max_concurrent=1, encoder={})  # not started: only the recovery is under test
+    settings = TrainerSettings(runs_dir=tmp_path, ray_address=ray_cluster)
+    runs = RayRuns(store, settings.encoder(), settings)  # not started: only the recovery is under test
     try:
         state = store.get(interrupted.id)
         assert state is not None and state.status == "FAILED" and state.resumable
         assert "interrupted" in (state.error or "")
-        assert list(manager._queue) == [pending.id]
+        assert list(runs._tracked) == [pending.id]  # handed to Ray again
+        assert runs.stop(pending.id).status in ("STOPPED", "RUNNING")
     finally:
-        manager.close()
+        runs.close()

@@ -12,9 +12,14 @@ from inclet.envs import instructions as ins
 from inclet.shared.client import EncoderClient, EncoderUnavailable
 from inclet.trainer.conditioning import EncoderVectors, InstructionConditioned
 from inclet.trainer.config import RunConfig
+from inclet.trainer.connection import EncoderConnection
 from tests.conftest import free_port
 
 OPTIONS = {"method": "inclet", "k": 16, "n": 5, "seed": 0, "projection_seed": 0}
+
+
+def link(url: str, deadline_s: float = 30.0) -> EncoderConnection:
+    return EncoderConnection(url=url, deadline_s=deadline_s, timeout_s=60.0)
 
 
 class CountingClient(EncoderClient):
@@ -28,7 +33,7 @@ class CountingClient(EncoderClient):
 
 
 def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_encoder_url: str) -> None:
-    provider = EncoderVectors(tiny_encoder_url, OPTIONS)
+    provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
     client = CountingClient(tiny_encoder_url)
     provider._client, provider._client_pid = client, os.getpid()
     train = [s.text for s in ins.instructions("clevr_robot", "train")]
@@ -52,13 +57,13 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
 
 
 def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) -> None:
-    provider = EncoderVectors(tiny_encoder_url, OPTIONS)
+    provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
     texts = [s.text for s in ins.instructions("clevr_robot", "train")]
     provider.prefetch(texts)
     stats = provider.standardize(texts)
     copy = pickle.loads(pickle.dumps(provider))
     assert copy._client is None
-    copy.base_url = f"http://127.0.0.1:{free_port()}"  # nobody there: any fetch would fail
+    copy.connection = link(f"http://127.0.0.1:{free_port()}")  # nobody there: any fetch would fail
     stacked = np.stack([copy.vector(t, 0) for t in texts])
     np.testing.assert_allclose(stacked.mean(axis=0), 0, atol=1e-5)
     np.testing.assert_allclose(stacked.std(axis=0), 1, atol=1e-4)
@@ -66,7 +71,7 @@ def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) 
 
 
 def test_unit_scaling_gives_vectors_the_norm_of_a_one_hot(tiny_encoder_url: str) -> None:
-    provider = EncoderVectors(tiny_encoder_url, OPTIONS)
+    provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
     texts = [s.text for s in ins.instructions("clevr_robot", "train")]
     provider.prefetch(texts)
     provider.standardize(texts, unit=True)
@@ -77,7 +82,7 @@ def test_unit_scaling_gives_vectors_the_norm_of_a_one_hot(tiny_encoder_url: str)
 
 
 def test_encoder_down_raises_after_the_deadline_never_a_placeholder() -> None:
-    provider = EncoderVectors(f"http://127.0.0.1:{free_port()}", OPTIONS, deadline_s=1.5)
+    provider = EncoderVectors(link(f"http://127.0.0.1:{free_port()}", deadline_s=1.5), OPTIONS)
     with pytest.raises(EncoderUnavailable, match="unavailable"):
         provider.prefetch(["Push the red ball behind the blue ball"])
     with pytest.raises(EncoderUnavailable):
@@ -89,5 +94,5 @@ def test_encoder_down_raises_after_the_deadline_never_a_placeholder() -> None:
 def test_raw_methods_are_flagged_for_the_linear_layer() -> None:
     for method in ("llm", "sentence", "inclet-norp"):
         config = RunConfig(env="clevr_robot", method=method, total_steps=1, encoder_url="http://x")
-        assert EncoderVectors("http://x", config.encoder_request_options()).raw
-    assert not EncoderVectors("http://x", OPTIONS).raw
+        assert EncoderVectors(link("http://x"), config.encoder_request_options()).raw
+    assert not EncoderVectors(link("http://x"), OPTIONS).raw

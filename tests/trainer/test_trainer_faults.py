@@ -1,5 +1,6 @@
-"""Trainer faults, with real parts: the service SIGKILLed mid-run and restarted, a run folder another process still
-holds, a full disk, an unwritable run folder. Oracle runs on CLEVR-Robot: no encoder needed."""
+"""Trainer faults, with real parts: the service (and the local Ray it started) SIGKILLed mid-run and restarted, the
+service stopped mid-run, a run folder another process still holds, a full disk, an unwritable run folder. Oracle
+runs on CLEVR-Robot: no encoder needed."""
 
 import json
 import os
@@ -14,9 +15,9 @@ import httpx
 import pytest
 
 from inclet.trainer.config import RunConfig
-from inclet.trainer.runs import ORPHAN_GRACE_S, RunStore, run_lock
+from inclet.trainer.runs import RunStore, run_lock
 from inclet.trainer.training import train
-from tests.conftest import free_port, running_service
+from tests.conftest import running_service
 from tests.trainer.test_trainer_service import AUTH, SMALL, TOKEN, finished, submit, wait_for
 
 # On top of SMALL (rollouts of 512, a checkpoint each): an evaluation each rollout too, 4 episodes per split.
@@ -24,20 +25,18 @@ DENSE = {"eval_every": 512, "eval_episodes": 4}
 
 
 @contextmanager
-def trainer_on(runs_dir: Path) -> Iterator[httpx.Client]:
-    """A real trainer service (uvicorn process) on `runs_dir`."""
-    env = {
-        "INCLET_TRAINER_RUNS_DIR": str(runs_dir),
-        "INCLET_TRAINER_API_TOKEN": TOKEN,
-        "INCLET_TRAINER_MAX_CONCURRENT_RUNS": "1",
-    }
+def trainer_on(runs_dir: Path, ray_address: str | None = None) -> Iterator[httpx.Client]:
+    """A real trainer service (uvicorn process) on `runs_dir`, on its own local Ray unless `ray_address` is given."""
+    env = {"INCLET_TRAINER_RUNS_DIR": str(runs_dir), "INCLET_TRAINER_API_TOKEN": TOKEN}
+    if ray_address:
+        env["INCLET_TRAINER_RAY_ADDRESS"] = ray_address
     with running_service("inclet-trainer", env) as url, httpx.Client(base_url=url, headers=AUTH, timeout=30) as client:
         yield client
 
 
 @pytest.fixture(scope="module")
-def trainer(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:
-    with trainer_on(tmp_path_factory.mktemp("runs")) as client:
+def trainer(tmp_path_factory: pytest.TempPathFactory, ray_cluster: str) -> Iterator[httpx.Client]:
+    with trainer_on(tmp_path_factory.mktemp("runs"), ray_cluster) as client:
         yield client
 
 
@@ -97,33 +96,29 @@ def checkpoint_steps(run_dir: Path) -> list[int]:
 def test_service_sigkilled_mid_run_then_restarted_resumes_without_lost_or_duplicated_evaluations(
     tmp_path: Path,
 ) -> None:
+    """The local Ray shares the service's fate: SIGKILLed, its runs die with it, mid-update. The restarted service
+    marks the run interrupted and resumes it from its last checkpoint, each evaluation step exactly once."""
     total = 4096
     with trainer_on(tmp_path) as client:
         run = submit(client, total, method="oracle", **DENSE)
         state, _ = wait_for(client, run["id"], lambda s: s["steps"] >= 1536 or finished(s))
         assert state["status"] == "RUNNING", state
-        service = service_pid(client)
-        spawned = descendants(service)  # the run's worker, its env processes, multiprocessing's resource tracker
-        assert spawned
-        os.kill(service, signal.SIGKILL)
+        worker = state["pid"]
+        trainers = descendants(worker) | {worker}  # the run's Ray worker and its env processes
+        os.kill(service_pid(client), signal.SIGKILL)
         killed_at = time.monotonic()
-
-        # The orphaned worker notices, checkpoints, records the interruption and exits, with everything it started.
-        while any(alive(p) for p in spawned):
-            assert time.monotonic() - killed_at < 20, f"still alive after the service died: {spawned}"
+        while any(alive(p) for p in trainers):
+            assert time.monotonic() - killed_at < 30, f"still alive after the service died: {trainers}"
             time.sleep(0.2)
     run_dir = Path(state["run_dir"])
     before = snapshot(run_dir)
     time.sleep(2)
     assert snapshot(run_dir) == before, "the run folder changed after its worker exited"
 
-    status = json.loads((run_dir / "status.json").read_text())
-    assert status["status"] == "FAILED" and "interrupted" in status["error"] and status["resumable"], status
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "RUNNING"  # it had no time to say
     stopped_at = checkpoint_steps(run_dir)[-1]
     assert 1024 <= stopped_at < total and checkpoint_steps(run_dir) == list(range(512, stopped_at + 1, 512))
-    evaluations = json.loads((run_dir / "evaluations.json").read_text())
-    assert [e["steps"] for e in evaluations] == list(range(0, stopped_at + 1, 512))
-    assert "is gone: checkpointing and stopping" in (run_dir / "train.log").read_text()
+    evaluations = [e for e in json.loads((run_dir / "evaluations.json").read_text()) if e["steps"] <= stopped_at]
 
     with trainer_on(tmp_path) as client:
         state = client.get(f"/runs/{run['id']}").json()
@@ -144,28 +139,18 @@ def test_service_sigkilled_mid_run_then_restarted_resumes_without_lost_or_duplic
     assert [p.name for p in (run_dir / "tb").iterdir()] == ["ppo_1"]
 
 
-def test_an_orphaned_worker_that_cannot_reach_a_checkpoint_still_exits(tmp_path: Path) -> None:
-    """Stuck retrying an encoder that is down, the worker never gets to stop at a checkpoint: it exits anyway,
-    `ORPHAN_GRACE_S` after its service died, and the restarted service marks the run interrupted."""
-    dead = f"http://127.0.0.1:{free_port()}"
+def test_stopping_the_service_checkpoints_and_stops_the_runs_of_its_local_ray(tmp_path: Path) -> None:
     with trainer_on(tmp_path) as client:
-        run = submit(client, 1024, check_encoder=False, encoder_url=dead, encoder_deadline_s=600)
-        state, _ = wait_for(client, run["id"], lambda s: s["stage"] == "fetching train vectors" or finished(s))
+        run = submit(client, 65536, method="oracle")
+        state, _ = wait_for(client, run["id"], lambda s: s["steps"] >= 1024 or finished(s))
         assert state["status"] == "RUNNING", state
-        service = service_pid(client)
-        spawned = descendants(service)
-        os.kill(service, signal.SIGKILL)
-        killed_at = time.monotonic()
-        while any(alive(p) for p in spawned):
-            assert time.monotonic() - killed_at < ORPHAN_GRACE_S + 10, f"still alive after the service died: {spawned}"
-            time.sleep(0.5)
+        worker = state["pid"]
+    # The service has exited (SIGTERM): its run checkpointed, said so and ended with it.
     run_dir = Path(state["run_dir"])
-    assert json.loads((run_dir / "status.json").read_text())["status"] == "RUNNING"  # it had no time to say
-    assert "after the trainer service died: exiting" in (run_dir / "train.log").read_text()
-
-    with trainer_on(tmp_path) as client:
-        state = client.get(f"/runs/{run['id']}").json()
-    assert state["status"] == "FAILED" and "interrupted" in state["error"] and not state["resumable"], state
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "STOPPED" and status["resumable"], status
+    assert checkpoint_steps(run_dir)[-1] >= 1024 and not alive(worker)
+    assert "stop requested at" in (run_dir / "train.log").read_text()
 
 
 @pytest.mark.parametrize("cut", [512, 1024], ids=["mid-run", "final"])
@@ -187,15 +172,15 @@ def test_resume_makes_up_the_evaluation_a_kill_cut_short(tmp_path: Path, cut: in
     assert checkpoint_steps(tmp_path) == [512, 1024]
 
 
-def test_restarted_service_leaves_alone_a_run_another_process_still_holds(tmp_path: Path) -> None:
+def test_restarted_service_leaves_alone_a_run_another_process_still_holds(tmp_path: Path, ray_cluster: str) -> None:
     store = RunStore(tmp_path)
     overrides = {**SMALL, **DENSE}
     config = RunConfig.model_validate({"env": "clevr_robot", "method": "oracle", "total_steps": 1024, **overrides})
     run_id = store.update(store.create(config).id, status="RUNNING", steps=300).id
     with ExitStack() as holding:
         holding.enter_context(run_lock(store.dir(run_id)))  # this test stands for a worker of a killed service
-        with trainer_on(tmp_path) as client:
-            time.sleep(1)  # a few scheduler rounds
+        with trainer_on(tmp_path, ray_cluster) as client:
+            time.sleep(1.5)  # a few scheduler rounds
             state = client.get(f"/runs/{run_id}").json()
             assert state["status"] == "RUNNING" and state["steps"] == 300, state
             refused = client.post(f"/runs/{run_id}/resume")
@@ -225,7 +210,7 @@ def test_a_full_disk_fails_the_run_with_the_reason(trainer: httpx.Client, target
     state, _ = wait_for(trainer, run["id"], finished, timeout_s=120)
     assert state["status"] == "FAILED" and "No space left on device" in state["error"], state
     on_disk = json.loads((run_dir / "status.json").read_text())
-    if target == "status.json":  # the service tells what the worker told it through its pipe
+    if target == "status.json":  # the service tells what the run's Ray actor raised
         assert on_disk["status"] == "PENDING"
     else:  # the worker recorded it
         assert (on_disk["status"], on_disk["error"]) == ("FAILED", state["error"])
@@ -259,8 +244,8 @@ def test_an_unwritable_run_folder_fails_the_run_with_the_reason(trainer: httpx.C
     assert json.loads((run_dir / "status.json").read_text())["status"] == "PENDING"  # nothing could be written
 
 
-def test_a_runs_folder_that_refuses_new_runs_gets_507_with_the_reason(tmp_path: Path) -> None:
-    with trainer_on(tmp_path) as trainer, ExitStack() as restore:
+def test_a_runs_folder_that_refuses_new_runs_gets_507_with_the_reason(tmp_path: Path, ray_cluster: str) -> None:
+    with trainer_on(tmp_path, ray_cluster) as trainer, ExitStack() as restore:
         if os.geteuid() == 0:
             made = subprocess.run(["chattr", "+i", str(tmp_path)], capture_output=True, text=True)
             if made.returncode:

@@ -34,7 +34,6 @@ def trainer(tiny_encoder_url: str, runs_dir: Path) -> Iterator[httpx.Client]:
         "INCLET_TRAINER_RUNS_DIR": str(runs_dir),
         "INCLET_TRAINER_ENCODER_URL": tiny_encoder_url,
         "INCLET_TRAINER_API_TOKEN": TOKEN,
-        "INCLET_TRAINER_MAX_CONCURRENT_RUNS": "1",
     }
     with running_service("inclet-trainer", env) as url, httpx.Client(base_url=url, headers=AUTH, timeout=30) as client:
         yield client

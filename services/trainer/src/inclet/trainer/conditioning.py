@@ -6,12 +6,10 @@ meets an instruction outside its table fetches it once itself. Never a zero or s
 the encoder's answer or raises.
 """
 
-import json
 import logging
 import os
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -21,6 +19,7 @@ from gymnasium import spaces
 from inclet.envs import instructions as ins
 from inclet.shared.client import EncoderClient
 from inclet.trainer.config import RAW_METHODS, RunConfig
+from inclet.trainer.connection import EncoderConnection
 
 log = logging.getLogger("inclet.trainer")
 
@@ -70,22 +69,11 @@ class OneHotVectors:
 class EncoderVectors:
     """Vectors from the encoder service over HTTP, each distinct instruction fetched once per process."""
 
-    def __init__(
-        self,
-        base_url: str,
-        options: dict[str, Any],
-        *,
-        token: str | None = None,
-        deadline_s: float = 300.0,
-        timeout_s: float = 600.0,
-    ) -> None:
-        self.base_url = base_url
+    def __init__(self, connection: EncoderConnection, options: dict[str, Any]) -> None:
+        self.connection = connection
         self.options = options
         self.raw = options["method"] in RAW_METHODS
         self.dim = 0  # known after the first fetch
-        self._token = token
-        self._deadline_s = deadline_s
-        self._timeout_s = timeout_s
         self._table: dict[str, np.ndarray] = {}
         self._shift: np.ndarray | None = None
         self._scale: np.ndarray | None = None
@@ -98,9 +86,7 @@ class EncoderVectors:
 
     def _http(self) -> EncoderClient:
         if self._client is None or self._client_pid != os.getpid():  # a forked worker must not share sockets
-            self._client = EncoderClient(
-                self.base_url, token=self._token, deadline_s=self._deadline_s, timeout_s=self._timeout_s
-            )
+            self._client = self.connection.client()
             self._client_pid = os.getpid()
         return self._client
 
@@ -118,17 +104,16 @@ class EncoderVectors:
         self.dim = len(vectors[0])
         log.info("fetched %d vectors (dim %d) in %.1fs", len(missing), self.dim, time.perf_counter() - start)
 
-    def load_table(self, path: Path) -> None:
-        """Take vectors fetched earlier (`{instruction: vector}` JSON, e.g. an experiment's, shared by its runs)."""
-        table = json.loads(path.read_text())
+    def load_table(self, table: dict[str, list[float]], source: str) -> None:
+        """Take vectors fetched earlier (`{instruction: vector}`, e.g. an experiment's, shared by its runs)."""
         for text, vector in table.items():
             array = np.asarray(vector, dtype=np.float32)
             if array.ndim != 1 or not np.all(np.isfinite(array)):
-                raise ValueError(f"{path}: the vector of {text!r} is not a finite 1-d vector")
+                raise ValueError(f"{source}: the vector of {text!r} is not a finite 1-d vector")
             self._table[text] = array
         if self._table:
             self.dim = len(next(iter(self._table.values())))
-        log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, path)
+        log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, source)
 
     def standardize(self, texts: Sequence[str], *, unit: bool = False) -> dict[str, list[float]]:
         """From now on, serve vectors standardised per dimension with the mean and std over `texts`.
@@ -154,20 +139,14 @@ class EncoderVectors:
         return vector
 
 
-def build_provider(config: RunConfig, *, token: str | None, deadline_s: float, timeout_s: float) -> VectorProvider:
-    """The provider of `config.method`; `config.encoder_url` must be resolved for encoder methods."""
+def build_provider(config: RunConfig, connection: EncoderConnection) -> VectorProvider:
+    """The provider of `config.method`; encoder methods reach the encoder through `connection` (the run's own URL
+    and deadline, where it names them, win)."""
     if config.method == "oracle":
         return OracleVectors(config.env)
     if config.method == "onehot":
         return OneHotVectors(config.env)
-    assert config.encoder_url, "encoder_url must be resolved before building an encoder provider"
-    return EncoderVectors(
-        config.encoder_url,
-        config.encoder_request_options(),
-        token=token,
-        deadline_s=deadline_s,
-        timeout_s=timeout_s,
-    )
+    return EncoderVectors(connection.for_run(config), config.encoder_request_options())
 
 
 def split_texts(config: RunConfig, split: ins.Split) -> list[str]:

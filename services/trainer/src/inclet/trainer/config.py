@@ -14,7 +14,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_valida
 
 from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID
 from inclet.envs import instructions as ins
-from inclet.shared.schemas import ENCODER_METHODS
+from inclet.shared.schemas import ENCODER_METHODS, EncodeRequest
 
 # An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
 EnvName = Annotated[
@@ -77,15 +77,21 @@ class PPOConfig(BaseModel):
         return self.batch_size * self.n_minibatches
 
 
+def _wire_field(name: str) -> Any:
+    """The encoder request's own field (type, bounds, default, description): the two cannot drift apart."""
+    return Annotated[EncodeRequest.model_fields[name].annotation, EncodeRequest.model_fields[name]]
+
+
 class EncoderOptions(BaseModel):
-    """Options sent with every encode request (see the encoder's `EncodeRequest`)."""
+    """Options sent with every encode request, declared by the encoder's `EncodeRequest` (its bounds included:
+    `n=20` is refused here, not by the encoder once the run has started)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    k: int = Field(16, ge=1, description="Projected dimension (projected methods).")
-    n: int = Field(5, ge=1, description="Imagined demonstrations per instruction (demo methods).")
-    seed: int = Field(0, ge=0, description="Generation seed.")
-    projection_seed: int = Field(0, ge=0, description="Seed of the fixed projection matrix.")
+    k: _wire_field("k")  # type: ignore[valid-type]
+    n: _wire_field("n")  # type: ignore[valid-type]
+    seed: _wire_field("seed")  # type: ignore[valid-type]
+    projection_seed: _wire_field("projection_seed")  # type: ignore[valid-type]
 
 
 # Named sets of defaults. A preset fills the fields a request leaves out; explicit values still win.

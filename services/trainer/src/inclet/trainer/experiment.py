@@ -13,12 +13,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import ray
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from tqdm import tqdm
 
 from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides, refuse_owned_fields
-from inclet.trainer.runs import RunStore, execute_run
-from inclet.trainer.training import Hooks, read_json, write_json
+from inclet.trainer.run_folder import RunPaths, read_json, write_json
+from inclet.trainer.runs import RunState, RunStore
+from inclet.trainer.scheduler import FINISHED, RayRuns
 
 DEFAULT_METHODS: list[MethodName] = ["oracle", "onehot", "inclet", "llm-rp", "sentence"]
 DEFAULT_SEEDS = [0, 1, 2]
@@ -105,35 +107,47 @@ class Experiment:
         state = self.store.get(run_id(method, seed))
         return state.status if state else None
 
-    def run(self, encoder: dict[str, Any], encoder_url: str | None, log: Callable[[str], None] = print) -> int:
-        """Train every run not yet SUCCEEDED, one after another; returns the number of runs that failed."""
+    def vector_refs(self) -> dict[str, ray.ObjectRef]:
+        """Each encoder method's table, put once into Ray's object store: its runs read it from there, on any node."""
+        return {m: ray.put(read_json(self.vector_path(m))) for m in self.encoder_methods()}
+
+    def run(self, runs: RayRuns, log: Callable[[str], None] = print) -> int:
+        """Hand every run not yet SUCCEEDED to Ray and wait for them all; returns the number of runs that failed.
+
+        New runs are submitted, failed or stopped ones resumed from their checkpoints; runs still training on a
+        cluster from an earlier invocation were adopted by `runs` and are waited for. Ray runs as many at once as
+        the cluster's CPUs allow.
+        """
         grid = self.spec.grid()
         done = [(m, s) for m, s in grid if self.status(m, s) == "SUCCEEDED"]
         todo = [(m, s) for m, s in grid if (m, s) not in done]
         if done:
             log(f"{len(done)} of {len(grid)} runs already succeeded; running the other {len(todo)}")
-        failed = 0
-        steps_done = sum(self._steps(m, s) for m, s in grid)
-        with tqdm(total=len(grid) * self.spec.total_steps, initial=steps_done, unit="step", unit_scale=True) as bar:
-            for i, (method, seed) in enumerate(todo):
-                rid = run_id(method, seed)
-                bar.set_description(f"runs done {len(done) + i}/{len(grid)}, now {rid}")
-                if self.store.get(rid) is None:
-                    fields: dict[str, Any] = {}
-                    if method not in LOCAL_METHODS:
-                        fields = {"encoder_url": encoder_url, "vector_table": str(self.vector_path(method).resolve())}
-                    self.store.create(self.spec.run_config(method, seed, **fields), run_id=rid)
-                base = bar.n - self._steps(method, seed)
+        vectors = self.vector_refs() if todo else {}
+        for method, seed in todo:
+            rid = run_id(method, seed)
+            state = self.store.get(rid)
+            if state is None:
+                fields = {"vector_table": str(self.vector_path(method).resolve())} if method in vectors else {}
+                config = runs.connection.resolve(self.spec.run_config(method, seed, **fields))
+                runs.submit(config, run_id=rid, vectors=vectors.get(method))
+            elif state.status in ("FAILED", "STOPPED"):
+                runs.resume(rid, vectors=vectors.get(method))
+        total = len(grid) * self.spec.total_steps
+        unreported = {run_id(m, s) for m, s in todo}
+        with tqdm(total=total, initial=sum(self._steps(m, s) for m, s in grid), unit="step", unit_scale=True) as bar:
 
-                def progress(steps: int, total: int, steps_per_s: float, base: int = base) -> None:
-                    bar.update(max(0, base + min(steps, total) - bar.n))
+            def on_poll(states: list[RunState]) -> None:
+                bar.update(max(0, sum(min(s.steps, s.total_steps) for s in states) - bar.n))
+                finished = [s for s in states if s.status in FINISHED]
+                running = ", ".join(s.id for s in states if s.status == "RUNNING") or "-"
+                bar.set_description(f"runs done {len(finished)}/{len(grid)}, training {running}")
+                for state in (s for s in finished if s.id in unreported):
+                    unreported.discard(state.id)
+                    bar.write(f"{state.id}: {state.status}" + (f" ({state.error})" if state.error else ""))
 
-                status = execute_run(self.store, rid, encoder, listener=Hooks(progress=progress))
-                failed += status == "FAILED"
-                state = self.store.get(rid)
-                bar.write(f"{rid}: {status}" + (f" ({state.error})" if state and state.error else ""))
-            bar.set_description(f"runs done {len(grid) - failed}/{len(grid)}")
-        return failed
+            runs.wait([run_id(m, s) for m, s in grid], on_poll)
+        return sum(self.status(m, s) == "FAILED" for m, s in grid)
 
     def _steps(self, method: str, seed: int) -> int:
         state = self.store.get(run_id(method, seed))
@@ -142,7 +156,7 @@ class Experiment:
     # --- results -----------------------------------------------------------------------------------------------
 
     def evaluations(self, method: str, seed: int) -> list[dict[str, Any]]:
-        return read_json(self.store.dir(run_id(method, seed)) / "evaluations.json", [])
+        return read_json(RunPaths(self.store.dir(run_id(method, seed))).evaluations, [])
 
     def results(self) -> dict[str, Any]:
         """Every evaluation of every run, and per method the success curve and final success over seeds."""

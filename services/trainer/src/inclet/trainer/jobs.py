@@ -15,13 +15,14 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
-from inclet.shared.client import EncoderClient, EncoderError
+from inclet.shared.client import EncoderError
 from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
-from inclet.trainer.main import encoder_options
+from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.report import Reference, write_report
-from inclet.trainer.runs import STOP_FILE, RunBusy, RunStore, execute_run, request_stop, run_lock
+from inclet.trainer.run_folder import RunPaths, read_json
+from inclet.trainer.runs import RunBusy, RunStore, execute_run, request_stop, run_lock
 from inclet.trainer.settings import TrainerSettings
-from inclet.trainer.training import Hooks, read_json
+from inclet.trainer.training import Hooks
 
 # The embedded encoder of the main job and of experiments: SmolLM2 decodes ~100 tokens/s in total on 2 cores, so
 # imagining 5 demos for each of the 144 instructions is most of the budget (measured 2026-12-13: 620 s of a
@@ -95,23 +96,13 @@ def stop_on_interrupt(store: RunStore, run_id: str) -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def resolve(config: RunConfig, settings: TrainerSettings, encoder_url: str | None) -> RunConfig:
-    """Fill in the service-level encoder URL and deadline, so `config.json` says what was used."""
-    update: dict[str, Any] = {}
-    if config.method not in LOCAL_METHODS:
-        update["encoder_url"] = encoder_url or config.encoder_url or settings.encoder_url
-    if config.encoder_deadline_s is None:
-        update["encoder_deadline_s"] = settings.encoder_deadline_s
-    return config.model_copy(update=update)
-
-
 def run_with_progress(store: RunStore, run_id: str, settings: TrainerSettings) -> str:
     state = store.get(run_id)
     assert state is not None
     bar = ProgressBar(state.total_steps, initial=state.steps)
     try:
         with stop_on_interrupt(store, run_id):
-            status = execute_run(store, run_id, encoder_options(settings), listener=bar)
+            status = execute_run(store, run_id, settings.encoder(), listener=bar)
     finally:
         bar.close()
     state = store.get(run_id)
@@ -124,18 +115,18 @@ def run_with_progress(store: RunStore, run_id: str, settings: TrainerSettings) -
 def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """`inclet-trainer train`: one run in this process; exit status 0 unless it failed."""
     if args.resume:
-        run_dir = args.resume.resolve()
-        store = RunStore(run_dir.parent)
-        config = RunConfig.model_validate(merge_overrides(read_json(run_dir / "config.json"), overrides))
+        paths = RunPaths(args.resume.resolve())
+        store = RunStore(paths.root.parent)
+        config = RunConfig.model_validate(merge_overrides(read_json(paths.config), overrides))
         try:
-            with run_lock(run_dir):  # not while a service's worker trains it
-                (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
-                (run_dir / STOP_FILE).unlink(missing_ok=True)  # an old stop request is not this resume's
-                store.update(run_dir.name, status="PENDING", total_steps=config.total_steps)
+            with run_lock(paths.root):  # not while a service's worker trains it
+                paths.config.write_text(config.model_dump_json(indent=2))
+                paths.stop_request.unlink(missing_ok=True)  # an old stop request is not this resume's
+                store.update(paths.root.name, status="PENDING", total_steps=config.total_steps)
         except RunBusy as exc:
             print(f"train: {exc}", file=sys.stderr)
             return 2
-        run_id = run_dir.name
+        run_id = paths.root.name
     else:
         base = {
             "env": args.env,
@@ -145,7 +136,7 @@ def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides
         }
         if args.preset:
             base["preset"] = args.preset
-        config = resolve(RunConfig.model_validate(merge_overrides(base, overrides)), settings, args.encoder_url)
+        config = settings.encoder(args.encoder_url).resolve(RunConfig.model_validate(merge_overrides(base, overrides)))
         store = RunStore(settings.runs_dir)
         run_id = store.create(config).id
     return 0 if run_with_progress(store, run_id, settings) != "FAILED" else 1
@@ -191,13 +182,7 @@ def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, time
                 process.kill()
 
 
-def encoder_client(settings: TrainerSettings, url: str) -> EncoderClient:
-    """A client of the encoder at `url` with the service's token, deadline and timeout."""
-    token = settings.encoder_token.get_secret_value() if settings.encoder_token else None
-    return EncoderClient(url, token=token, deadline_s=settings.encoder_deadline_s, timeout_s=settings.encoder_timeout_s)
-
-
-def fetch_vectors(config: RunConfig, settings: TrainerSettings) -> dict[str, list[float]]:
+def fetch_vectors(config: RunConfig, connection: EncoderConnection) -> dict[str, list[float]]:
     """Every instruction of the run (train, then test) through the encoder, in chunks of 12 under a progress bar.
 
     A cold instruction costs seconds of LLM decoding, far more than a request, so chunking costs little.
@@ -205,10 +190,9 @@ def fetch_vectors(config: RunConfig, settings: TrainerSettings) -> dict[str, lis
     from inclet.trainer.conditioning import split_texts
 
     texts = split_texts(config, "train") + split_texts(config, "test")
-    assert config.encoder_url is not None
     table: dict[str, list[float]] = {}
     with (
-        encoder_client(settings, config.encoder_url) as client,
+        connection.for_run(config).client() as client,
         tqdm(total=len(texts), desc=f"encoding instructions ({config.method}, train then test)", unit="instr") as bar,
     ):
         for i in range(0, len(texts), 12):
@@ -222,6 +206,7 @@ def fetch_vectors(config: RunConfig, settings: TrainerSettings) -> dict[str, lis
 def experiment_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """`inclet-trainer experiment`: the grid, resumable by its folder, then results.{json,md} and figure3.png."""
     from inclet.trainer.experiment import Experiment, ExperimentMismatch, ExperimentSpec
+    from inclet.trainer.scheduler import RayRuns
 
     if args.preset:
         overrides = {**overrides, "preset": args.preset}
@@ -241,13 +226,17 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     print(f"experiment {args.out}: {spec.env}, {spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each")
     needs_encoder = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
     with _maybe_encoder(args.encoder_url, args.out / "encoder.log", needs_encoder) as started:
-        url = started or args.encoder_url or settings.encoder_url
+        connection = settings.encoder(started or args.encoder_url)
         try:
-            experiment.fetch_vectors(lambda config: fetch_vectors(resolve(config, settings, url), settings))
+            experiment.fetch_vectors(lambda config: fetch_vectors(config, connection))
         except EncoderError as exc:
             print(f"the encoder failed: {exc}", file=sys.stderr)
             return 1
-        failed = experiment.run(encoder_options(settings), url, log=print)
+        runs = RayRuns(experiment.store, connection, settings)
+        try:
+            failed = experiment.run(runs, log=print)
+        finally:
+            runs.close()
     paths = experiment.write_results()
     print(f"results: {paths['markdown'].resolve()}\nfigure: {paths['figure'].resolve()}")
     return 1 if failed else 0
@@ -272,7 +261,7 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
         print(f"evaluate-vectors: {exc}", file=sys.stderr)
         return 2
     try:
-        with encoder_client(settings, args.encoder_url or settings.encoder_url) as client:
+        with settings.encoder(args.encoder_url).client() as client:
             results = evaluate(client, args.envs, methods, options, args.out)
     except EncoderError as exc:
         print(f"the encoder failed: {exc}", file=sys.stderr)
@@ -295,13 +284,14 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     config = RunConfig.model_validate(merge_overrides(base, overrides))
     print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
     with _maybe_encoder(args.encoder_url, store.root / "encoder.log", config.method not in LOCAL_METHODS) as url:
-        config = resolve(config, settings, url)
+        connection = settings.encoder(url)
+        config = connection.resolve(config)
         encode_s = 0.0
         if config.method not in LOCAL_METHODS:
             print("[2/4] task vectors for every instruction", flush=True)
             try:
                 start = time.perf_counter()
-                fetch_vectors(config, settings)  # warms the encoder's cache; the run's own fetch then hits it
+                fetch_vectors(config, connection)  # warms the encoder's cache; the run's own fetch then hits it
                 encode_s = time.perf_counter() - start
             except EncoderError as exc:
                 print(f"the encoder failed: {exc}", file=sys.stderr)

@@ -9,7 +9,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
-from inclet.trainer.training import RunPaths, read_json  # noqa: E402
+from inclet.trainer.run_folder import RunPaths, read_json  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, reference: 
     records = read_json(paths.evaluations, [])
     final = read_json(paths.final_evaluation) or (records[-1] if records else None)
     title = f"{config['env']} / {config['method']} / seed {config['seed']}"
-    curve = run_dir / "learning_curve.png"
+    curve = paths.learning_curve
     if records:
         plot_learning_curve(records, curve, title)
     lines = [f"# Training report: {title}", ""]
@@ -117,6 +117,6 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, reference: 
         lines += ["| steps | train success | test success |", "|---|---|---|"]
         lines += [f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test'])} |" for r in records]
         lines.append("")
-    report = run_dir / "report.md"
+    report = paths.report
     report.write_text("\n".join(lines))
     return report

@@ -4,15 +4,17 @@ The whole loop is here on purpose (CleanRL spirit): `train()` reads top to botto
 vector lookups hoisted out of the rollout (every instruction of the split is fetched before the first step).
 """
 
-import json
+import ctypes
 import logging
 import os
 import platform
 import random
+import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
@@ -35,13 +37,17 @@ from inclet.trainer.conditioning import (
     split_texts,
 )
 from inclet.trainer.config import RunConfig
+from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.evaluation import evaluate_split
 from inclet.trainer.policy import InstructionFeatures
+from inclet.trainer.run_folder import RunPaths, read_json, write_atomic, write_json
+from inclet.trainer.settings import TrainerSettings
 
 log = logging.getLogger("inclet.trainer")
 
 Outcome = Literal["SUCCEEDED", "STOPPED"]
 EVAL_SEED_OFFSET = 1_000_000  # evaluation episodes never replay training seeds
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent dies
 
 
 @dataclass
@@ -52,52 +58,6 @@ class Hooks:
     progress: Callable[[int, int, float], None] = lambda steps, total, steps_per_s: None
     evaluation: Callable[[dict[str, Any]], None] = lambda record: None
     should_stop: Callable[[], bool] = lambda: False
-
-
-@dataclass
-class RunPaths:
-    root: Path
-    config: Path = field(init=False)
-    environment: Path = field(init=False)
-    checkpoints: Path = field(init=False)
-    evaluations: Path = field(init=False)
-    final_evaluation: Path = field(init=False)
-    model: Path = field(init=False)
-    tensorboard: Path = field(init=False)
-    log: Path = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.config = self.root / "config.json"
-        self.environment = self.root / "environment.json"
-        self.checkpoints = self.root / "checkpoints"
-        self.evaluations = self.root / "evaluations.json"
-        self.final_evaluation = self.root / "final_evaluation.json"
-        self.model = self.root / "model.zip"
-        self.tensorboard = self.root / "tb"
-        self.log = self.root / "train.log"
-
-    def latest_checkpoint(self) -> tuple[Path, int] | None:
-        found = [(p, int(p.stem.split("_")[1])) for p in self.checkpoints.glob("ppo_*.zip")]
-        return max(found, key=lambda item: item[1]) if found else None
-
-
-def write_atomic(path: Path, write: Callable[[Path], Any]) -> None:
-    """`write` a temporary file, then rename it over `path`: a reader (the API) or a run resumed after a kill sees
-    the old file or the new one, never half of one."""
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def write_json(path: Path, data: Any) -> None:
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
-
-
-def read_json(path: Path, default: Any = None) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return default
 
 
 def environment_record(config: RunConfig) -> dict[str, Any]:
@@ -144,8 +104,24 @@ def make_env(config: RunConfig, provider: VectorProvider, split: ins.Split) -> g
     return InstructionConditioned(gym.make(config.gym_id, split=split, tasks=config.tasks), provider)
 
 
+def die_with(parent_pid: int) -> None:
+    """In a forked env process: be killed as soon as the trainer that forked it dies, however it dies.
+
+    Otherwise the env processes of a SIGKILLed trainer wait forever, each holding the others' pipes and the
+    trainer's inherited sockets open, so that nobody (Ray included) sees the trainer's process end.
+    """
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # it died before the line above
+        os._exit(1)
+
+
 def make_vec_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
+    trainer_pid = os.getpid()
+
     def factory() -> gym.Env:
+        if os.getpid() != trainer_pid:
+            die_with(trainer_pid)
         return Monitor(make_env(config, provider, "train"))
 
     if config.vec_env == "subproc" and config.n_envs > 1:
@@ -319,7 +295,7 @@ class RunCallback(BaseCallback):
 def save_checkpoint(model: PPO, paths: RunPaths, steps: int) -> Path:
     """Each file atomically, the policy (whose file makes a checkpoint) last: a kill leaves every checkpoint whole."""
     paths.checkpoints.mkdir(parents=True, exist_ok=True)
-    path = paths.checkpoints / f"ppo_{steps}.zip"
+    path = paths.checkpoint(steps)
     env = model.get_env()
     if isinstance(env, VecNormalize):  # the return statistics, so a resumed run scales rewards as before
         write_atomic(reward_stats_path(path), lambda tmp: env.save(str(tmp)))
@@ -344,14 +320,15 @@ def train(
     run_dir: Path,
     config: RunConfig,
     *,
-    encoder_token: str | None = None,
-    encoder_deadline_s: float = 300.0,
-    encoder_timeout_s: float = 600.0,
+    connection: EncoderConnection | None = None,
+    vectors: dict[str, list[float]] | None = None,
     hooks: Hooks | None = None,
 ) -> Outcome:
     """Train (or resume from the latest checkpoint in `run_dir`) until `config.total_steps` or a stop request.
 
-    Raises on failure (e.g. `EncoderUnavailable` once the retry deadline passes); the caller records the reason.
+    Encoder methods reach the encoder through `connection` (default: the settings of the environment), apart from
+    the instructions `vectors` (or the table `config.vector_table` names) already holds. Raises on failure (e.g.
+    `EncoderUnavailable` once the retry deadline passes); the caller records the reason.
     """
     hooks = hooks or Hooks()
     torch.set_num_threads(1)  # SB3's update phase slows down many-fold with more threads on a shared CPU
@@ -366,14 +343,16 @@ def train(
     # Alg. 1 line 3-12, hoisted: every train instruction gets its vector now, in one batched request; the test
     # instructions before the first evaluation (the evaluator prefetches them).
     hooks.stage("fetching train vectors")
-    deadline_s = config.encoder_deadline_s or encoder_deadline_s
-    provider = build_provider(config, token=encoder_token, deadline_s=deadline_s, timeout_s=encoder_timeout_s)
-    if config.vector_table and isinstance(provider, EncoderVectors):
-        provider.load_table(Path(config.vector_table))
+    provider = build_provider(config, connection or TrainerSettings().encoder())
+    if isinstance(provider, EncoderVectors):
+        if vectors is not None:
+            provider.load_table(vectors, "the vectors shipped with the run")
+        elif config.vector_table:
+            provider.load_table(read_json(Path(config.vector_table)), config.vector_table)
     provider.prefetch(split_texts(config, "train"))
     if isinstance(provider, EncoderVectors) and config.vector_scaling != "none":
         scaling = provider.standardize(split_texts(config, "train"), unit=config.vector_scaling == "unit")
-        write_json(paths.root / "vector_scaling.json", scaling)
+        write_json(paths.vector_scaling, scaling)
 
     hooks.stage("starting envs")
     env = make_vec_env(config, provider)

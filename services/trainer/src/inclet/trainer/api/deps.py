@@ -4,11 +4,11 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from inclet.trainer.runs import RunManager
+from inclet.trainer.scheduler import RayRuns
 from inclet.trainer.settings import TrainerSettings
 
 
-async def _manager(request: Request) -> RunManager:
+async def _manager(request: Request) -> RayRuns:
     return request.app.state.manager
 
 
@@ -16,5 +16,5 @@ async def _settings(request: Request) -> TrainerSettings:
     return request.app.state.settings
 
 
-ManagerDep = Annotated[RunManager, Depends(_manager)]
+ManagerDep = Annotated[RayRuns, Depends(_manager)]
 SettingsDep = Annotated[TrainerSettings, Depends(_settings)]

@@ -8,14 +8,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from inclet.shared.schemas import ErrorResponse
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
-from inclet.trainer.config import (
-    LOCAL_METHODS,
-    EnvName,
-    MethodName,
-    RunConfig,
-    merge_overrides,
-    refuse_owned_fields,
-)
+from inclet.trainer.config import EnvName, MethodName, RunConfig, merge_overrides, refuse_owned_fields
+from inclet.trainer.run_folder import RunPaths
 from inclet.trainer.runs import RunBusy, RunState
 from inclet.trainer.settings import TrainerSettings
 
@@ -57,11 +51,7 @@ def _config(request: RunRequest, seed: int, settings: TrainerSettings) -> RunCon
     except ValidationError as exc:
         errors = [{**e, "loc": ["body", "overrides", *e["loc"]]} for e in exc.errors(include_url=False)]
         raise HTTPException(422, [{k: v for k, v in e.items() if k != "ctx"} for e in errors]) from None
-    if config.method not in LOCAL_METHODS and config.encoder_url is None:
-        config = config.model_copy(update={"encoder_url": settings.encoder_url})
-    if config.encoder_deadline_s is None:
-        config = config.model_copy(update={"encoder_deadline_s": settings.encoder_deadline_s})
-    return config
+    return settings.encoder().resolve(config)
 
 
 def _check_encoder(url: str) -> None:
@@ -87,7 +77,7 @@ _BUSY = {409: {"model": ErrorResponse, "description": "Another process still wri
 
 @api.post("/runs", status_code=201, response_model=list[RunState], responses=_FULL)
 def create_runs(request: RunRequest, manager: ManagerDep, settings: SettingsDep) -> list[RunState]:
-    """Queue one run per seed; they train in worker processes, `max_concurrent_runs` at a time."""
+    """One run per seed, each handed to Ray: it trains once a node has the CPUs it reserves (PENDING until then)."""
     configs = [_config(request, seed, settings) for seed in request.seeds]
     if request.check_encoder:
         for url in {c.encoder_url for c in configs if c.encoder_url}:
@@ -129,7 +119,7 @@ def stop_run(run_id: str, manager: ManagerDep) -> RunState:
 
 @api.post("/runs/{run_id}/resume", response_model=RunState, status_code=202, responses=_BUSY)
 def resume_run(run_id: str, manager: ManagerDep) -> RunState:
-    """Queue a STOPPED or FAILED run again; it continues from its latest checkpoint."""
+    """Submit a STOPPED or FAILED run again; it continues from its latest checkpoint."""
     _get(manager, run_id)
     try:
         return manager.resume(run_id)
@@ -141,7 +131,7 @@ def resume_run(run_id: str, manager: ManagerDep) -> RunState:
 def run_logs(run_id: str, manager: ManagerDep, tail: int = Query(200, ge=1, le=100_000)) -> LogsResponse:
     """The last `tail` lines of the run's training log."""
     _get(manager, run_id)
-    path = manager.store.dir(run_id) / "train.log"
+    path = RunPaths(manager.store.dir(run_id)).log
     lines = path.read_text(errors="replace").splitlines() if path.exists() else []
     return LogsResponse(id=run_id, lines=lines[-tail:])
 
@@ -154,7 +144,13 @@ def healthz() -> dict[str, str]:
 
 @health.get("/readyz")
 def readyz(manager: ManagerDep, response: Response) -> dict[str, Any]:
-    """Readiness: the runs folder is writable and the scheduler runs."""
+    """Readiness: the runs folder exists and Ray answers; says which Ray (local or a cluster's address) and its CPUs
+    (in all, and not reserved by a run now)."""
     ok = manager.store.root.is_dir()
+    cpus: dict[str, float] | str
+    try:
+        cpus = manager.cluster_cpus()
+    except Exception as exc:  # whatever Ray raises, the answer is "not ready, because ..."
+        ok, cpus = False, f"{type(exc).__name__}: {exc}"
     response.status_code = 200 if ok else 503
-    return {"ready": ok, "runs_dir": str(manager.store.root.resolve())}
+    return {"ready": ok, "runs_dir": str(manager.store.root.resolve()), "ray": manager.cluster or "local", "cpus": cpus}
