@@ -113,7 +113,13 @@ services:
       INCLET_TRAINER_PORT: 8100
       INCLET_TRAINER_ENCODER_DEADLINE_S:
       INCLET_TRAINER_ENCODER_TIMEOUT_S:
-      INCLET_TRAINER_MAX_CONCURRENT_RUNS:
+      # Unset: runs train on a local Ray inside this container. The `ray` profile's cluster: ray-head:6379.
+      INCLET_TRAINER_RAY_ADDRESS:
+      INCLET_TRAINER_RAY_CPUS:
+      INCLET_TRAINER_RUN_CPUS:
+      INCLET_TRAINER_RAY_NAMESPACE:
+      RAY_AUTH_MODE: ${INCLET_RAY_AUTH_MODE:-disabled}
+      RAY_AUTH_TOKEN: ${INCLET_RAY_AUTH_TOKEN:-}
       INCLET_TRAINER_MAX_BODY_BYTES:
       INCLET_TRAINER_CORS_ORIGINS:
       INCLET_TRAINER_LOG_LEVEL:
@@ -121,7 +127,7 @@ services:
       - runs:/data/runs
     ports:
       - "${INCLET_TRAINER_PUBLISH:-127.0.0.1:8100}:8100"
-    # Training workers are separate processes: allow shared memory for SB3's subprocess environments.
+    # Ray's object store and SB3's subprocess environments live in shared memory.
     shm_size: "1gb"
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8100/healthz', timeout=4)"]
@@ -129,8 +135,59 @@ services:
       timeout: 5s
       retries: 6
       start_period: 60s
-    # Runs that were training when the trainer stopped are marked FAILED (resumable from their last checkpoint).
+    # Stopping the trainer checkpoints and stops the runs of its local Ray (STOPPED, resumable); on the `ray`
+    # profile's cluster they keep training and the restarted trainer finds them again.
     stop_grace_period: 60s
+    restart: unless-stopped
+    logging: *logging
+
+  # A Ray cluster of one head and one worker container, on the trainer's image (its workers import the trainer's
+  # code) and the runs volume (every node writes the run folders):
+  #   INCLET_TRAINER_RAY_ADDRESS=ray-head:6379 docker compose --profile ray up --build
+  # or `docker compose --env-file docker/ray.env up --build`. More workers: --scale ray-worker=N.
+  # Token authentication is off by default on this internal network (no port is published); set
+  # INCLET_RAY_AUTH_MODE=token and INCLET_RAY_AUTH_TOKEN to turn it on for every node and the trainer alike.
+  ray-head:
+    profiles: ["ray"]
+    image: inclet-trainer:latest
+    build:
+      context: .
+      dockerfile: services/trainer/Dockerfile
+      args: *build-args
+    entrypoint: ["ray", "start", "--head", "--port=6379", "--include-dashboard=false", "--block",
+                 "--num-cpus=${INCLET_RAY_HEAD_CPUS:-0}"]
+    environment:
+      RAY_AUTH_MODE: ${INCLET_RAY_AUTH_MODE:-disabled}
+      RAY_AUTH_TOKEN: ${INCLET_RAY_AUTH_TOKEN:-}
+    volumes:
+      - runs:/data/runs
+    shm_size: "1gb"
+    healthcheck:
+      test: ["CMD", "ray", "health-check", "--address", "127.0.0.1:6379"]
+      interval: 10s
+      timeout: 8s
+      retries: 6
+      start_period: 30s
+    restart: unless-stopped
+    logging: *logging
+
+  ray-worker:
+    profiles: ["ray"]
+    image: inclet-trainer:latest
+    build:
+      context: .
+      dockerfile: services/trainer/Dockerfile
+      args: *build-args
+    entrypoint: ["ray", "start", "--address=ray-head:6379", "--block"]
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    environment:
+      RAY_AUTH_MODE: ${INCLET_RAY_AUTH_MODE:-disabled}
+      RAY_AUTH_TOKEN: ${INCLET_RAY_AUTH_TOKEN:-}
+    volumes:
+      - runs:/data/runs
+    shm_size: "1gb"
     restart: unless-stopped
     logging: *logging
 

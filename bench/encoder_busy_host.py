@@ -75,17 +75,13 @@ def main() -> None:
     idle_texts, busy_texts = texts[: args.cold], texts[args.cold : 2 * args.cold]
     results = []
     for name in args.configs:
-        process, url = start_encoder(args.model, CONFIGS[name])
-        try:
-            idle = cold_encodes(url, idle_texts)
+        with start_encoder(args.model, CONFIGS[name]) as encoder:
+            idle = cold_encodes(encoder.url, idle_texts)
             if args.batch:
-                with httpx.Client(base_url=url, timeout=3600) as client:
+                with httpx.Client(base_url=encoder.url, timeout=3600) as client:
                     batch_s, _ = timed_post(client, {"instructions": texts[-args.batch :], "n": 5})
             with busy_neighbours(args.neighbours):
-                busy = cold_encodes(url, busy_texts)
-        finally:
-            process.terminate()
-            process.wait()
+                busy = cold_encodes(encoder.url, busy_texts)
         row: dict[str, object] = {"config": name}
         for condition, rows in (("idle", idle), ("busy", busy)):
             for key in ("total_s", "generate_s", "extract_s"):

@@ -5,43 +5,22 @@ Starts its own `inclet-encoder serve` (in-process cache, so every figure is this
 """
 
 import argparse
-import os
-import socket
 import statistics
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import httpx
 
 from inclet.envs.instructions import instruction_texts
+from inclet.shared.process import Service, start_service
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def start_encoder(model: str, extra_env: dict[str, str]) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    env = {**os.environ, "INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning", **extra_env}
-    env.pop("INCLET_ENCODER_REDIS_URL", None)
-    command = [str(Path(sys.executable).parent / "inclet-encoder"), "serve", "--port", str(port)]
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
+def start_encoder(model: str, extra_env: dict[str, str]) -> Service:
+    """An encoder with `model` and no Redis (every figure is the model's own), after printing its start-up time."""
+    env: dict[str, str | None] = {"INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning"}
     start = time.perf_counter()
-    while True:
-        try:
-            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            if process.poll() is not None:
-                raise SystemExit("encoder exited during start-up") from None
-            time.sleep(0.2)
+    service = start_service("inclet-encoder", {**env, "INCLET_ENCODER_REDIS_URL": None, **extra_env})
     print(f"model load + start-up: {time.perf_counter() - start:.1f} s")
-    return process, url
+    return service
 
 
 def timed_post(client: httpx.Client, body: dict) -> tuple[float, dict]:
@@ -61,42 +40,38 @@ def main() -> None:
     parser.add_argument("--share-batches", action="store_true", help="decode instructions together")
     args = parser.parse_args()
 
-    process, url = start_encoder(args.model, {"INCLET_ENCODER_SHARE_BATCHES": str(args.share_batches).lower()})
+    encoder = start_encoder(args.model, {"INCLET_ENCODER_SHARE_BATCHES": str(args.share_batches).lower()})
     texts = instruction_texts("clevr_robot")
-    try:
-        with httpx.Client(base_url=url, timeout=1200) as client:
-            colds = []
-            for text in texts[: args.cold]:
-                elapsed, body = timed_post(client, {"instruction": text, "n": 5})
-                result, timings = body["results"][0], body["timings"]
-                colds.append(elapsed)
-                print(
-                    f"cold encode n=5: {elapsed:.2f} s (generate {timings['generate_ms'] / 1e3:.2f} s, "
-                    f"extract {timings['extract_ms'] / 1e3:.2f} s; parsed {result['demos_parsed']}/5, "
-                    f"resampled {result['demos_resampled']}, fallback {result['demos_fallback']})"
-                )
-            print(f"cold encode n=5, median of {len(colds)}: {statistics.median(colds):.2f} s")
+    with encoder, httpx.Client(base_url=encoder.url, timeout=1200) as client:
+        colds = []
+        for text in texts[: args.cold]:
+            elapsed, body = timed_post(client, {"instruction": text, "n": 5})
+            result, timings = body["results"][0], body["timings"]
+            colds.append(elapsed)
+            print(
+                f"cold encode n=5: {elapsed:.2f} s (generate {timings['generate_ms'] / 1e3:.2f} s, "
+                f"extract {timings['extract_ms'] / 1e3:.2f} s; parsed {result['demos_parsed']}/5, "
+                f"resampled {result['demos_resampled']}, fallback {result['demos_fallback']})"
+            )
+        print(f"cold encode n=5, median of {len(colds)}: {statistics.median(colds):.2f} s")
 
-            hit_body = {"instruction": texts[0], "n": 5}
-            latencies = sorted(timed_post(client, hit_body)[0] for _ in range(args.hits))
-            p50 = latencies[len(latencies) // 2] * 1e3
-            p99 = latencies[int(len(latencies) * 0.99)] * 1e3
-            print(f"cache hit over HTTP ({args.hits} requests): p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+        hit_body = {"instruction": texts[0], "n": 5}
+        latencies = sorted(timed_post(client, hit_body)[0] for _ in range(args.hits))
+        p50 = latencies[len(latencies) // 2] * 1e3
+        p99 = latencies[int(len(latencies) * 0.99)] * 1e3
+        print(f"cache hit over HTTP ({args.hits} requests): p50 {p50:.2f} ms, p99 {p99:.2f} ms")
 
-            if not args.skip_all:
-                start = time.perf_counter()
-                parsed = total = 0
-                for offset in range(0, len(texts), 64):
-                    _, body = timed_post(client, {"instructions": texts[offset : offset + 64], "n": 5, "seed": 1})
-                    parsed += sum(r["demos_parsed"] for r in body["results"])
-                    total += 5 * len(body["results"])
-                print(
-                    f"all {len(texts)} CLEVR-Robot instructions in batches of 64: "
-                    f"{time.perf_counter() - start:.1f} s ({parsed}/{total} demos parsed)"
-                )
-    finally:
-        process.terminate()
-        process.wait()
+        if not args.skip_all:
+            start = time.perf_counter()
+            parsed = total = 0
+            for offset in range(0, len(texts), 64):
+                _, body = timed_post(client, {"instructions": texts[offset : offset + 64], "n": 5, "seed": 1})
+                parsed += sum(r["demos_parsed"] for r in body["results"])
+                total += 5 * len(body["results"])
+            print(
+                f"all {len(texts)} CLEVR-Robot instructions in batches of 64: "
+                f"{time.perf_counter() - start:.1f} s ({parsed}/{total} demos parsed)"
+            )
 
 
 if __name__ == "__main__":

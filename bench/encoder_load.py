@@ -13,11 +13,8 @@ request), so that on a 2-core machine the client takes as little as possible fro
 import argparse
 import asyncio
 import json
-import os
 import shutil
-import socket
 import subprocess
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -27,12 +24,7 @@ from pathlib import Path
 import httpx
 
 from inclet.envs.instructions import instruction_texts
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+from inclet.shared.process import Service, free_port, start_service
 
 
 class Redis:
@@ -55,22 +47,9 @@ class Redis:
         self.process.wait()
 
 
-def start_encoder(model: str, redis_url: str | None, extra: dict[str, str]) -> tuple[subprocess.Popen, int]:
-    port = free_port()
-    env = {**os.environ, "INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning", **extra}
-    env.pop("INCLET_ENCODER_REDIS_URL", None)
-    if redis_url:
-        env["INCLET_ENCODER_REDIS_URL"] = redis_url
-    command = [str(Path(sys.executable).parent / "inclet-encoder"), "serve", "--port", str(port)]
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    while True:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                return process, port
-        except httpx.HTTPError:
-            if process.poll() is not None:
-                raise SystemExit("encoder exited during start-up") from None
-            time.sleep(0.2)
+def start_encoder(model: str, redis_url: str | None, extra: dict[str, str]) -> Service:
+    env = {"INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning", "INCLET_ENCODER_REDIS_URL": redis_url}
+    return start_service("inclet-encoder", {**env, **extra})
 
 
 @dataclass
@@ -231,8 +210,8 @@ def main() -> None:
     redis.start()
     costs = per_hit_costs(redis.url, texts)
     for name, uses_redis, extra in CONFIGURATIONS:
-        process, port = start_encoder(args.model, redis.url if uses_redis else None, extra)
-        try:
+        with start_encoder(args.model, redis.url if uses_redis else None, extra) as encoder:
+            port = int(encoder.url.rsplit(":", 1)[1])
             requests, expected = prepare(port, texts)
             for clients in (1, args.clients):
                 load = asyncio.run(run_load(port, clients, args.seconds, requests, expected))
@@ -249,9 +228,6 @@ def main() -> None:
                 rows[f"{name}, {args.clients} clients: before the outage"] = load.window(0.5, third)
                 rows[f"{name}, {args.clients} clients: Redis down"] = load.window(third, 2 * third)
                 rows[f"{name}, {args.clients} clients: after restart"] = load.window(2 * third, 3 * third)
-        finally:
-            process.terminate()
-            process.wait()
     redis.kill()
 
     print(f"cache-hit /encode over HTTP, model {args.model}, {args.distinct} distinct cached instructions")

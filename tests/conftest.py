@@ -1,26 +1,21 @@
 """Fixtures shared by all test packages: real servers on free ports, the real Redis."""
 
 import os
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import httpx
 import pytest
 import redis
 
+from inclet.shared.process import free_port, start_service
+
+__all__ = ["free_port", "running_service", "service_process"]
+
 REDIS_URL = os.environ.get("INCLET_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 BIN = Path(sys.executable).parent
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @contextmanager
@@ -28,8 +23,8 @@ def running_service(
     command: str, env: dict[str, str], *, port: int | None = None, ready_path: str = "/readyz", timeout_s: float = 180
 ) -> Iterator[str]:
     """Start `inclet-<service> serve` on a free port as a real uvicorn process; yield its base URL."""
-    with service_process(command, env, port=port, ready_path=ready_path, timeout_s=timeout_s) as (url, _):
-        yield url
+    with start_service(command, env, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
+        yield service.url
 
 
 @contextmanager
@@ -37,37 +32,8 @@ def service_process(
     command: str, env: dict[str, str], *, port: int | None = None, ready_path: str = "/readyz", timeout_s: float = 180
 ) -> Iterator[tuple[str, subprocess.Popen]]:
     """`running_service`, yielding the process too (for tests that kill it)."""
-    port = port or free_port()
-    log = open(Path(os.environ.get("TMPDIR", "/tmp")) / f"{command}-{port}.log", "w+b")  # noqa: SIM115
-    process = subprocess.Popen(
-        [str(BIN / command), "serve", "--host", "127.0.0.1", "--port", str(port)],
-        env={**os.environ, **env},
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + timeout_s
-    try:
-        while True:
-            if process.poll() is not None:
-                log.seek(0)
-                raise RuntimeError(f"{command} exited with {process.returncode}:\n{log.read().decode()[-3000:]}")
-            try:
-                if httpx.get(url + ready_path, timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{command} not ready after {timeout_s}s")
-            time.sleep(0.2)
-        yield url, process
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-        log.close()
+    with start_service(command, env, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
+        yield service.url, service.process
 
 
 @pytest.fixture(scope="session")

@@ -36,7 +36,6 @@ def trainer_url(encoder_url: str, tmp_path_factory: pytest.TempPathFactory) -> I
         "INCLET_TRAINER_ENCODER_DEADLINE_S": "5",
         "INCLET_TRAINER_API_TOKEN": TOKEN,
         "INCLET_TRAINER_MAX_BODY_BYTES": str(BODY_LIMIT),
-        "INCLET_TRAINER_MAX_CONCURRENT_RUNS": "1",
     }
     with running_service("inclet-trainer", env, ready_path="/healthz") as url:
         yield url

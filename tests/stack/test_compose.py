@@ -42,7 +42,7 @@ def spec() -> dict:
 
 
 def test_compose_file_validates() -> None:
-    for args in (("config", "-q"), ("--profile", "tensorboard", "config", "-q")):
+    for args in (("config", "-q"), ("--profile", "tensorboard", "config", "-q"), ("--profile", "ray", "config", "-q")):
         result = compose(*args)
         assert result.returncode == 0, result.stderr
         assert "WARNING" not in result.stderr, result.stderr
@@ -139,6 +139,33 @@ def test_dependencies_wait_for_health(spec: dict) -> None:
     for name in ("redis", "encoder", "trainer"):
         assert "healthcheck" in services[name], name
     assert services["tensorboard"]["profiles"] == ["tensorboard"]
+    assert services["ray-worker"]["depends_on"] == {"ray-head": {"condition": "service_healthy"}}
+    assert "health-check" in services["ray-head"]["healthcheck"]["test"]
+
+
+def test_the_ray_profile_is_a_cluster_the_trainer_joins(spec: dict) -> None:
+    """A head and a worker on the trainer's image (Ray's workers import its code) sharing the runs volume (every
+    node writes run folders); docker/ray.env turns the profile on and points the trainer at the head."""
+    services = spec["services"]
+    head, worker = services["ray-head"], services["ray-worker"]
+    assert head["profiles"] == worker["profiles"] == ["ray"]
+    assert head["image"] == worker["image"] == services["trainer"]["image"]
+    assert head["build"] == worker["build"] == services["trainer"]["build"]
+    assert head["entrypoint"][:3] == ["ray", "start", "--head"] and "--port=6379" in head["entrypoint"]
+    assert "--address=ray-head:6379" in worker["entrypoint"]
+    assert (
+        services["trainer"]["volumes"][0] in head["volumes"] and services["trainer"]["volumes"][0] in worker["volumes"]
+    )
+    for name in ("trainer", "ray-head", "ray-worker"):  # one authentication mode for every node and the driver
+        assert services[name]["environment"]["RAY_AUTH_MODE"] == "${INCLET_RAY_AUTH_MODE:-disabled}", name
+
+    result = compose("--env-file", "docker/ray.env", "config")
+    assert result.returncode == 0, result.stderr
+    resolved = yaml.safe_load(result.stdout)["services"]
+    assert {"ray-head", "ray-worker"} <= set(resolved)
+    assert resolved["trainer"]["environment"]["INCLET_TRAINER_RAY_ADDRESS"] == "ray-head:6379"
+    plain = yaml.safe_load(compose("config").stdout)["services"]
+    assert plain["trainer"]["environment"].get("INCLET_TRAINER_RAY_ADDRESS") is None  # a local Ray by default
 
 
 def test_named_volumes(spec: dict) -> None:

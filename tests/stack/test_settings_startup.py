@@ -15,7 +15,7 @@ CASES = [
     ("inclet-encoder", "INCLET_ENCODER_MAX_BODY_BYTES", "10"),
     ("inclet-encoder", "INCLET_ENCODER_LOG_LEVEL", "loud"),
     ("inclet-trainer", "INCLET_TRAINER_PORT", "notaport"),
-    ("inclet-trainer", "INCLET_TRAINER_MAX_CONCURRENT_RUNS", "0"),
+    ("inclet-trainer", "INCLET_TRAINER_RUN_CPUS", "0"),
     ("inclet-trainer", "INCLET_TRAINER_ENCODER_DEADLINE_S", "-1"),
     ("inclet-trainer", "INCLET_TRAINER_LOG_LEVEL", "loud"),
 ]

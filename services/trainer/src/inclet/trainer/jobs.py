@@ -3,8 +3,6 @@
 import argparse
 import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -12,10 +10,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import httpx
 from tqdm import tqdm
 
 from inclet.shared.client import EncoderError
+from inclet.shared.process import start_service
 from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.report import Reference, write_report
@@ -142,44 +140,17 @@ def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides
     return 0 if run_with_progress(store, run_id, settings) != "FAILED" else 1
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @contextmanager
 def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, timeout_s: float = 600.0) -> Iterator[str]:
     """Start `inclet-encoder serve` and wait until ready; `defaults` are INCLET_ENCODER_* values the caller's
     environment does not set (the model is SmolLM2 unless INCLET_ENCODER_MODEL says otherwise)."""
-    port = _free_port()
-    command = [str(Path(sys.executable).parent / "inclet-encoder"), "serve", "--host", "127.0.0.1", "--port", str(port)]
-    url = f"http://127.0.0.1:{port}"
-    with open(log_path, "wb") as log:
-        env = {**(defaults or {}), **os.environ}
-        process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
-        try:
-            with tqdm(desc="starting the encoder (loading the LLM)", bar_format="{desc}: {elapsed}") as spinner:
-                deadline = time.monotonic() + timeout_s
-                while True:
-                    if process.poll() is not None:
-                        raise RuntimeError(f"the encoder exited with {process.returncode}; see {log_path}")
-                    try:
-                        if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                            break
-                    except httpx.HTTPError:
-                        pass
-                    if time.monotonic() > deadline:
-                        raise RuntimeError(f"the encoder was not ready after {timeout_s:.0f}s; see {log_path}")
-                    time.sleep(0.5)
-                    spinner.update(0)
-            yield url
-        finally:
-            process.terminate()
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
+    env = {**(defaults or {}), **os.environ}
+    with tqdm(desc="starting the encoder (loading the LLM)", bar_format="{desc}: {elapsed}") as spinner:
+        service = start_service(
+            "inclet-encoder", env, log_path=log_path, timeout_s=timeout_s, on_wait=lambda: spinner.update(0)
+        )
+    with service:
+        yield service.url
 
 
 def fetch_vectors(config: RunConfig, connection: EncoderConnection) -> dict[str, list[float]]:

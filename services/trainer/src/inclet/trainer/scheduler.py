@@ -195,7 +195,7 @@ class RayRuns:
         }
 
     def _recover(self) -> None:
-        """Runs a previous trainer left RUNNING or PENDING: adopt their actors where Ray still has them; queue
+        """Runs a previous trainer left RUNNING or PENDING: adopt their actors where Ray still has them; submit
         PENDING ones again; RUNNING ones without an actor were interrupted (once no process holds them)."""
         for state in self.store.all():
             if state.status not in ("RUNNING", "PENDING"):
@@ -352,7 +352,7 @@ class RayRuns:
             time.sleep(0.5)
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """A local Ray: checkpoint and stop the running runs, then stop Ray (PENDING runs are queued again by the
+        """A local Ray: checkpoint and stop the running runs, then stop Ray (PENDING runs are submitted again by the
         next trainer). A long-lived cluster: leave every run training there and disconnect."""
         self._closed.set()
         if self._thread.is_alive():

@@ -109,7 +109,8 @@ def get_run(run_id: str, manager: ManagerDep) -> RunState:
 
 @api.post("/runs/{run_id}/stop", response_model=RunState, status_code=202, responses=_BUSY)
 def stop_run(run_id: str, manager: ManagerDep) -> RunState:
-    """Stop a queued run now, or ask a running one to checkpoint and stop; stopping a finished run changes nothing."""
+    """Stop a run waiting for CPUs now, or ask a running one to checkpoint and stop (its CPUs are freed once it has);
+    stopping a finished run changes nothing."""
     _get(manager, run_id)
     try:
         return manager.stop(run_id)
