@@ -5,7 +5,7 @@ import subprocess
 
 import pytest
 
-from tests.conftest import BIN
+from tests.conftest import BIN, free_port
 
 CASES = [
     ("inclet-encoder", "INCLET_ENCODER_PORT", "notaport"),
@@ -46,3 +46,18 @@ def test_unparsable_list_setting_names_the_variable(command: str) -> None:
     variable = f"INCLET_{command.removeprefix('inclet-').upper()}_CORS_ORIGINS"
     result = start(command, {variable: "https://a.example, https://b.example"})
     assert result.returncode == 2 and variable in result.stderr and "Traceback" not in result.stderr, result.stderr
+
+
+def test_a_ray_cluster_that_does_not_answer_stops_the_trainer_with_the_reason() -> None:
+    address = f"127.0.0.1:{free_port()}"
+    for args in (["serve", "--host", "127.0.0.1", "--port", "1"], ["experiment", "--out", "/tmp/none", "--steps", "1"]):
+        clean = {k: v for k, v in os.environ.items() if not k.startswith(("INCLET_", "RAY_ADDRESS"))}
+        result = subprocess.run(
+            [str(BIN / "inclet-trainer"), *args],
+            env={**clean, "INCLET_TRAINER_RAY_ADDRESS": address},
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert result.returncode == 2, result.stderr[-2000:]
+        assert f"the Ray cluster at {address} does not answer" in result.stderr and "Traceback" not in result.stderr

@@ -46,7 +46,8 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
         config = json.loads((out / "runs" / run / "config.json").read_text())
         assert Path(config["vector_table"]) == (out / "vectors" / "inclet.json").resolve()
         log = (out / "runs" / run / "train.log").read_text()
-        assert "loaded 144 vectors" in log and "fetched" not in log  # no encoder call of its own
+        # From Ray's object store (put there once for both seeds); no encoder call of its own.
+        assert "loaded 144 vectors (dim 16) from the vectors shipped with the run" in log and "fetched" not in log
 
     results = json.loads((out / "results.json").read_text())
     assert [(r["method"], r["seed"]) for r in results["runs"]] == [

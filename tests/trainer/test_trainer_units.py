@@ -54,6 +54,8 @@ def test_the_paper_table2_preset_gives_table_2() -> None:
         {"n_envs": 7},  # does not divide the rollout
         {"tasks": ["red_behind_nothing"]},
         {"ppo": {"typo": 1}},
+        {"encoder": {"n": 20}},  # the encoder's own bound (MAX_DEMOS), not a run that fails once started
+        {"encoder": {"k": 0}},
     ],
 )
 def test_config_rejects(bad: dict) -> None:
@@ -153,3 +155,28 @@ def test_wilson_interval() -> None:
     assert low == pytest.approx(0.3520, abs=1e-3) and high == pytest.approx(0.6480, abs=1e-3)
     assert wilson_interval(0, 40)[0] == 0.0 and 0 < wilson_interval(0, 40)[1] < 0.1
     assert wilson_interval(40, 40)[1] == 1.0
+
+
+def test_encoder_options_are_the_wire_schemas_fields() -> None:
+    from inclet.shared.schemas import EncodeRequest
+    from inclet.trainer.config import EncoderOptions
+
+    for name, field in EncoderOptions.model_fields.items():
+        wire = EncodeRequest.model_fields[name]
+        assert (field.default, field.metadata, field.description) == (wire.default, wire.metadata, wire.description)
+
+
+def test_the_encoder_connection_is_resolved_once_with_the_runs_own_url_first() -> None:
+    from inclet.trainer.settings import TrainerSettings
+
+    settings = TrainerSettings(encoder_url="http://service:8000", encoder_token="s3cret-token", encoder_deadline_s=9)
+    connection = settings.encoder()
+    plain = connection.resolve(RunConfig(env="clevr_robot", total_steps=1))
+    assert (plain.encoder_url, plain.encoder_deadline_s) == ("http://service:8000", 9)
+    own = RunConfig(env="clevr_robot", total_steps=1, encoder_url="http://mine:1", encoder_deadline_s=3)
+    assert connection.resolve(own) == own
+    run = connection.for_run(own)
+    assert (run.url, run.deadline_s, run.token.get_secret_value()) == ("http://mine:1", 3, "s3cret-token")
+    local = connection.resolve(RunConfig(env="clevr_robot", method="oracle", total_steps=1))
+    assert local.encoder_url is None  # a method that needs no encoder names none
+    assert "s3cret-token" not in local.model_dump_json()  # the token never enters config.json

@@ -113,7 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from inclet.trainer.scheduler import RayUnavailable
+
     args = build_parser().parse_args(argv)
+    try:
+        _run(args)
+    except RayUnavailable as exc:
+        print(f"inclet-trainer {args.command}: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _run(args: argparse.Namespace) -> None:
     settings = load_settings(TrainerSettings)
     if args.command != "serve":
         # A SIGTERM unwinds the job like an error would, so an encoder it started is stopped too.
@@ -143,6 +153,8 @@ def main(argv: list[str] | None = None) -> None:
 def _serve(settings: TrainerSettings, args: argparse.Namespace) -> None:
     from inclet.shared.http import serve
     from inclet.trainer.main import create_app
+    from inclet.trainer.scheduler import check_reachable, cluster_address
 
+    check_reachable(cluster_address(settings))  # before uvicorn, which would report it as a traceback
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     serve(create_app(settings), settings, host=args.host or settings.host, port=args.port or settings.port)

@@ -177,7 +177,9 @@ def fetch_vectors(config: RunConfig, connection: EncoderConnection) -> dict[str,
 def experiment_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """`inclet-trainer experiment`: the grid, resumable by its folder, then results.{json,md} and figure3.png."""
     from inclet.trainer.experiment import Experiment, ExperimentMismatch, ExperimentSpec
-    from inclet.trainer.scheduler import RayRuns
+    from inclet.trainer.scheduler import RayRuns, check_reachable, cluster_address
+
+    check_reachable(cluster_address(settings))  # before minutes of encoding
 
     if args.preset:
         overrides = {**overrides, "preset": args.preset}

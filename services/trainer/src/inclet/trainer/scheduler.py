@@ -13,6 +13,7 @@ import hashlib
 import logging
 import os
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -48,13 +49,38 @@ LINGER_S = 300.0
 LOCAL_OBJECT_STORE_BYTES = 128 * 2**20
 
 
+class RayUnavailable(RuntimeError):
+    """The Ray cluster the settings name does not answer."""
+
+
+def cluster_address(settings: TrainerSettings) -> str | None:
+    """The long-lived cluster to join (the setting, else RAY_ADDRESS), or None for a local Ray of the trainer's."""
+    return settings.ray_address or os.environ.get("RAY_ADDRESS") or None
+
+
+def check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """`RayUnavailable`, with what to do, when nothing listens at a `host:port` address (Ray itself would wait for
+    minutes); `auto` and Ray Client (`ray://`) addresses are left to Ray."""
+    if not address or address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except (OSError, ValueError) as exc:
+        raise RayUnavailable(
+            f"the Ray cluster at {address} does not answer ({type(exc).__name__}: {exc}); start it (`ray start "
+            "--head`) or unset INCLET_TRAINER_RAY_ADDRESS and RAY_ADDRESS to run on a local Ray"
+        ) from None
+
+
 def connect(settings: TrainerSettings) -> str | None:
     """Start or join Ray; returns the cluster's address when it is a long-lived one, None for a local Ray of ours.
 
     `ray.init` replaces the SIGTERM handler with one that exits at once; the caller's (uvicorn's graceful shutdown,
     which stops the runs first) is put back.
     """
-    address = settings.ray_address or os.environ.get("RAY_ADDRESS") or None
+    address = cluster_address(settings)
+    check_reachable(address)
     sigterm = signal.getsignal(signal.SIGTERM)
     if address:
         ray.init(address=address, namespace=settings.ray_namespace, log_to_driver=False)
