@@ -6,6 +6,11 @@ and stops its runs. With `INCLET_TRAINER_RAY_ADDRESS` (or `RAY_ADDRESS`) it join
 there runs are detached actors named after their folder, so they keep training while the trainer is away, and a
 restarted trainer finds them by name. Run folders live under one path every node can write: status, evaluations
 and checkpoints are files, whichever node trains the run.
+
+Why actors: a Ray task is owned by the process that submitted it and dies with it, and cannot be looked up later;
+a detached actor outlives its submitter and has a name. Ray Tune would add a trial runner with its own
+checkpoints and results beside the run folders the API already serves; one actor per run keeps the run what it
+is in the CLI (`execute_run`), only placed by Ray.
 """
 
 import contextlib
