@@ -12,8 +12,8 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.config import PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget: well inside 15 minutes on 2 cores, SmolLM2 encoding included (measured 2026-12-13: 550 s in
-# all; encoding the 144 instructions 175 s, then 346 s for 307,200 steps of training and evaluation).
+# The main job's budget: well inside 15 minutes on 2 cores, SmolLM2 encoding included (measured 2026-12-15: 359 s in
+# all; encoding the 144 instructions 122 s, then 218 s for 307,200 steps of training and evaluation).
 MAIN_STEPS = 307_200
 MAIN_EVAL_EVERY = 61_440
 
@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).",
     )  # fmt: skip
 
-    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (~15 min).")
+    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (~6 min).")
     main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
     main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
     main.add_argument("--method", default="inclet")

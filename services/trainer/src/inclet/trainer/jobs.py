@@ -208,6 +208,9 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
         runs = RayRuns(experiment.store, connection, settings)
         try:
             failed = experiment.run(runs, log=print)
+        except KeyboardInterrupt:  # Ctrl-C: close() checkpoints and stops the runs of a local Ray
+            print(f"\nstopped; the same command resumes the experiment in {args.out}", file=sys.stderr)
+            return 130
         finally:
             runs.close()
     paths = experiment.write_results()
