@@ -23,6 +23,7 @@ def test_health_ready_info(tiny_encoder_url):
     info = httpx.get(tiny_encoder_url + "/info").json()
     assert info["model"] == "tiny-random-llama" and info["hidden_size"] == 64 and info["k"] == 16
     assert info["prompt_version"] and "inclet-norp" in info["methods"] and info["max_batch"] == 64
+    assert info["n"] == 5 and info["n_of_method"] == {"inclet-grounded": 10, "inclet-grounded-norp": 10}
 
 
 @pytest.mark.parametrize(("method", "dim"), [("inclet-grounded", 16), ("inclet-grounded-norp", 64)])
@@ -33,6 +34,14 @@ def test_grounded_methods_over_http(tiny_encoder_url, method, dim):
     assert len(response["results"][0]["demos"]) == 2
     paper = post(tiny_encoder_url, {**body, "method": "inclet"}).json()
     assert paper["results"][0]["vector"] != response["results"][0]["vector"]
+
+
+@pytest.mark.parametrize(("method", "n"), [("inclet", 5), ("inclet-grounded-norp", 10)])
+def test_n_defaults_to_the_papers_five_and_to_ten_for_the_grounded_methods(tiny_encoder_url, method, n):
+    body = {"instruction": CLEVR + " (default n)", "method": method, "return_demos": True}
+    (result,) = post(tiny_encoder_url, body).json()["results"]
+    assert len(result["demos"]) == n
+    assert post(tiny_encoder_url, {**body, "n": n}).json()["results"][0]["vector"] == result["vector"]  # same key
 
 
 def test_encode_one_then_cached(tiny_encoder_url):

@@ -180,3 +180,10 @@ def test_the_encoder_connection_is_resolved_once_with_the_runs_own_url_first() -
     local = connection.resolve(RunConfig(env="clevr_robot", method="oracle", total_steps=1))
     assert local.encoder_url is None  # a method that needs no encoder names none
     assert "s3cret-token" not in local.model_dump_json()  # the token never enters config.json
+
+
+def test_a_runs_n_is_the_encoders_default_for_its_method_written_down() -> None:
+    assert RunConfig(env="clevr_robot", total_steps=1).encoder.n == 5  # the paper's, for `inclet`
+    grounded = RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded-norp")
+    assert grounded.encoder.n == 10 and grounded.model_dump()["encoder"]["n"] == 10
+    assert RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded", encoder={"n": 3}).encoder.n == 3

@@ -18,7 +18,11 @@ PROJECTED_METHODS = frozenset({"inclet", "inclet-last", "inclet-grounded", "llm-
 
 MAX_BATCH = 64
 MAX_DEMOS = 16
-DEFAULT_N = 5
+DEFAULT_N = 5  # the paper's n
+# Where the paper leaves n open (the methods that are not its own), the measured best: ten demos average out a
+# small model's noisy imaginings (kitchen 1-NN >= 0.9 on test and new phrasings on both seeds; `bench/
+# representation_levers.md`).
+DEFAULT_N_OF_METHOD = {"inclet-grounded": 10, "inclet-grounded-norp": 10}
 DEFAULT_K = 16
 DEFAULT_SEED = 0
 DEFAULT_PROJECTION_SEED = 0
@@ -48,7 +52,14 @@ class EncodeRequest(BaseModel):
             "instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding)."
         ),
     )
-    n: int = Field(DEFAULT_N, ge=1, le=MAX_DEMOS, description="Imagined demonstrations per instruction (demo methods).")
+    n: int | SkipJsonSchema[None] = Field(
+        None,
+        ge=1,
+        le=MAX_DEMOS,
+        description=f"Imagined demonstrations per instruction (demo methods); unset: {DEFAULT_N}, the paper's n, or "
+        + ", ".join(f"{n} for `{m}`" for m, n in DEFAULT_N_OF_METHOD.items())
+        + ".",
+    )
     k: int = Field(
         DEFAULT_K,
         ge=1,
@@ -89,6 +100,8 @@ class EncodeRequest(BaseModel):
     def _exactly_one_input(self) -> "EncodeRequest":
         if (self.instruction is None) == (self.instructions is None):
             raise ValueError("give exactly one of `instruction` or `instructions`")
+        if self.n is None:
+            self.n = default_n(self.method)
         return self
 
     @property
@@ -96,6 +109,11 @@ class EncodeRequest(BaseModel):
         """The normalised instructions, in request order."""
         raw = [self.instruction] if self.instruction is not None else self.instructions
         return [normalise_instruction(t) for t in raw or []]
+
+
+def default_n(method: str) -> int:
+    """Demonstrations per instruction when a request gives none."""
+    return DEFAULT_N_OF_METHOD.get(method, DEFAULT_N)
 
 
 def _check_text(value: str) -> str:
@@ -149,7 +167,10 @@ class InfoResponse(BaseModel):
     backend: str = Field(description="Backend that runs the model, e.g. `transformers`.")
     hidden_size: int = Field(description="Hidden size d of the model: the upper bound of k.")
     k: int = Field(description="Default projected dimension.")
-    n: int = Field(description="Default number of demonstrations.")
+    n: int = Field(description="Default number of demonstrations (the paper's).")
+    n_of_method: dict[str, int] = Field(
+        default_factory=lambda: dict(DEFAULT_N_OF_METHOD), description="Methods whose default `n` is another."
+    )
     seed: int = Field(description="Default generation seed.")
     projection_seed: int = Field(description="Default projection seed.")
     prompt_version: str = Field(description="Version of the generation and extraction prompt templates.")

@@ -14,7 +14,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_valida
 
 from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID
 from inclet.envs import instructions as ins
-from inclet.shared.schemas import ENCODER_METHODS, EncodeRequest
+from inclet.shared.schemas import ENCODER_METHODS, EncodeRequest, default_n
 
 # An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
 EnvName = Annotated[
@@ -173,6 +173,8 @@ class RunConfig(BaseModel):
             raise ValueError(
                 f"n_envs={self.n_envs} must divide the rollout size batch_size*n_minibatches={self.ppo.rollout_size}"
             )
+        if self.encoder.n is None:  # the encoder's default for the method, written down in config.json
+            self.encoder.n = default_n(self.method)
         if self.tasks is not None:
             known = {t.id for t in ins.tasks(self.env)}
             unknown = [t for t in self.tasks if t not in known]
