@@ -1,7 +1,10 @@
 """Start an `inclet-<service> serve` process on a free port and wait until it answers: the one helper behind the
 trainer CLI's embedded encoder, the tests' real servers and the bench scripts."""
 
+import ctypes
+import functools
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +15,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
+
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent dies
+
+
+def die_with_parent(parent_pid: int, signum: int = signal.SIGKILL) -> None:
+    """In a child process: get `signum` as soon as the process that started it (`parent_pid`) dies, however it dies
+    (a SIGKILLed job must not leave its encoder or its env processes running). Linux only; elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signum)
+    if os.getppid() != parent_pid:  # it died before the line above
+        os._exit(1)
 
 
 def free_port() -> int:
@@ -72,6 +86,7 @@ def start_service(
             env={k: v for k, v in {**os.environ, **(env or {})}.items() if v is not None},
             stdout=log,
             stderr=subprocess.STDOUT,
+            preexec_fn=functools.partial(die_with_parent, os.getpid(), signal.SIGTERM),
         )
     service = Service(f"http://127.0.0.1:{port}", process, log_path)
     deadline = time.monotonic() + timeout_s

@@ -4,14 +4,11 @@ The whole loop is here on purpose (CleanRL spirit): `train()` reads top to botto
 vector lookups hoisted out of the rollout (every instruction of the split is fetched before the first step).
 """
 
-import ctypes
 import logging
 import os
 import platform
 import random
-import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +26,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
 from inclet.envs import instructions as ins
+from inclet.shared.process import die_with_parent
 from inclet.trainer.conditioning import (
     EncoderVectors,
     InstructionConditioned,
@@ -47,7 +45,6 @@ log = logging.getLogger("inclet.trainer")
 
 Outcome = Literal["SUCCEEDED", "STOPPED"]
 EVAL_SEED_OFFSET = 1_000_000  # evaluation episodes never replay training seeds
-PR_SET_PDEATHSIG = 1  # prctl(2): the signal a process gets when its parent dies
 
 
 @dataclass
@@ -104,24 +101,15 @@ def make_env(config: RunConfig, provider: VectorProvider, split: ins.Split) -> g
     return InstructionConditioned(gym.make(config.gym_id, split=split, tasks=config.tasks), provider)
 
 
-def die_with(parent_pid: int) -> None:
-    """In a forked env process: be killed as soon as the trainer that forked it dies, however it dies.
-
-    Otherwise the env processes of a SIGKILLed trainer wait forever, each holding the others' pipes and the
-    trainer's inherited sockets open, so that nobody (Ray included) sees the trainer's process end.
-    """
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() != parent_pid:  # it died before the line above
-        os._exit(1)
-
-
 def make_vec_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
     trainer_pid = os.getpid()
 
     def factory() -> gym.Env:
+        # In a forked env process: die with the trainer. Otherwise the env processes of a SIGKILLed trainer wait
+        # forever, each holding the others' pipes and the trainer's sockets open, so that nobody (Ray included)
+        # sees the trainer's process end.
         if os.getpid() != trainer_pid:
-            die_with(trainer_pid)
+            die_with_parent(trainer_pid)
         return Monitor(make_env(config, provider, "train"))
 
     if config.vec_env == "subproc" and config.n_envs > 1:
