@@ -52,10 +52,8 @@ class EncodeRequest(BaseModel):
             "instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding)."
         ),
     )
-    n: int | SkipJsonSchema[None] = Field(
+    n: Annotated[int, Field(ge=1, le=MAX_DEMOS)] | SkipJsonSchema[None] = Field(
         None,
-        ge=1,
-        le=MAX_DEMOS,
         description=f"Imagined demonstrations per instruction (demo methods); unset: {DEFAULT_N}, the paper's n, or "
         + ", ".join(f"{n} for `{m}`" for m, n in DEFAULT_N_OF_METHOD.items())
         + ".",
