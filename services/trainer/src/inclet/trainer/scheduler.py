@@ -396,5 +396,7 @@ class RayRuns:
                 deadline = time.monotonic() + timeout_s
                 while any(r in self._tracked for r in running) and time.monotonic() < deadline:
                     self._reap(timeout_s=0.5)
+            else:  # runs that have just finished: free their CPUs now, not when their actors time out
+                self._reap(timeout_s=1.0)
             self._tracked.clear()
         ray.shutdown()
