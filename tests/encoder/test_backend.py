@@ -10,7 +10,7 @@ PROMPTS = ["Push the red ball behind the blue ball", "Please turn on the lights"
 
 
 def _generate(lm, prompts, seeds, **kw):
-    options = dict(max_new_tokens=16, sampling=Sampling(), guide=lambda text: False)
+    options = dict(max_new_tokens=16, sampling=Sampling(), guide=lambda text, sampled: False)
     return lm.generate(prompts, seeds, **{**options, **kw})
 
 
@@ -28,7 +28,9 @@ def test_different_seeds_give_different_samples(tiny_lm):
 
 
 def test_rows_stop_on_their_own_and_keep_the_response_prefix(tiny_lm):
-    generations = _generate(tiny_lm, PROMPTS, [7, 8, 9], guide=lambda text: len(text) >= 6, response_prefix="Ab")
+    generations = _generate(
+        tiny_lm, PROMPTS, [7, 8, 9], guide=lambda text, sampled: len(text) >= 6, response_prefix="Ab"
+    )
     for g in generations:
         assert g.text.startswith("Ab")
         assert g.n_tokens <= 4  # the byte tokenizer: the prefix's 2 chars + at most 4 more bytes
@@ -38,7 +40,7 @@ def test_rows_stop_on_their_own_and_keep_the_response_prefix(tiny_lm):
 
 
 def test_the_guide_can_write_text_for_the_model(tiny_lm):
-    def guide(text: str) -> bool | str:
+    def guide(text: str, sampled: int) -> bool | str:
         if "XYZ" in text:
             return text.endswith("XYZ") or len(text) > 12
         return "XYZ" if len(text) >= 3 else False
@@ -50,6 +52,17 @@ def test_the_guide_can_write_text_for_the_model(tiny_lm):
     # Rows written to still sample from their own seeds only.
     alone = _generate(tiny_lm, PROMPTS[1:2], [2], guide=guide)[0]
     assert alone.text == generations[1].text
+
+
+def test_the_guide_is_told_the_tokens_sampled_since_it_last_wrote(tiny_lm):
+    def guide(text: str, sampled: int) -> bool | str:
+        if "XYZ" in text:
+            return sampled >= 2
+        return "XYZ" if sampled >= 3 else False
+
+    for g in _generate(tiny_lm, PROMPTS, [4, 5, 6], guide=guide):
+        assert "XYZ" in g.text
+        assert g.n_tokens == 3 + 3 + 2  # sampled, written (a byte a token), sampled
 
 
 def test_micro_batches_give_the_same_rows(tiny_lm):
@@ -102,9 +115,9 @@ def test_abandoned_rows_stop_early_and_are_marked(tiny_lm):
     def abandon(finished):
         return {1, 2} if finished[0] is not None else set()
 
-    rows = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=lambda text: len(text) >= 3, abandon=abandon)
+    rows = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=lambda text, sampled: len(text) >= 3, abandon=abandon)
     assert rows[0].complete
-    full = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=lambda text: len(text) >= 3)
+    full = _generate(tiny_lm, PROMPTS, [1, 2, 3], guide=lambda text, sampled: len(text) >= 3)
     for row, whole in zip(rows[1:], full[1:], strict=True):
         assert row.complete or whole.text.startswith(row.text)  # cut short, or had already finished
     assert rows[0].text == full[0].text

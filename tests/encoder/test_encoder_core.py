@@ -25,10 +25,13 @@ INCLET = EncodeOptions("inclet", n=3, k=16, seed=0, projection_seed=0)
 
 
 class CountingLM:
-    """The real tiny model, with its generate calls counted (and optionally scripted completions)."""
+    """The real tiny model, with its generate calls counted, and optionally scripted: a call's k-th row gets
+    scripted[k % len] as its (completion, tokens decoded). `abandons=False` finishes every row (as a backend that
+    cannot stop rows early)."""
 
-    def __init__(self, lm, scripted: list[str] | None = None):
+    def __init__(self, lm, scripted: list[tuple[str, int]] | None = None, abandons: bool = True, guide=None):
         self.lm, self.scripted, self.calls, self.rows = lm, scripted, 0, 0
+        self.abandons, self.guide, self.stopped_early = abandons, guide, 0
         self.name, self.revision, self.hidden_size, self.backend = lm.name, lm.revision, lm.hidden_size, lm.backend
         self.sampler_id, self.num_layers = lm.sampler_id, lm.num_layers
 
@@ -36,8 +39,14 @@ class CountingLM:
         self.calls += 1
         self.rows += len(prompts)
         if self.scripted is not None:
-            return [Generation(self.scripted[(s >> 3) % len(self.scripted)], 5) for s in seeds]
-        return self.lm.generate(prompts, seeds, **kwargs)
+            return [Generation(*self.scripted[k % len(self.scripted)]) for k in range(len(seeds))]
+        if not self.abandons:
+            kwargs["abandon"] = None
+        if self.guide is not None:
+            kwargs["guide"] = self.guide
+        generations = self.lm.generate(prompts, seeds, **kwargs)
+        self.stopped_early += sum(not g.complete for g in generations)
+        return generations
 
     def hidden_states_at(self, text, char_ends, layer=-1):
         return self.lm.hidden_states_at(text, char_ends, layer)
@@ -47,7 +56,7 @@ class CountingLM:
 
 
 def make_encoder(lm, **generation) -> InstructionEncoder:
-    config = GenerationConfig(max_new_tokens=12, **generation)
+    config = GenerationConfig(**{"max_new_tokens": 12, **generation})
     return InstructionEncoder(lm, TieredCache(MemoryCache()), embedder_factory=lambda: None, generation=config)
 
 
@@ -128,31 +137,53 @@ def test_never_parsing_demos_fall_back_after_the_bound(tiny_lm):
         encode(encoder, INSTRUCTIONS[:1], require_parsed=True)
 
 
-def test_demos_are_the_first_that_parse_in_sample_order(tiny_lm):
-    good = "Initial state: the lights are off\nTerminal state: the lights are on\n"
-    counting = CountingLM(tiny_lm, scripted=[good, "rambling without format", good])
-    encoder = make_encoder(counting, samples_per_demo=3)
-    ((result, _),) = encode(encoder, INSTRUCTIONS[2:3], EncodeOptions("inclet", 4, 16, 0, 0))[0]
-    assert result.demos_parsed + result.demos_fallback == 4
-    assert all(d.initial == "the lights are off" for d in result.demos if d.parsed)
-    # Oversampling is speed only: drawing one sample at a time gives the same demos and vector.
-    slow = make_encoder(CountingLM(tiny_lm, scripted=counting.scripted), samples_per_demo=3, oversample=0.0)
-    ((again, _),) = encode(slow, INSTRUCTIONS[2:3], EncodeOptions("inclet", 4, 16, 0, 0))[0]
-    assert again.demos == result.demos and again.demos_resampled == result.demos_resampled
-    np.testing.assert_array_equal(again.vector, result.vector)
+def test_demos_are_the_first_that_parse_in_the_order_they_finish(tiny_lm):
+    long = ("Initial state: the lights are off in the room\nTerminal state: the lights are on\n", 30)
+    short = ("Initial state: dark\nTerminal state: bright\n", 9)
+    counting = CountingLM(tiny_lm, scripted=[long, ("rambling without format", 4), short, short, long])
+    encoder = make_encoder(counting, samples_per_demo=3, oversample=0.6)
+    ((result, _),) = encode(encoder, INSTRUCTIONS[2:3], EncodeOptions("inclet", 3, 16, 0, 0))[0]
+    # One round of 3 + 2 samples: the two short ones finish first, then the first long one (by sample index).
+    assert [d.initial for d in result.demos] == ["dark", "dark", "the lights are off in the room"]
+    assert (result.demos_parsed, result.demos_resampled, result.demos_fallback) == (3, 1, 0)
+    assert counting.calls == 1
 
 
-def test_rows_after_the_nth_parsed_sample_are_settled():
+def _random_length_lines(text: str, sampled: int) -> bool | str:
+    """The two-line format over random bytes: a line ends after a random number of them (the tiny model
+    writes no format of its own), so that samples parse and finish at different lengths."""
+    line_ends = sampled >= 2 and (ord(text[-1]) % 5 == 0 or sampled >= 12)
+    if prompts.TERMINAL_LABEL in text:
+        return line_ends
+    return "\n" + prompts.TERMINAL_LABEL if line_ends else False
+
+
+def test_stopping_rows_early_never_changes_the_demos(tiny_lm):
+    """The real backend stops a text's rows once n have counted; one that finishes every row (a remote server)
+    must pick the same demos: those are the first to finish either way."""
+    options = EncodeOptions("inclet", 3, 16, 0, 0)
+    early = CountingLM(tiny_lm, guide=_random_length_lines)
+    every = CountingLM(tiny_lm, abandons=False, guide=_random_length_lines)
+    for text in INSTRUCTIONS:
+        ((a, _),) = encode(make_encoder(early, max_new_tokens=40), [text], options)[0]
+        ((b, _),) = encode(make_encoder(every, max_new_tokens=40), [text], options)[0]
+        assert a.demos_parsed == 3 and a.demos == b.demos
+        np.testing.assert_array_equal(a.vector, b.vector)
+    assert early.rows == every.rows and early.stopped_early > 0 == every.stopped_early  # same samples drawn
+
+
+def test_rows_after_the_nth_counted_sample_are_settled():
     from inclet.encoder.core.encoder import _settled_rows
 
     good, bad = "Initial state: off\nTerminal state: on\n", "no format"
     rows = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]
     # Text 0 needs 2: samples 0 and 1 parsed -> 2 and 3 settled. Text 1 needs 2 but sample 1 still runs.
     assert _settled_rows(rows, [good, good, None, None, good, None], [[], []], 2) == {2, 3}
-    # An unfinished earlier sample keeps the later ones needed.
-    assert _settled_rows(rows, [None, good, good, None, good, None], [[], []], 2) == set()
+    # Whichever finish first count, whatever their sample index.
+    assert _settled_rows(rows, [None, good, good, None, good, None], [[], []], 2) == {0, 3}
     # Parsed demos from an earlier round count; unparsed samples do not.
     assert _settled_rows(rows, [bad, good, None, None, None, None], [[(9, None)], []], 2) == {2, 3}
+    assert _settled_rows(rows, [bad, None, None, None, None, None], [[(9, None)], []], 2) == set()
 
 
 def test_methods_that_imagine_alike_share_their_demos(tiny_lm):
@@ -175,8 +206,8 @@ def test_sampling_overrides_change_the_demos_and_the_key(tiny_lm):
 
 
 def test_grounded_demos_name_the_task_and_are_read_over_the_terminal_state(tiny_lm):
-    on = "Initial state: the lights are off\nTerminal state: the lights are on\n"
-    off = "Initial state: a cat sleeps\nTerminal state: a dog barks\n"
+    on = ("Initial state: the lights are off\nTerminal state: the lights are on\n", 12)
+    off = ("Initial state: a cat sleeps\nTerminal state: a dog barks\n", 12)
     counting = CountingLM(tiny_lm, scripted=[off, on, off])
     encoder = make_encoder(counting, samples_per_demo=3)
     grounded = EncodeOptions("inclet-grounded", 3, 16, 0, 0)

@@ -17,7 +17,7 @@ def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
         [3],
         max_new_tokens=12,
         sampling=Sampling(),
-        guide=prompts.guide_demo,
+        guide=prompts.DemoGuide(),
         response_prefix=prompts.RESPONSE_PREFIX,
     )
     assert generation.text.startswith(prompts.RESPONSE_PREFIX) and 0 < generation.n_tokens <= 12

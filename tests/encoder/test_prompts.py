@@ -34,15 +34,23 @@ def test_arrows_inside_states_cannot_break_the_format():
 
 
 def test_guide_keeps_samples_to_the_two_line_format():
-    assert prompts.guide_demo("Initial state: the lights are off") is False
-    assert prompts.guide_demo("Initial state:\n") is False  # content may start on the next line
-    assert prompts.guide_demo("Initial state: off\n") == "Terminal state:"
-    assert prompts.guide_demo("Initial state: off\nTerminal state: on") is False
-    assert prompts.guide_demo("Initial state: off\nTerminal state:\n") is False
-    assert prompts.guide_demo("Initial state: off\nTerminal state: on\n") is True
-    runaway = "Initial state: " + "and then " * 60
-    assert prompts.guide_demo(runaway) == "\nTerminal state:"
+    guide = prompts.DemoGuide(max_line_tokens=24)
+    assert guide("Initial state: the lights are off", 5) is False
+    assert guide("Initial state:\n", 1) is False  # content may start on the next line
+    assert guide("Initial state: off\n", 2) == "Terminal state:"
+    assert guide("Initial state: off\nTerminal state: on", 1) is False
+    assert guide("Initial state: off\nTerminal state:\n", 1) is False
+    assert guide("Initial state: off\nTerminal state: on\n", 2) is True
+
+
+def test_guide_cuts_a_state_at_its_token_cap():
+    guide = prompts.DemoGuide(max_line_tokens=8)
+    runaway = "Initial state: " + "and then " * 4
+    assert guide(runaway, 7) is False
+    assert guide(runaway, 8) == "\nTerminal state:"
     assert prompts.parse_demo(runaway + "\nTerminal state: done\n") is not None
+    assert guide(runaway + "\nTerminal state: the end of the long", 7) is False
+    assert guide(runaway + "\nTerminal state: the end of the long", 8) is True
 
 
 def test_fallback_demo_splits_raw_text_and_is_marked_unparsed():
@@ -78,7 +86,7 @@ def test_prompt_styles_keep_the_paper_prompt_as_a3():
 
 def test_a_restated_answer_parses_and_is_guided():
     answer = "Task: Open the door\nInitial state: The door is closed.\n"
-    assert prompts.guide_demo(answer) == "Terminal state:"
+    assert prompts.DemoGuide()(answer, 6) == "Terminal state:"
     demo = prompts.parse_demo(answer + "Terminal state: The door is open.\n")
     assert demo == prompts.DemoText("The door is closed.", "The door is open.", parsed=True)
 

@@ -53,6 +53,7 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             )
         generation = GenerationConfig(
             max_new_tokens=settings.max_new_tokens,
+            max_state_tokens=settings.max_state_tokens,
             sampling_overrides=settings.sampling_overrides(),
             samples_per_demo=settings.samples_per_demo,
             oversample=settings.oversample,

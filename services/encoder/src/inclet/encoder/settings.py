@@ -1,9 +1,9 @@
 """Encoder service configuration, read from INCLET_ENCODER_* environment variables."""
 
 import os
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from inclet.shared.settings import ServiceSettings
@@ -21,9 +21,36 @@ class EncoderSettings(ServiceSettings):
         description="LLM: `smollm2`, `gemma3-270m`, `tiny-random`, a .gguf file, a model directory or a HF id. "
         "It computes the vectors (the extractor) and, unless `generator_model` is set, imagines the demos.",
     )
+    generator_backend: Literal["transformers", "openai"] = Field(
+        "transformers",
+        description="What imagines the demonstrations: `transformers` (in process) or `openai` (any "
+        "OpenAI-compatible server at `generator_url`: vLLM, llama.cpp, Ollama, TGI, `transformers serve`).",
+    )
     generator_model: str | None = Field(
         None,
-        description="Another LLM (same forms as `model`) to imagine the demonstrations; unset: `model` does.",
+        description="transformers: another LLM (same forms as `model`) to imagine the demonstrations; unset: "
+        "`model` does. openai: the server's model name (required).",
+    )
+    generator_url: str | None = Field(
+        None,
+        pattern=r"^https?://",
+        description="openai: base URL of the API, e.g. http://gpu-box:8080/v1 (its /completions is used).",
+    )
+    generator_api_key: str | None = Field(None, description="openai: bearer token for the server, if it needs one.")
+    generator_timeout_s: float = Field(60.0, gt=0, le=3600, description="openai: longest wait for one request.")
+    generator_retries: int = Field(
+        2, ge=0, le=10, description="openai: further tries of a request that failed to connect or got 429/5xx."
+    )
+    generator_concurrency: int = Field(8, ge=1, le=256, description="openai: requests in flight at once.")
+    generator_extra_body: dict[str, Any] = Field(
+        default_factory=dict,
+        description="openai: server-specific fields added to every request, as JSON; e.g. for `transformers "
+        'serve`: {"generation_config": "{\\"do_sample\\": true, \\"top_k\\": 0}"} (it samples greedily otherwise).',
+    )
+    converted_model_dir: str = Field(
+        "~/.cache/inclet/models",
+        description="Where a GGUF model, once dequantised, is kept as a transformers directory (keyed by the "
+        "file's hash), so that later starts skip the ~20 s GGUF parse.",
     )
     backend: Literal["transformers"] = Field("transformers", description="Backend that runs the LLM.")
     device: str = Field(
@@ -71,6 +98,9 @@ class EncoderSettings(ServiceSettings):
         900.0, gt=0, le=86_400, description="Longest a request waits for its vectors before a 503."
     )
     max_new_tokens: int = Field(64, ge=8, le=2048, description="Token budget of one imagined demonstration.")
+    max_state_tokens: int = Field(
+        24, ge=4, le=512, description="Longest imagined state (each is one line), in tokens: a longer one is cut."
+    )
     temperature: float | None = Field(
         None, gt=0, le=10, description="Sampling temperature for every method; unset: each method's own."
     )
@@ -85,7 +115,13 @@ class EncoderSettings(ServiceSettings):
     samples_per_demo: int = Field(
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )
-    oversample: float = Field(0.2, ge=0, le=4, description="Extra samples drawn up front per missing demo.")
+    oversample: float = Field(
+        0.6,
+        ge=0,
+        le=4,
+        description="Extra samples drawn up front per missing demo: the first n to finish are the demos, so more "
+        "samples favour shorter ones and end sooner (each costs a batch row).",
+    )
     share_batches: bool = Field(
         False,
         description="Decode different instructions' samples together: faster batches, but a vector may then "
@@ -94,6 +130,15 @@ class EncoderSettings(ServiceSettings):
     batch_rows: int = Field(64, ge=1, le=1024, description="Most sequences decoded together.")
     host: str = Field("127.0.0.1", description="Bind address of `inclet-encoder serve`.")
     port: int = Field(8000, ge=1, le=65535, description="Port of `inclet-encoder serve`.")
+
+    @model_validator(mode="after")
+    def _generator_complete(self) -> "EncoderSettings":
+        if self.generator_backend == "openai" and not (self.generator_url and self.generator_model):
+            raise ValueError(
+                "generator_backend=openai needs INCLET_ENCODER_GENERATOR_URL and INCLET_ENCODER_GENERATOR_MODEL "
+                "(the server's model name)"
+            )
+        return self
 
     def sampling_overrides(self) -> tuple[tuple[str, float], ...]:
         """The sampling fields set here, which win over every method's own sampling preset."""

@@ -7,6 +7,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from inclet.encoder.api.deps import EncoderDep, SettingsDep
+from inclet.encoder.backends.base import GeneratorUnavailable
 from inclet.encoder.core.admission import DeadlineExceeded, Overloaded
 from inclet.encoder.core.encoder import ClientGone, EncodeOptions, UnparsableDemos
 from inclet.encoder.core.prompts import PROMPT_VERSION
@@ -22,8 +23,12 @@ _ERRORS = {
         "model": schemas.ErrorResponse,
         "description": "The model's queue is full (cache hits are never refused); retry after `Retry-After` s.",
     },
-    503: {"model": schemas.ErrorResponse, "description": "The vectors were not ready within the request deadline."},
+    503: {
+        "model": schemas.ErrorResponse,
+        "description": "The vectors were not ready within the request deadline, or the generator server is down.",
+    },
 }
+GENERATOR_RETRY_AFTER_S = 5
 
 
 @api.post("/encode", response_model=EncodeResponse, responses=_ERRORS, tags=["encode"])
@@ -56,6 +61,9 @@ async def encode(
     except DeadlineExceeded as exc:
         metrics.requests.labels(request.method, "503").inc()
         return _retry_later(503, str(exc), encoder.admission.retry_after_s())
+    except GeneratorUnavailable as exc:
+        metrics.requests.labels(request.method, "503").inc()
+        return _retry_later(503, str(exc), GENERATOR_RETRY_AFTER_S)
     except ClientGone:
         metrics.requests.labels(request.method, "499").inc()
         return Response(status_code=499)  # nobody reads it: the connection is gone

@@ -28,23 +28,30 @@ class Sampling:
 @dataclass(frozen=True)
 class Generation:
     text: str
-    n_tokens: int
+    n_tokens: int  # tokens decoded: sampled or written, and a final end of sequence (the order rows finish in)
     complete: bool = True  # False: cut short by `abandon`, not a finished sample
 
 
-class LanguageModel(Protocol):
-    """A frozen causal LM that can sample text and expose final-layer hidden states.
+class Guide(Protocol):
+    """Keeps samples to a line-based format. Called after each sampled token with the text so far and the number
+    of tokens sampled since the guide last wrote text (or since the start): False, keep sampling; True, stop; a
+    string, write it for the model, then ask again.
 
-    Adding a backend (llama.cpp, vLLM, a remote OpenAI-compatible generator paired with a local model for
-    hidden states, ...) means implementing this and registering it in `backends.registry`.
-    """
+    It decides only at the end of a line, or once `max_line_tokens` tokens were sampled since its last write: a
+    backend that samples in chunks (a remote server with `stop` and `max_tokens`) may ask it only then."""
+
+    max_line_tokens: int
+
+    def __call__(self, text: str, sampled: int) -> bool | str: ...
+
+
+class Generator(Protocol):
+    """What imagines the demonstrations: a causal LM in process, or a server (see `backends.registry`)."""
 
     name: str
     revision: str
-    hidden_size: int
-    num_layers: int  # transformer blocks; hidden_states_at(layer=...) takes 0..num_layers
     backend: str
-    sampler_id: str  # what else shapes the samples (e.g. the sampling dtype); part of cache keys
+    sampler_id: str  # what else shapes the samples (e.g. the sampling dtype, the server); part of cache keys
 
     def generate(
         self,
@@ -53,7 +60,7 @@ class LanguageModel(Protocol):
         *,
         max_new_tokens: int,
         sampling: Sampling,
-        guide: Callable[[str], bool | str],
+        guide: Guide,
         response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
@@ -63,9 +70,8 @@ class LanguageModel(Protocol):
         `prompt_head` is text every prompt starts with (a template before its variable part): a backend may
         compute it once and reuse it.
         `response_prefix` (one for all rows, or one per row) is written as the start of the model's answer;
-        returned texts include it. After each token, `guide(text_so_far)` says what comes next: False, keep
-        sampling; True, stop; a string, write it (then ask again). A row also stops at end of sequence or after
-        max_new_tokens tokens.
+        returned texts include it. `guide` says, as a row grows, whether it goes on, stops, or gets text
+        written for it. A row also stops at end of sequence or after max_new_tokens tokens (sampled or written).
 
         Whenever rows finish, `abandon(finished)` (finished[i]: row i's text, or None while it runs) may name
         running rows whose result is no longer needed: they stop at once and come back with `complete=False`.
@@ -73,6 +79,21 @@ class LanguageModel(Protocol):
         Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the
         batch's shape, so callers that need exact reproducibility keep batch shapes fixed.)
         """
+        ...
+
+
+class LanguageModel(Generator, Protocol):
+    """A frozen causal LM in process: it can imagine, and it exposes its hidden states (the extractor).
+
+    Adding a backend means implementing this (or `Generator` alone, for generation) and registering it in
+    `backends.registry`.
+    """
+
+    hidden_size: int
+    num_layers: int  # transformer blocks; hidden_states_at(layer=...) takes 0..num_layers
+
+    def render_prompt(self, prompt: str, response_prefix: str = "") -> str:
+        """The prompt as the model reads it (its chat template applied), for generators that take raw text."""
         ...
 
     def hidden_states_at(self, text: str, char_ends: Sequence[int], layer: int = -1) -> np.ndarray:
@@ -100,6 +121,10 @@ class TextEmbedder(Protocol):
     def embed(self, texts: Sequence[str]) -> np.ndarray:
         """Shape (len(texts), dim), float32."""
         ...
+
+
+class GeneratorUnavailable(RuntimeError):
+    """The generator (a server) cannot be reached or refused the work; the message says why."""
 
 
 class TokenBoundaryError(ValueError):

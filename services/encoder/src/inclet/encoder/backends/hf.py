@@ -15,7 +15,7 @@ import torch
 from transformers import PreTrainedModel
 from transformers.cache_utils import DynamicCache
 
-from inclet.encoder.backends.base import Generation, Sampling, TokenBoundaryError
+from inclet.encoder.backends.base import Generation, Guide, Sampling, TokenBoundaryError
 from inclet.encoder.backends.sources import LoadedModel
 
 log = logging.getLogger(__name__)
@@ -55,13 +55,19 @@ class TransformersLM:
 
     # --- generation -----------------------------------------------------------------------------------------
 
-    def _prompt_ids(self, prompt: str, response_prefix: str) -> list[int]:
+    def render_prompt(self, prompt: str, response_prefix: str = "") -> str:
+        """The text the model reads: a user message in the chat template (if the model has one), then the start
+        of its answer. A chat template writes its special tokens out; without one, the tokenizer adds its own."""
         if self.tokenizer.chat_template:
             text = self.tokenizer.apply_chat_template(
                 [{"role": "user", "content": prompt}], tokenize=False, add_generation_prompt=True
             )
-            return self.tokenizer(text + response_prefix, add_special_tokens=False).input_ids
-        return self.tokenizer(prompt + "\n" + response_prefix).input_ids
+            return text + response_prefix
+        return prompt + "\n" + response_prefix
+
+    def _prompt_ids(self, prompt: str, response_prefix: str) -> list[int]:
+        text = self.render_prompt(prompt, response_prefix)
+        return self.tokenizer(text, add_special_tokens=not self.tokenizer.chat_template).input_ids
 
     def _head_ids(self, prompt_head: str) -> list[int]:
         """Tokens of the head as a prompt of its own: their common prefix with a real prompt is the shared part."""
@@ -75,7 +81,7 @@ class TransformersLM:
         *,
         max_new_tokens: int,
         sampling: Sampling,
-        guide: Callable[[str], bool | str],
+        guide: Guide,
         response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
@@ -98,7 +104,7 @@ class TransformersLM:
                 seeds[chunk],
                 max_new_tokens,
                 sampling,
-                lambda row, text, start=start: guide(prefixes[start + row] + text),
+                lambda row, text, sampled, start=start: guide(prefixes[start + row] + text, sampled),
                 on_finish,
             )
         return [Generation(p + g.text, g.n_tokens, g.complete) for p, g in zip(prefixes, results, strict=True)]
@@ -117,7 +123,7 @@ class TransformersLM:
         seeds: Sequence[int],
         max_new_tokens: int,
         sampling: Sampling,
-        guide: Callable[[int, str], bool | str],
+        guide: Callable[[int, str, int], bool | str],
         on_finish: Callable[[int, str], set[int]],
     ) -> list[Generation]:
         rows = len(prompt_ids)
@@ -160,27 +166,32 @@ class TransformersLM:
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         forced: list[deque[int]] = [deque() for _ in range(rows)]
         tokens: list[list[int]] = [[] for _ in range(rows)]
+        sampled = [0] * rows  # tokens sampled since the guide last wrote text (the current state's length)
         texts = [""] * rows
         abandoned: set[int] = set()
+        ended: set[int] = set()  # rows that sampled an end of sequence (a decoded token, not in the text)
         active = list(range(rows))  # original row ids still generating, in batch order
         for step in range(max_new_tokens):
             # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
             probs = next_token_probs(logits.float().cpu(), [tokens[r] for r in active], sampling)
-            next_ids = [
-                forced[r].popleft() if forced[r] else int(torch.multinomial(probs[i], 1, generator=generators[r]))
-                for i, r in enumerate(active)
-            ]
+            for r in active:
+                sampled[r] += not forced[r]
+            drawn = draw_tokens(probs, [None if forced[r] else generators[r] for r in active])
+            next_ids = [forced[r].popleft() if forced[r] else drawn[i] for i, r in enumerate(active)]
             keep = []
             for i, (r, tok) in enumerate(zip(active, next_ids, strict=True)):
                 if tok not in self._eos_ids:
                     tokens[r].append(tok)
                     texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                    decision = False if forced[r] else guide(r, texts[r])
+                    decision = False if forced[r] else guide(r, texts[r], sampled[r])
                     if decision is not True:
                         if decision:
                             forced[r].extend(self.tokenizer(decision, add_special_tokens=False).input_ids)
+                            sampled[r] = 0
                         keep.append(i)
                         continue
+                else:
+                    ended.add(r)
                 abandoned |= on_finish(r, texts[r])
             keep = [i for i in keep if active[i] not in abandoned]
             if not keep or step == max_new_tokens - 1:
@@ -203,7 +214,7 @@ class TransformersLM:
             )
             cache = out.cache
             logits = out.logits[:, -1]
-        return [Generation(texts[r], len(tokens[r]), r not in abandoned) for r in range(rows)]
+        return [Generation(texts[r], len(tokens[r]) + (r in ended), r not in abandoned) for r in range(rows)]
 
     # --- extraction -----------------------------------------------------------------------------------------
 
@@ -255,6 +266,22 @@ def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampl
     if sampling.min_p > 0.0:
         probs = probs.masked_fill(probs < sampling.min_p * probs.max(dim=-1, keepdim=True).values, 0.0)
     return probs / probs.sum(dim=-1, keepdim=True)
+
+
+def draw_tokens(probs: torch.Tensor, generators: Sequence[torch.Generator | None]) -> list[int]:
+    """One token per row of `probs`, by inverse CDF from one uniform of the row's own generator (rows whose
+    generator is None draw nothing and get -1). One batched search, where torch.multinomial costs ~1 ms a row
+    over a 49k vocabulary."""
+    rows = [i for i, g in enumerate(generators) if g is not None]
+    out = [-1] * len(generators)
+    if rows:
+        cdf = probs[rows].cumsum(-1)
+        uniform = torch.cat([torch.rand(1, generator=generators[i], dtype=torch.float64) for i in rows])
+        # right=True: the first token whose cumulative mass exceeds the draw, which has mass of its own.
+        picked = torch.searchsorted(cdf, (uniform.unsqueeze(1) * cdf[:, -1:].double()).float(), right=True)
+        for i, token in zip(rows, picked.clamp(max=probs.shape[-1] - 1).squeeze(1).tolist(), strict=True):
+            out[i] = token
+    return out
 
 
 def _token_ending_at(offsets: Sequence[tuple[int, int]], char_end: int, text: str) -> int:

@@ -1,10 +1,11 @@
 """Backend selection by configuration: the only place that maps a setting to a backend class."""
 
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
-from inclet.encoder.backends.base import LanguageModel, TextEmbedder
+from inclet.encoder.backends.base import Generator, LanguageModel, TextEmbedder
 from inclet.encoder.settings import EncoderSettings
 
 
@@ -15,7 +16,12 @@ def load_language_model(settings: EncoderSettings, model: str | None = None) -> 
         from inclet.encoder.backends.hf import TransformersLM
         from inclet.encoder.backends.sources import load_model
 
-        loaded = load_model(model or settings.model, dtype=getattr(torch, settings.dtype), device=settings.device)
+        loaded = load_model(
+            model or settings.model,
+            dtype=getattr(torch, settings.dtype),
+            device=settings.device,
+            converted_dir=Path(settings.converted_model_dir).expanduser(),
+        )
         return TransformersLM(
             loaded, max_batch_rows=settings.batch_rows, generation_dtype=getattr(torch, settings.generation_dtype)
         )
@@ -33,9 +39,23 @@ def thread_count_setter(threads: Callable[[], int]) -> Callable[[], None]:
     return apply
 
 
-def load_models(settings: EncoderSettings) -> tuple[LanguageModel, LanguageModel | None]:
+def load_models(settings: EncoderSettings) -> tuple[LanguageModel, Generator | None]:
     """(extractor, generator): the generator is None when the extractor also imagines (the paper's set-up)."""
     extractor = load_language_model(settings)
+    if settings.generator_backend == "openai":
+        from inclet.encoder.backends.openai_api import OpenAIGenerator
+
+        assert settings.generator_url and settings.generator_model  # checked by the settings
+        return extractor, OpenAIGenerator(
+            settings.generator_url,
+            settings.generator_model,
+            extractor.render_prompt,  # the server's model is expected to share the extractor's chat template
+            api_key=settings.generator_api_key,
+            timeout_s=settings.generator_timeout_s,
+            retries=settings.generator_retries,
+            concurrency=settings.generator_concurrency,
+            extra_body=settings.generator_extra_body,
+        )
     if settings.generator_model in (None, settings.model):
         return extractor, None
     return extractor, load_language_model(settings, settings.generator_model)

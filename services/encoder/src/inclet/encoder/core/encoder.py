@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inclet.encoder.backends.base import Generation, LanguageModel, Sampling, TextEmbedder
+from inclet.encoder.backends.base import Generation, Generator, LanguageModel, Sampling, TextEmbedder
 from inclet.encoder.core import prompts
 from inclet.encoder.core.admission import Admission, DeadlineExceeded
 from inclet.encoder.core.cache import MemoryCache, TieredCache, cache_key
@@ -45,12 +45,14 @@ class GenerationConfig:
     """Everything about sampling that changes the demonstrations (so it is part of the cache key)."""
 
     max_new_tokens: int = 64
+    max_state_tokens: int = prompts.MAX_STATE_TOKENS  # each state is one line of at most this many tokens
     # Sampling fields set for every method (e.g. ("temperature", 0.5)); unset fields keep each method's own.
     sampling_overrides: tuple[tuple[str, float], ...] = ()
     samples_per_demo: int = 3  # bound: at most samples_per_demo * n samples are drawn per instruction
-    # Extra samples drawn up front per missing demo, since many fail to parse. Speed only: demos are the first
-    # n that parse in sample order, whatever the batch shape, so this never changes a vector.
-    oversample: float = 0.2
+    # Extra samples drawn up front per missing demo. A text's demos are the first n samples that count in the
+    # order they finish (fewest decoded tokens, then sample index), so extra samples let the n shortest win
+    # instead of waiting for the longest of n: part of the demos' definition (and of their cache key).
+    oversample: float = 0.6
     # Decode the samples of different instructions in one batch. Faster for big requests, but CPU kernels round
     # differently with the batch shape, so a vector could then depend on its batch-mates; off by default.
     share_batches: bool = False
@@ -163,7 +165,7 @@ class InstructionEncoder:
         extractor: LanguageModel,
         cache: TieredCache | None = None,
         *,
-        generator: LanguageModel | None = None,
+        generator: Generator | None = None,
         embedder_factory: Callable[[], TextEmbedder],
         generation: GenerationConfig | None = None,
         metrics: EncoderMetrics | None = None,
@@ -234,7 +236,7 @@ class InstructionEncoder:
             sampling=self.sampling(imagination).id,
             n=n,
             seed=seed,
-            generation=[g.max_new_tokens, g.samples_per_demo, g.share_batches],
+            generation=[g.max_new_tokens, g.max_state_tokens, g.samples_per_demo, g.oversample, g.share_batches],
         )
 
     async def encode(
@@ -503,24 +505,25 @@ class InstructionEncoder:
         return per_demo[-1] if spec.fusion == "last" else per_demo.mean(axis=0)
 
     def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
-        """Per text: its n demos (the first n samples that count, in sample order) and (parsed, resampled,
+        """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,
         fallback) counts. Sample j of a text is seeded from (seed, text, j) alone. Runs on the model thread."""
         config = self.generation
         limit = config.samples_per_demo * n
-        samples: list[list[str]] = [[] for _ in texts]
+        samples: list[list[tuple[int, str]]] = [[] for _ in texts]  # (sample index, completion), finished ones
 
         def counts(i: int, completion: str) -> bool:
             return _accept(completion, texts[i], imagination) is not None
 
         parsed: list[list[tuple[int, prompts.DemoText]]] = [[] for _ in texts]
+        drawn = [0] * len(texts)
         while True:
             rows: list[tuple[int, int]] = []  # (text index, sample index)
             for i in range(len(texts)):
                 missing = n - len(parsed[i])
-                drawn = len(samples[i])
-                if missing > 0 and drawn < limit:
-                    count = min(missing + math.ceil(missing * config.oversample), limit - drawn)
-                    rows += [(i, j) for j in range(drawn, drawn + count)]
+                if missing > 0 and drawn[i] < limit:
+                    count = min(missing + math.ceil(missing * config.oversample), limit - drawn[i])
+                    rows += [(i, j) for j in range(drawn[i], drawn[i] + count)]
+                    drawn[i] += count
             if not rows:
                 break
             instructions = dict.fromkeys(i for i, _ in rows)
@@ -537,24 +540,28 @@ class InstructionEncoder:
             rows = [r for group in groups for r in group]
             self.metrics.demo_samples.inc(len(rows))
             self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
-            for (i, j), generation in zip(rows, generations, strict=True):
-                if not generation.complete:  # settled: after this text's n-th parsed sample
+            # In the order samples finish: a text's demos are the first n that count.
+            finishing = sorted(zip(rows, generations, strict=True), key=lambda r: (r[0][0], r[1].n_tokens, r[0][1]))
+            for (i, j), generation in finishing:
+                if not generation.complete:  # settled: after this text's n-th counted sample finished
                     continue
-                samples[i].append(generation.text)
+                if len(parsed[i]) == n:  # finished after the n-th counted one (a backend that does not abandon)
+                    continue
+                samples[i].append((j, generation.text))
                 demo = _accept(generation.text, texts[i], imagination)
-                if demo is not None and len(parsed[i]) < n:
+                if demo is not None:
                     parsed[i].append((j, demo))
 
         results = []
         for i in range(len(texts)):
             chosen = parsed[i]
             if len(chosen) == n:
-                considered = chosen[-1][0] + 1  # samples up to the n-th that parsed
+                considered = len(samples[i])  # the samples that finished, up to the n-th that counted
             else:
                 considered = limit
                 used = {j for j, _ in chosen}
-                spare = [(j, prompts.fallback_demo(s)) for j, s in enumerate(samples[i]) if j not in used]
-                chosen = sorted(chosen + spare[: n - len(chosen)])
+                spare = [(j, prompts.fallback_demo(s)) for j, s in sorted(samples[i]) if j not in used]
+                chosen = chosen + spare[: n - len(chosen)]
             n_parsed = sum(d.parsed for _, d in chosen)
             self.metrics.parse_failures.inc(considered - n_parsed)
             self.metrics.demo_fallbacks.inc(n - n_parsed)
@@ -577,7 +584,7 @@ class InstructionEncoder:
             seeds,
             max_new_tokens=max_new_tokens,
             sampling=self.sampling(imagination),
-            guide=prompts.guide_demo,
+            guide=prompts.DemoGuide(self.generation.max_state_tokens),
             response_prefix=[prompts.response_prefix(t, style) for t in texts],
             prompt_head=prompts.generation_head(style),
             abandon=abandon,
@@ -633,19 +640,14 @@ def _settled_rows(
     n: int,
     counts: Callable[[int, str], bool] = lambda i, completion: prompts.parse_demo(completion) is not None,
 ) -> set[int]:
-    """Running rows no longer needed: a text's demos are its first n samples that count (`counts(text index,
-    completion)`), so once every sample up to its n-th counted one has finished, later ones cannot change it."""
+    """Running rows no longer needed: a text's demos are the first n samples that count (`counts(text index,
+    completion)`) in the order they finish, so once n have, the text's running rows cannot change them."""
     settled = set()
     for i in dict.fromkeys(i for i, _ in rows):
-        positions = [k for k, (text, _) in enumerate(rows) if text == i]  # in sample order
-        have = len(parsed[i])
-        for place, k in enumerate(positions):
-            if finished[k] is None:
-                break
-            have += counts(i, finished[k])
-            if have >= n:
-                settled.update(p for p in positions[place + 1 :] if finished[p] is None)
-                break
+        positions = [k for k, (text, _) in enumerate(rows) if text == i]
+        have = len(parsed[i]) + sum(counts(i, finished[k]) for k in positions if finished[k] is not None)
+        if have >= n:
+            settled.update(k for k in positions if finished[k] is None)
     return settled
 
 

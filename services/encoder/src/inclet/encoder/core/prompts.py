@@ -4,7 +4,7 @@ import re
 from dataclasses import dataclass
 
 # Bump whenever a template or the demo format changes: it is part of every cache key.
-PROMPT_VERSION = "inclet-a3-v2"
+PROMPT_VERSION = "inclet-a3-v3"
 
 # The paper's generation prompt (App. A.3).
 GENERATION_TEMPLATE = (
@@ -166,29 +166,34 @@ def response_prefix(instruction: str, style: str = "a3") -> str:
 
 
 TERMINAL_LABEL = "Terminal state:"
-# A runaway state is cut here (an initial state by writing the terminal label), so every sample is short and
-# has both parts.
-MAX_STATE_CHARS = 160
+# A state is one line of at most this many tokens: a runaway state is cut there (an initial state by writing the
+# terminal label), so every sample is short and has both parts.
+MAX_STATE_TOKENS = 24
 
 
-def guide_demo(completion: str) -> bool | str:
-    """Keeps a sample to the two-line format (the generation `guide`): once the initial state's line is complete,
-    the terminal label is written for the model; the sample stops when the terminal line is complete.
+@dataclass(frozen=True)
+class DemoGuide:
+    """Keeps a sample to the two-line format (a backend's `Guide`): once the initial state's line is complete, or
+    `max_line_tokens` long, the terminal label is written for the model; the sample stops when the terminal line
+    is complete, or as long.
 
     Returns True to stop, a string to write next, False to keep sampling.
     """
-    terminal = _TERMINAL.search(completion)
-    if terminal is not None:
-        line, newline, _ = completion[terminal.end() :].lstrip().partition("\n")
-        return (bool(newline) and bool(line.strip())) or len(line) > MAX_STATE_CHARS
-    initial = _INITIAL.search(completion)
-    body = completion[initial.end() :] if initial else completion
-    if len(body) > MAX_STATE_CHARS:
-        return "\n" + TERMINAL_LABEL
-    line, newline, _ = body.lstrip().partition("\n")
-    if newline and line.strip():
-        return TERMINAL_LABEL
-    return False
+
+    max_line_tokens: int = MAX_STATE_TOKENS
+
+    def __call__(self, completion: str, sampled: int) -> bool | str:
+        full = sampled >= self.max_line_tokens
+        terminal = _TERMINAL.search(completion)
+        if terminal is not None:
+            line, newline, _ = completion[terminal.end() :].lstrip().partition("\n")
+            return (bool(newline) and bool(line.strip())) or full
+        initial = _INITIAL.search(completion)
+        body = completion[initial.end() :] if initial else completion
+        line, newline, _ = body.lstrip().partition("\n")
+        if newline and line.strip():
+            return TERMINAL_LABEL
+        return "\n" + TERMINAL_LABEL if full else False
 
 
 def parse_demo(completion: str) -> DemoText | None:
