@@ -1,12 +1,18 @@
-"""Encoder speed over HTTP: cold /encode, cache-hit latency p50/p99, and all 144 CLEVR-Robot instructions.
+"""Encoder speed over HTTP: start-up, cold /encode, cache-hit latency p50/p99, and all 144 CLEVR-Robot instructions,
+beside plain transformers `generate` of 5 x 64 tokens on the same model in the same run (the reference).
 
 Starts its own `inclet-encoder serve` (in-process cache, so every figure is this machine alone) and prints:
-    python bench/encoder_latency.py [--model smollm2] [--hits 2000] [--skip-all] [--share-batches]
+    python bench/encoder_latency.py [--model smollm2] [--hits 2000] [--cold 5] [--skip-all] [--share-batches]
+        [--set INCLET_ENCODER_X=value ...] [--out FILE]
 """
 
 import argparse
+import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import httpx
 
@@ -14,13 +20,38 @@ from inclet.envs.instructions import instruction_texts
 from inclet.shared.process import Service, start_service
 
 
-def start_encoder(model: str, extra_env: dict[str, str]) -> Service:
-    """An encoder with `model` and no Redis (every figure is the model's own), after printing its start-up time."""
+def plain_generate_s(model: str, repeats: int = 3) -> float:
+    """Median time of transformers' own `generate`: 5 samples x 64 new tokens at T=1 from one A.3 prompt, on the
+    float32 model as the encoder loads it (a fresh process, before the encoder starts)."""
+    code = f"""
+import statistics, time, torch
+from pathlib import Path
+from inclet.encoder.backends.sources import load_model
+from inclet.encoder.core import prompts
+from inclet.encoder.settings import EncoderSettings
+lm = load_model({model!r}, converted_dir=Path(EncoderSettings().converted_model_dir).expanduser())
+tok = lm.tokenizer
+text = tok.apply_chat_template([{{"role": "user", "content": prompts.generation_prompt("Push the red ball")}}],
+                               tokenize=False, add_generation_prompt=True) + prompts.RESPONSE_PREFIX
+ids = tok(text, return_tensors="pt", add_special_tokens=False).input_ids.repeat(5, 1)
+times = []
+with torch.inference_mode():
+    for _ in range({repeats + 1}):
+        start = time.perf_counter()
+        lm.model.generate(ids, do_sample=True, top_k=0, max_new_tokens=64, min_new_tokens=64, pad_token_id=0)
+        times.append(time.perf_counter() - start)
+print(statistics.median(times[1:]))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def start_encoder(model: str, extra_env: dict[str, str]) -> tuple[Service, float]:
+    """An encoder with `model` and no Redis (every figure is the model's own), and its start-up time to ready."""
     env: dict[str, str | None] = {"INCLET_ENCODER_MODEL": model, "INCLET_ENCODER_LOG_LEVEL": "warning"}
     start = time.perf_counter()
     service = start_service("inclet-encoder", {**env, "INCLET_ENCODER_REDIS_URL": None, **extra_env})
-    print(f"model load + start-up: {time.perf_counter() - start:.1f} s")
-    return service
+    return service, time.perf_counter() - start
 
 
 def timed_post(client: httpx.Client, body: dict) -> tuple[float, dict]:
@@ -35,12 +66,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="smollm2")
     parser.add_argument("--hits", type=int, default=2000, help="cache-hit requests to time")
-    parser.add_argument("--cold", type=int, default=3, help="cold single-instruction encodes to time")
+    parser.add_argument("--cold", type=int, default=5, help="cold single-instruction encodes to time")
     parser.add_argument("--skip-all", action="store_true", help="skip the 144-instruction run")
+    parser.add_argument("--skip-reference", action="store_true", help="skip plain `generate`")
     parser.add_argument("--share-batches", action="store_true", help="decode instructions together")
+    parser.add_argument("--set", action="append", default=[], metavar="VAR=VALUE", help="encoder setting")
+    parser.add_argument("--out", type=Path, help="also append the figures to this file")
     args = parser.parse_args()
+    lines: list[str] = []
 
-    encoder = start_encoder(args.model, {"INCLET_ENCODER_SHARE_BATCHES": str(args.share_batches).lower()})
+    def report(line: str) -> None:
+        print(line, flush=True)
+        lines.append(line)
+
+    extra = dict(item.split("=", 1) for item in args.set)
+    extra["INCLET_ENCODER_SHARE_BATCHES"] = str(args.share_batches).lower()
+    report(f"# {args.model}, {' '.join(args.set) or 'defaults'}, code from {os.environ.get('PYTHONPATH') or 'here'}")
+    reference = None if args.skip_reference else plain_generate_s(args.model)
+    if reference is not None:
+        report(f"plain transformers generate, 5 x 64 tokens: {reference:.2f} s")
+
+    encoder, startup = start_encoder(args.model, extra)
+    report(f"start-up to ready (load + warm-up): {startup:.1f} s")
     texts = instruction_texts("clevr_robot")
     with encoder, httpx.Client(base_url=encoder.url, timeout=1200) as client:
         colds = []
@@ -48,18 +95,20 @@ def main() -> None:
             elapsed, body = timed_post(client, {"instruction": text, "n": 5})
             result, timings = body["results"][0], body["timings"]
             colds.append(elapsed)
-            print(
+            report(
                 f"cold encode n=5: {elapsed:.2f} s (generate {timings['generate_ms'] / 1e3:.2f} s, "
                 f"extract {timings['extract_ms'] / 1e3:.2f} s; parsed {result['demos_parsed']}/5, "
                 f"resampled {result['demos_resampled']}, fallback {result['demos_fallback']})"
             )
-        print(f"cold encode n=5, median of {len(colds)}: {statistics.median(colds):.2f} s")
+        cold = statistics.median(colds)
+        ratio = f", {cold / reference:.2f} x plain generate" if reference else ""
+        report(f"cold encode n=5, median of {len(colds)}: {cold:.2f} s{ratio}")
 
         hit_body = {"instruction": texts[0], "n": 5}
         latencies = sorted(timed_post(client, hit_body)[0] for _ in range(args.hits))
         p50 = latencies[len(latencies) // 2] * 1e3
         p99 = latencies[int(len(latencies) * 0.99)] * 1e3
-        print(f"cache hit over HTTP ({args.hits} requests): p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+        report(f"cache hit over HTTP ({args.hits} requests): p50 {p50:.2f} ms, p99 {p99:.2f} ms")
 
         if not args.skip_all:
             start = time.perf_counter()
@@ -68,10 +117,13 @@ def main() -> None:
                 _, body = timed_post(client, {"instructions": texts[offset : offset + 64], "n": 5, "seed": 1})
                 parsed += sum(r["demos_parsed"] for r in body["results"])
                 total += 5 * len(body["results"])
-            print(
+            report(
                 f"all {len(texts)} CLEVR-Robot instructions in batches of 64: "
-                f"{time.perf_counter() - start:.1f} s ({parsed}/{total} demos parsed)"
+                f"{time.perf_counter() - start:.1f} s ({parsed}/{total} demos parsed, {parsed / total:.1%})"
             )
+    if args.out:
+        with args.out.open("a") as handle:
+            handle.write("\n".join(lines) + "\n\n")
 
 
 if __name__ == "__main__":

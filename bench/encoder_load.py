@@ -162,7 +162,7 @@ def per_hit_costs(redis_url: str, texts: list[str]) -> dict[str, float]:
     import numpy as np
     import redis as redis_py
 
-    from inclet.encoder.core.encoder import Encoded
+    from inclet.encoder.core.pipeline import Encoded
     from inclet.encoder.core.prompts import DemoText
     from inclet.shared.schemas import EncodeResponse, EncodeResult, StageTimings
 

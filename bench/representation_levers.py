@@ -1,7 +1,7 @@
 """Which levers make InCLET vectors carry the task? Offline scores of every lever on one loaded model.
 
 Generation levers (sampling, prompt, on-topic re-sampling, generator model) each imagine demonstrations through
-the encoder's own core (`InstructionEncoder.imagine`); extraction levers (layer, arrow token vs the terminal
+the encoder's own core (`EncodingPipeline.imagine`); extraction levers (layer, arrow token vs the terminal
 state's tokens, the paper's "four examples" wording, fusion, projection) are then read from the same demos, so
 they cost one forward pass each. Scores are `inclet.trainer.representations.scores` (the `evaluate-vectors`
 command's) plus leave-one-out 1-NN on the train split, the figure to choose a configuration on.
@@ -26,9 +26,8 @@ from inclet.encoder.backends.hf import TransformersLM, _token_ending_at
 from inclet.encoder.backends.registry import load_sentence_embedder
 from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
-from inclet.encoder.core.cache import MemoryCache, TieredCache
-from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder
 from inclet.encoder.core.methods import GROUNDED, Imagination
+from inclet.encoder.core.pipeline import EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
 from inclet.trainer.representations import SETS, instruction_sets, scores
 
@@ -106,17 +105,14 @@ def imagine(models: Models, env: str, generation: str, seed: int, n: int = N) ->
     if path.exists():
         return json.loads(path.read_text())
     model, dtype, imagination, config = GENERATIONS[generation]
-    cache = TieredCache(MemoryCache(10))
-    encoder = InstructionEncoder(models.lm(model, dtype), cache, embedder_factory=load_sentence_embedder,
-                                 generation=config)  # fmt: skip
+    pipeline = EncodingPipeline(models.lm(model, dtype), embedder_factory=load_sentence_embedder, generation=config)
     texts = [s.text for sentences in instruction_sets(env).values() for s in sentences]
     start = time.perf_counter()
     out = {}
     for begin in range(0, len(texts), 32):
         chunk = texts[begin : begin + 32]
-        for text, (demos, stats) in zip(chunk, encoder.imagine(chunk, n, seed, imagination), strict=True):
+        for text, (demos, stats) in zip(chunk, pipeline.imagine(chunk, n, seed, imagination), strict=True):
             out[text] = {"demos": [[d.initial, d.terminal, d.parsed] for d in demos], "stats": list(stats)}
-    encoder.close()
     print(f"  imagined {len(texts)} x {n} demos ({generation}, seed {seed}) in {time.perf_counter() - start:.0f} s")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))

@@ -65,6 +65,22 @@ def test_the_guide_is_told_the_tokens_sampled_since_it_last_wrote(tiny_lm):
         assert g.n_tokens == 3 + 3 + 2  # sampled, written (a byte a token), sampled
 
 
+def test_rows_written_to_at_different_times_do_not_disturb_each_other(tiny_lm):
+    """Written text goes in with the row's next token in one forward, the other rows left-padded: each row still
+    comes out as it does alone (positions and masks right however the writes interleave)."""
+
+    def write_then_stop(text: str, sampled: int) -> bool | str:
+        if "XYZW" in text:
+            return sampled >= 4
+        return "XYZW" if sampled >= 2 + len(text) % 3 else False  # rows write after 2 to 4 tokens
+
+    options = dict(guide=write_then_stop, sampling=Sampling(top_k=1), max_new_tokens=24)
+    batch = _generate(tiny_lm, PROMPTS * 2, [1, 2, 3, 4, 5, 6], **options)
+    alone = [_generate(tiny_lm, [p], [s], **options)[0] for p, s in zip(PROMPTS * 2, [1, 2, 3, 4, 5, 6], strict=True)]
+    assert [g.text for g in batch] == [g.text for g in alone]
+    assert all("XYZW" in g.text and not g.text.endswith("XYZW") for g in batch)
+
+
 def test_micro_batches_give_the_same_rows(tiny_lm):
     tiny_lm.max_batch_rows, saved = 2, tiny_lm.max_batch_rows
     try:

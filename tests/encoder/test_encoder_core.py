@@ -10,8 +10,9 @@ from inclet.encoder.backends.hf import TransformersLM
 from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import MemoryCache, TieredCache
-from inclet.encoder.core.encoder import EncodeOptions, GenerationConfig, InstructionEncoder, UnparsableDemos
+from inclet.encoder.core.encoder import InstructionEncoder, UnparsableDemos
 from inclet.encoder.core.methods import METHODS, PAPER, layer_index
+from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
 from inclet.shared.schemas import DEMO_METHODS, ENCODER_METHODS, PROJECTED_METHODS
 
@@ -57,7 +58,8 @@ class CountingLM:
 
 def make_encoder(lm, **generation) -> InstructionEncoder:
     config = GenerationConfig(**{"max_new_tokens": 12, **generation})
-    return InstructionEncoder(lm, TieredCache(MemoryCache()), embedder_factory=lambda: None, generation=config)
+    pipeline = EncodingPipeline(lm, embedder_factory=lambda: None, generation=config)
+    return InstructionEncoder(pipeline, TieredCache(MemoryCache()))
 
 
 def encode(encoder, texts, options=INCLET, **kw):
@@ -173,7 +175,7 @@ def test_stopping_rows_early_never_changes_the_demos(tiny_lm):
 
 
 def test_rows_after_the_nth_counted_sample_are_settled():
-    from inclet.encoder.core.encoder import _settled_rows
+    from inclet.encoder.core.pipeline import _settled_rows
 
     good, bad = "Initial state: off\nTerminal state: on\n", "no format"
     rows = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]
@@ -200,7 +202,7 @@ def test_methods_that_imagine_alike_share_their_demos(tiny_lm):
 def test_sampling_overrides_change_the_demos_and_the_key(tiny_lm):
     plain, colder = make_encoder(tiny_lm), make_encoder(tiny_lm, sampling_overrides=(("top_k", 1),))
     assert plain.key(INSTRUCTIONS[0], INCLET) != colder.key(INSTRUCTIONS[0], INCLET)
-    assert colder.sampling(PAPER) == Sampling(top_k=1)
+    assert colder.pipeline.sampling(PAPER) == Sampling(top_k=1)
     ((greedy, _),) = encode(colder, INSTRUCTIONS[:1], EncodeOptions("inclet", 4, 16, 0, 0))[0]
     assert len({(d.initial, d.terminal) for d in greedy.demos}) == 1  # top-k 1: every seed samples the same
 
@@ -232,7 +234,7 @@ def test_every_method_has_a_spec_and_a_wire_name():
 def test_a_generator_imagines_and_the_extractor_reads(tiny_lm, other_tiny_dir):
     other = TransformersLM(load_model(other_tiny_dir), max_batch_rows=64)
     config = GenerationConfig(max_new_tokens=12)
-    split = InstructionEncoder(tiny_lm, generator=other, embedder_factory=lambda: None, generation=config)
+    split = InstructionEncoder(EncodingPipeline(tiny_lm, other, embedder_factory=lambda: None, generation=config))
     alone = make_encoder(other)  # the generator on its own: same demos, its own vectors
     text = INSTRUCTIONS[:1]
     norp = EncodeOptions("inclet-norp", n=3, k=16, seed=0, projection_seed=0)

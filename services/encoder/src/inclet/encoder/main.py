@@ -13,7 +13,8 @@ from inclet.encoder.backends.registry import load_models, load_sentence_embedder
 from inclet.encoder.core.admission import Admission
 from inclet.encoder.core.cache import MemoryCache, RedisCache, TieredCache
 from inclet.encoder.core.cpu import FreeCores
-from inclet.encoder.core.encoder import GenerationConfig, InstructionEncoder, ModelThread
+from inclet.encoder.core.encoder import InstructionEncoder, ModelThread
+from inclet.encoder.core.pipeline import EncodingPipeline, GenerationConfig
 from inclet.encoder.settings import EncoderSettings
 from inclet.shared.http import service_app
 
@@ -59,12 +60,12 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             oversample=settings.oversample,
             share_batches=settings.share_batches,
         )
+        pipeline = EncodingPipeline(
+            extractor, generator, embedder_factory=load_sentence_embedder, generation=generation
+        )
         app.state.encoder = InstructionEncoder(
-            extractor,
+            pipeline,
             build_cache(settings),
-            generator=generator,
-            embedder_factory=load_sentence_embedder,
-            generation=generation,
             model_thread=model_thread,
             admission=Admission(settings.max_queued_samples),
             claim_ttl_s=settings.claim_ttl_s,

@@ -9,7 +9,8 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from inclet.encoder.api.deps import EncoderDep, SettingsDep
 from inclet.encoder.backends.base import GeneratorUnavailable
 from inclet.encoder.core.admission import DeadlineExceeded, Overloaded
-from inclet.encoder.core.encoder import ClientGone, EncodeOptions, UnparsableDemos
+from inclet.encoder.core.encoder import ClientGone, UnparsableDemos
+from inclet.encoder.core.pipeline import EncodeOptions
 from inclet.encoder.core.prompts import PROMPT_VERSION
 from inclet.shared import schemas
 from inclet.shared.schemas import Demo, EncodeRequest, EncodeResponse, EncodeResult, StageTimings

@@ -7,7 +7,6 @@ prompt prefix that all rows share (chat header and the template up to the instru
 
 import copy
 import logging
-from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
@@ -164,54 +163,64 @@ class TransformersLM:
         positions = position_ids[index, -1]
 
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
-        forced: list[deque[int]] = [deque() for _ in range(rows)]
         tokens: list[list[int]] = [[] for _ in range(rows)]
+        written: list[list[int]] = [[] for _ in range(rows)]  # guide's text, fed with the row's next token
         sampled = [0] * rows  # tokens sampled since the guide last wrote text (the current state's length)
         texts = [""] * rows
         abandoned: set[int] = set()
         ended: set[int] = set()  # rows that sampled an end of sequence (a decoded token, not in the text)
         active = list(range(rows))  # original row ids still generating, in batch order
-        for step in range(max_new_tokens):
+        while active:
             # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
             probs = next_token_probs(logits.float().cpu(), [tokens[r] for r in active], sampling)
-            for r in active:
-                sampled[r] += not forced[r]
-            drawn = draw_tokens(probs, [None if forced[r] else generators[r] for r in active])
-            next_ids = [forced[r].popleft() if forced[r] else drawn[i] for i, r in enumerate(active)]
+            drawn = draw_tokens(probs, [generators[r] for r in active])
             keep = []
-            for i, (r, tok) in enumerate(zip(active, next_ids, strict=True)):
-                if tok not in self._eos_ids:
+            for i, (r, tok) in enumerate(zip(active, drawn, strict=True)):
+                if tok in self._eos_ids:
+                    ended.add(r)
+                else:
                     tokens[r].append(tok)
+                    sampled[r] += 1
                     texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                    decision = False if forced[r] else guide(r, texts[r], sampled[r])
-                    if decision is not True:
-                        if decision:
-                            forced[r].extend(self.tokenizer(decision, add_special_tokens=False).input_ids)
-                            sampled[r] = 0
+                    decision = guide(r, texts[r], sampled[r])
+                    while isinstance(decision, str) and decision:  # written at once, then the guide asks again
+                        ids = self.tokenizer(decision, add_special_tokens=False).input_ids
+                        tokens[r] += ids
+                        written[r] += ids
+                        sampled[r] = 0
+                        texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
+                        decision = guide(r, texts[r], 0)
+                    if decision is not True and len(tokens[r]) < max_new_tokens:
                         keep.append(i)
                         continue
-                else:
-                    ended.add(r)
                 abandoned |= on_finish(r, texts[r])
             keep = [i for i in keep if active[i] not in abandoned]
-            if not keep or step == max_new_tokens - 1:
+            if not keep:
                 break
             if len(keep) < len(active):
                 select = self._tensor(keep)
                 cache.batch_select_indices(select)
                 attention_mask = attention_mask[select]
                 positions = positions[select]
-                next_ids = [next_ids[i] for i in keep]
                 active = [active[i] for i in keep]
-            attention_mask = torch.cat([attention_mask, attention_mask.new_ones(len(active), 1)], 1)
-            positions = positions + 1
+            # Each row's new token and, right after it, any text the guide wrote: one forward for all of it
+            # (left-padded, so that every row's last position is its real last token).
+            feed = [[tokens[r][-1 - len(written[r])], *written[r]] for r in active]
+            for r in active:
+                written[r] = []
+            width = max(len(f) for f in feed)
+            step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed])
+            step_positions = positions.unsqueeze(1) + step_mask.cumsum(1)
+            attention_mask = torch.cat([attention_mask, step_mask], 1)
             out = self.sampler(
-                input_ids=self._tensor(next_ids).unsqueeze(1),
+                input_ids=self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed]),
                 attention_mask=attention_mask,
-                position_ids=positions.unsqueeze(1),
+                position_ids=step_positions,
                 cache=cache,
                 use_cache=True,
+                logits_to_keep=1,
             )
+            positions = step_positions[:, -1]
             cache = out.cache
             logits = out.logits[:, -1]
         return [Generation(texts[r], len(tokens[r]) + (r in ended), r not in abandoned) for r in range(rows)]

@@ -1,0 +1,354 @@
+"""The InCLET algorithm as four stages, with no caching: imagine (the generator samples n demonstrations) ->
+extract (the extractor's hidden states over `[instruction prefix, init-> terminal ...]`) -> fuse (one vector per
+instruction) -> project (random projection to k dims).
+
+`InstructionEncoder` (core/encoder.py) wraps this with the cache, request coalescing and the model thread.
+"""
+
+import contextlib
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from inclet.encoder.backends.base import Generation, Generator, LanguageModel, Sampling, TextEmbedder
+from inclet.encoder.core import prompts
+from inclet.encoder.core.cache import cache_key
+from inclet.encoder.core.methods import METHODS, PAPER, SAMPLING_PRESETS, Imagination, MethodSpec, layer_index
+from inclet.encoder.core.metrics import EncoderMetrics
+from inclet.encoder.core.projection import project
+
+
+@dataclass(frozen=True)
+class EncodeOptions:
+    method: str
+    n: int
+    k: int
+    seed: int
+    projection_seed: int
+
+
+@dataclass(frozen=True)
+class GenerationConfig:
+    """Everything about sampling that changes the demonstrations (so it is part of the cache key)."""
+
+    max_new_tokens: int = 64
+    max_state_tokens: int = prompts.MAX_STATE_TOKENS  # each state is one line of at most this many tokens
+    # Sampling fields set for every method (e.g. ("temperature", 0.5)); unset fields keep each method's own.
+    sampling_overrides: tuple[tuple[str, float], ...] = ()
+    samples_per_demo: int = 3  # bound: at most samples_per_demo * n samples are drawn per instruction
+    # Extra samples drawn up front per missing demo. A text's demos are the first n samples that count in the
+    # order they finish (fewest decoded tokens, then sample index), so extra samples let the n shortest win
+    # instead of waiting for the longest of n: part of the demos' definition (and of their cache key).
+    oversample: float = 0.6
+    # Decode the samples of different instructions in one batch. Faster for big requests, but CPU kernels round
+    # differently with the batch shape, so a vector could then depend on its batch-mates; off by default.
+    share_batches: bool = False
+
+
+@dataclass
+class Encoded:
+    vector: np.ndarray
+    demos: list[prompts.DemoText] = field(default_factory=list)
+    demos_parsed: int = 0
+    demos_resampled: int = 0
+    demos_fallback: int = 0
+
+    def to_bytes(self) -> bytes:
+        return json.dumps(
+            {
+                "vector": self.vector.tolist(),
+                "demos": [[d.initial, d.terminal, d.parsed] for d in self.demos],
+                "stats": [self.demos_parsed, self.demos_resampled, self.demos_fallback],
+            }
+        ).encode()
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> "Encoded":
+        data = json.loads(blob)
+        return cls(
+            np.asarray(data["vector"], dtype=np.float32),
+            [prompts.DemoText(*d) for d in data["demos"]],
+            *data["stats"],
+        )
+
+    def without_vector(self) -> "Encoded":
+        """Its demos and counts alone: what methods that imagine alike share."""
+        return dataclasses.replace(self, vector=np.zeros(0, dtype=np.float32))
+
+    def imagined(self) -> "Imagined":
+        return self.demos, (self.demos_parsed, self.demos_resampled, self.demos_fallback)
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    name: str  # the extractor: the model whose hidden states the vectors are
+    revision: str
+    backend: str
+    hidden_size: int
+    generator: str  # the model that imagines the demonstrations
+    generator_revision: str
+
+
+@dataclass
+class Timings:
+    cache_s: float = 0.0
+    generate_s: float = 0.0
+    extract_s: float = 0.0
+    project_s: float = 0.0
+
+
+class EncodingPipeline:
+    """One batch of instructions to vectors: imagine -> extract -> fuse -> project. Not thread-safe: the models
+    run on one thread (the encoder's model thread)."""
+
+    def __init__(
+        self,
+        extractor: LanguageModel,
+        generator: Generator | None = None,
+        *,
+        embedder_factory: Callable[[], TextEmbedder],
+        generation: GenerationConfig | None = None,
+        metrics: EncoderMetrics | None = None,
+    ) -> None:
+        self.extractor = extractor  # one forward pass: the hidden states that become the vector
+        self.generator = generator or extractor  # samples the imagined demonstrations (by default the same model)
+        self.generation = generation or GenerationConfig()
+        self.metrics = metrics or EncoderMetrics()
+        self._embedder_factory = embedder_factory
+        self._embedder: TextEmbedder | None = None
+
+    def warm_up(self) -> None:
+        """Run both stages once (nothing cached): the prompt head's KV cache and the kernels' first-call set-up
+        are then paid at start-up rather than by the first request."""
+        text = "Turn on the lights"
+        self._sample([text], [0], PAPER, max_new_tokens=2)
+        extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
+        self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends)
+
+    @functools.cached_property
+    def info(self) -> ModelInfo:
+        """What the routes may tell about the models (fixed for the pipeline's life)."""
+        e, g = self.extractor, self.generator
+        return ModelInfo(e.name, e.revision, e.backend, e.hidden_size, g.name, g.revision)
+
+    def sampling(self, imagination: Imagination) -> Sampling:
+        """A method's sampling with the service's overrides applied."""
+        return dataclasses.replace(SAMPLING_PRESETS[imagination.sampling], **dict(self.generation.sampling_overrides))
+
+    def key(self, text: str, options: EncodeOptions) -> str:
+        """The cache key of one instruction's result: everything that determines it."""
+        if options.method == "sentence":
+            return cache_key(text=text, method="sentence", embedder="all-MiniLM-L6-v2")
+        spec = METHODS[options.method]
+        return cache_key(
+            text=text,
+            method=options.method,
+            spec=dataclasses.asdict(spec),
+            model=[self.extractor.name, self.extractor.revision],
+            demos=self.demos_key(text, options.n, options.seed, spec.imagination) if spec.imagination else None,
+            k=options.k if spec.projection else None,
+            projection_seed=options.projection_seed if spec.projection else None,
+        )
+
+    def demos_key(self, text: str, n: int, seed: int, imagination: Imagination) -> str:
+        """Key of a text's imagined demos: methods that imagine alike share them."""
+        g = self.generation
+        return cache_key(
+            kind="demos",
+            text=text,
+            model=[self.generator.name, self.generator.revision, self.generator.sampler_id],
+            prompt=[prompts.PROMPT_VERSION, imagination.prompt, imagination.on_topic],
+            sampling=self.sampling(imagination).id,
+            n=n,
+            seed=seed,
+            generation=[g.max_new_tokens, g.max_state_tokens, g.samples_per_demo, g.oversample, g.share_batches],
+        )
+
+    def run(
+        self, texts: list[str], options: EncodeOptions, timings: Timings, known: dict[str, "Imagined"]
+    ) -> list[Encoded]:
+        """Vectors of `texts` through the stages; `known` holds demos already imagined (cached) for some of them.
+        Each stage's time is added to `timings` (fusion counts with the projection)."""
+        if options.method == "sentence":
+            with _timed(timings, "extract_s"):
+                vectors = self._sentence_embedder().embed(texts)
+            return [Encoded(v) for v in vectors]
+
+        spec = METHODS[options.method]
+        layer = layer_index(spec, self.extractor.num_layers)
+        imagined: list[Imagined] = [([], (0, 0, 0))] * len(texts)
+        if spec.imagination is not None:
+            with _timed(timings, "generate_s"):
+                new = [t for t in texts if t not in known]
+                fresh = self.imagine(new, options.n, options.seed, spec.imagination)
+                known = {**known, **dict(zip(new, fresh, strict=True))}
+                imagined = [known[t] for t in texts]
+        with _timed(timings, "extract_s"):
+            states = [self.extract(t, demos, spec, layer) for t, (demos, _) in zip(texts, imagined, strict=True)]
+        with _timed(timings, "project_s"):
+            theta = np.stack([fuse(per_demo, spec) for per_demo in states])
+            if spec.projection is not None:
+                theta = project(theta, options.k, options.projection_seed, spec.projection)
+        return [Encoded(v.astype(np.float32), demos, *stats) for v, (demos, stats) in zip(theta, imagined, strict=True)]
+
+    def extract(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
+        """The extractor's states of one instruction, one row per demo (without demos, the instruction's last
+        token: `llm`, `llm-rp`)."""
+        if spec.imagination is None:
+            return self.extractor.hidden_states_at(text, [len(text)], layer)
+        extraction = prompts.extraction_text(text, demos)
+        if spec.read == "arrow":
+            return self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends, layer)
+        # the mean state over each terminal state's tokens
+        ends = self.extractor.token_ends(extraction.text)
+        spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
+        spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
+        flat = sorted({e for span in spans for e in span})
+        states = dict(zip(flat, self.extractor.hidden_states_at(extraction.text, flat, layer), strict=True))
+        return np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
+
+    def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
+        """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,
+        fallback) counts. Sample j of a text is seeded from (seed, text, j) alone. Runs on the model thread."""
+        config = self.generation
+        limit = config.samples_per_demo * n
+        samples: list[list[tuple[int, str]]] = [[] for _ in texts]  # (sample index, completion), finished ones
+
+        def counts(i: int, completion: str) -> bool:
+            return _accept(completion, texts[i], imagination) is not None
+
+        parsed: list[list[tuple[int, prompts.DemoText]]] = [[] for _ in texts]
+        drawn = [0] * len(texts)
+        while True:
+            rows: list[tuple[int, int]] = []  # (text index, sample index)
+            for i in range(len(texts)):
+                missing = n - len(parsed[i])
+                if missing > 0 and drawn[i] < limit:
+                    count = min(missing + math.ceil(missing * config.oversample), limit - drawn[i])
+                    rows += [(i, j) for j in range(drawn[i], drawn[i] + count)]
+                    drawn[i] += count
+            if not rows:
+                break
+            instructions = dict.fromkeys(i for i, _ in rows)
+            groups = [rows] if config.share_batches else [[r for r in rows if r[0] == i] for i in instructions]
+            generations = []
+            for group in groups:
+                generations += self._sample(
+                    [texts[i] for i, _ in group],
+                    [_sample_seed(seed, texts[i], j) for i, j in group],
+                    imagination,
+                    max_new_tokens=config.max_new_tokens,
+                    abandon=lambda finished, group=group: _settled_rows(group, finished, parsed, n, counts),
+                )
+            rows = [r for group in groups for r in group]
+            self.metrics.demo_samples.inc(len(rows))
+            self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
+            # In the order samples finish: a text's demos are the first n that count.
+            finishing = sorted(zip(rows, generations, strict=True), key=lambda r: (r[0][0], r[1].n_tokens, r[0][1]))
+            for (i, j), generation in finishing:
+                if not generation.complete:  # settled: after this text's n-th counted sample finished
+                    continue
+                if len(parsed[i]) == n:  # finished after the n-th counted one (a backend that does not abandon)
+                    continue
+                samples[i].append((j, generation.text))
+                demo = _accept(generation.text, texts[i], imagination)
+                if demo is not None:
+                    parsed[i].append((j, demo))
+
+        results = []
+        for i in range(len(texts)):
+            chosen = parsed[i]
+            if len(chosen) == n:
+                considered = len(samples[i])  # the samples that finished, up to the n-th that counted
+            else:
+                considered = limit
+                used = {j for j, _ in chosen}
+                spare = [(j, prompts.fallback_demo(s)) for j, s in sorted(samples[i]) if j not in used]
+                chosen = chosen + spare[: n - len(chosen)]
+            n_parsed = sum(d.parsed for _, d in chosen)
+            self.metrics.parse_failures.inc(considered - n_parsed)
+            self.metrics.demo_fallbacks.inc(n - n_parsed)
+            results.append(([d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)))
+        return results
+
+    def _sample(
+        self,
+        texts: list[str],
+        seeds: list[int],
+        imagination: Imagination,
+        *,
+        max_new_tokens: int,
+        abandon: Callable | None = None,
+    ) -> list[Generation]:
+        """One demonstration sample per (instruction, seed), kept to the format by the guide."""
+        style = imagination.prompt
+        return self.generator.generate(
+            [prompts.generation_prompt(t, style) for t in texts],
+            seeds,
+            max_new_tokens=max_new_tokens,
+            sampling=self.sampling(imagination),
+            guide=prompts.DemoGuide(self.generation.max_state_tokens),
+            response_prefix=[prompts.response_prefix(t, style) for t in texts],
+            prompt_head=prompts.generation_head(style),
+            abandon=abandon,
+        )
+
+    def _sentence_embedder(self) -> TextEmbedder:
+        if self._embedder is None:
+            self._embedder = self._embedder_factory()
+        return self._embedder
+
+
+Imagined = tuple[list[prompts.DemoText], tuple[int, int, int]]  # demos, (parsed, resampled, fallback)
+
+
+def fuse(per_demo: np.ndarray, spec: MethodSpec) -> np.ndarray:
+    """One vector from the per-demo states: their mean (the paper), or the last demo's."""
+    return per_demo[-1] if spec.fusion == "last" else per_demo.mean(axis=0)
+
+
+@contextlib.contextmanager
+def _timed(timings: Timings, stage: str) -> Iterator[None]:
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        setattr(timings, stage, getattr(timings, stage) + time.perf_counter() - start)
+
+
+def _accept(completion: str, instruction: str, imagination: Imagination) -> prompts.DemoText | None:
+    """The demo a sample gives, or None when it does not count (unparsable, or off-topic when asked)."""
+    demo = prompts.parse_demo(completion)
+    if demo is not None and imagination.on_topic and not prompts.mentions_task(demo, instruction):
+        return None
+    return demo
+
+
+def _settled_rows(
+    rows: list[tuple[int, int]],
+    finished: list[str | None],
+    parsed: list[list],
+    n: int,
+    counts: Callable[[int, str], bool] = lambda i, completion: prompts.parse_demo(completion) is not None,
+) -> set[int]:
+    """Running rows no longer needed: a text's demos are the first n samples that count (`counts(text index,
+    completion)`) in the order they finish, so once n have, the text's running rows cannot change them."""
+    settled = set()
+    for i in dict.fromkeys(i for i, _ in rows):
+        positions = [k for k, (text, _) in enumerate(rows) if text == i]
+        have = len(parsed[i]) + sum(counts(i, finished[k]) for k in positions if finished[k] is not None)
+        if have >= n:
+            settled.update(k for k in positions if finished[k] is None)
+    return settled
+
+
+def _sample_seed(seed: int, text: str, index: int) -> int:
+    digest = hashlib.sha256(f"{seed}\x00{text}\x00{index}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") >> 1
