@@ -81,7 +81,7 @@ services:
       HF_TOKEN:
       HF_HUB_OFFLINE:
     volumes:
-      # Downloaded Hugging Face models and the assembled Gemma GGUF (both under ~/.cache).
+      # Downloaded Hugging Face models, the assembled Gemma GGUF and dequantised GGUF models (all under ~/.cache).
       - model-cache:/home/inclet/.cache
     ports:
       - "${INCLET_ENCODER_PUBLISH:-127.0.0.1:8000}:8000"

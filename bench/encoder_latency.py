@@ -7,7 +7,6 @@ Starts its own `inclet-encoder serve` (in-process cache, so every figure is this
 """
 
 import argparse
-import os
 import statistics
 import subprocess
 import sys
@@ -31,9 +30,13 @@ from inclet.encoder.core import prompts
 from inclet.encoder.settings import EncoderSettings
 lm = load_model({model!r}, converted_dir=Path(EncoderSettings().converted_model_dir).expanduser())
 tok = lm.tokenizer
-text = tok.apply_chat_template([{{"role": "user", "content": prompts.generation_prompt("Push the red ball")}}],
-                               tokenize=False, add_generation_prompt=True) + prompts.RESPONSE_PREFIX
-ids = tok(text, return_tensors="pt", add_special_tokens=False).input_ids.repeat(5, 1)
+prompt = prompts.generation_prompt("Push the red ball")
+if tok.chat_template:
+    text = tok.apply_chat_template([{{"role": "user", "content": prompt}}], tokenize=False, add_generation_prompt=True)
+    ids = tok(text + prompts.RESPONSE_PREFIX, return_tensors="pt", add_special_tokens=False).input_ids
+else:
+    ids = tok(prompt + "\\n" + prompts.RESPONSE_PREFIX, return_tensors="pt").input_ids
+ids = ids.repeat(5, 1)
 times = []
 with torch.inference_mode():
     for _ in range({repeats + 1}):
@@ -44,6 +47,16 @@ print(statistics.median(times[1:]))
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
+
+
+def code_commit() -> str:
+    """The commit of the encoder code this run imports (another checkout on PYTHONPATH gives a before figure)."""
+    import inclet.encoder
+
+    package = Path(inclet.encoder.__file__).parent
+    out = subprocess.run(["git", "-C", str(package), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    dirty = subprocess.run(["git", "-C", str(package), "diff", "--quiet", "HEAD", "--", "."], capture_output=True)
+    return out.stdout.strip() + ("+changes" if dirty.returncode else "") if out.returncode == 0 else "unknown"
 
 
 def start_encoder(model: str, extra_env: dict[str, str]) -> tuple[Service, float]:
@@ -81,7 +94,7 @@ def main() -> None:
 
     extra = dict(item.split("=", 1) for item in args.set)
     extra["INCLET_ENCODER_SHARE_BATCHES"] = str(args.share_batches).lower()
-    report(f"# {args.model}, {' '.join(args.set) or 'defaults'}, code from {os.environ.get('PYTHONPATH') or 'here'}")
+    report(f"# {args.model}, {' '.join(args.set) or 'defaults'}, encoder code at commit {code_commit()}")
     reference = None if args.skip_reference else plain_generate_s(args.model)
     if reference is not None:
         report(f"plain transformers generate, 5 x 64 tokens: {reference:.2f} s")

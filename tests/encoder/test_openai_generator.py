@@ -99,6 +99,13 @@ def test_a_generator_that_is_down_gives_503_with_the_reason_and_hits_still_answe
         assert httpx.post(encoder + "/encode", json={"instruction": INSTRUCTION, "method": "llm"}).status_code == 200
 
 
+class _StopAtLineEnd:
+    max_line_tokens = 8
+
+    def __call__(self, text: str, sampled: int) -> bool:
+        return True
+
+
 def test_transient_errors_are_retried_and_refusals_are_reported():
     calls = []
 
@@ -110,7 +117,7 @@ def test_transient_errors_are_retried_and_refusals_are_reported():
 
     generator = OpenAIGenerator("http://gpu-box/v1", "m", lambda p, r: p, transport=httpx.MockTransport(flaky))
     (row,) = generator.generate(
-        ["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=lambda t, s: True, response_prefix="State:"
+        ["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd(), response_prefix="State:"
     )
     assert row.text == "State: on\n" and len(calls) == 2
     assert calls[0]["seed"] == calls[1]["seed"] and calls[0]["stop"] == ["\n"] and calls[0]["prompt"] == "pState:"
@@ -119,7 +126,7 @@ def test_transient_errors_are_retried_and_refusals_are_reported():
         "http://gpu-box/v1", "m", lambda p, r: p, transport=httpx.MockTransport(lambda r: httpx.Response(404))
     )
     with pytest.raises(GeneratorUnavailable, match="answered 404"):
-        refusing.generate(["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=lambda t, s: True)
+        refusing.generate(["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd())
 
 
 def test_openai_settings_need_a_url_and_a_model():

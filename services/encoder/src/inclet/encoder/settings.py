@@ -116,7 +116,7 @@ class EncoderSettings(ServiceSettings):
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )
     oversample: float = Field(
-        0.6,
+        1.0,
         ge=0,
         le=4,
         description="Extra samples drawn up front per missing demo: the first n to finish are the demos, so more "

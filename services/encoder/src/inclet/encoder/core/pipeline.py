@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import logging
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -17,12 +18,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from inclet.encoder.backends.base import Generation, Generator, LanguageModel, Sampling, TextEmbedder
+from inclet.encoder.backends.base import (
+    Generation,
+    Generator,
+    GeneratorUnavailable,
+    LanguageModel,
+    Sampling,
+    TextEmbedder,
+)
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import cache_key
 from inclet.encoder.core.methods import METHODS, PAPER, SAMPLING_PRESETS, Imagination, MethodSpec, layer_index
 from inclet.encoder.core.metrics import EncoderMetrics
 from inclet.encoder.core.projection import project
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -46,7 +56,7 @@ class GenerationConfig:
     # Extra samples drawn up front per missing demo. A text's demos are the first n samples that count in the
     # order they finish (fewest decoded tokens, then sample index), so extra samples let the n shortest win
     # instead of waiting for the longest of n: part of the demos' definition (and of their cache key).
-    oversample: float = 0.6
+    oversample: float = 1.0
     # Decode the samples of different instructions in one batch. Faster for big requests, but CPU kernels round
     # differently with the batch shape, so a vector could then depend on its batch-mates; off by default.
     share_batches: bool = False
@@ -126,9 +136,13 @@ class EncodingPipeline:
 
     def warm_up(self) -> None:
         """Run both stages once (nothing cached): the prompt head's KV cache and the kernels' first-call set-up
-        are then paid at start-up rather than by the first request."""
+        are then paid at start-up rather than by the first request. A generator server that does not answer
+        yet is logged, not fatal: requests that need it get 503 until it does."""
         text = "Turn on the lights"
-        self._sample([text], [0], PAPER, max_new_tokens=2)
+        try:
+            self._sample([text], [0], PAPER, max_new_tokens=2)
+        except GeneratorUnavailable as exc:
+            log.warning("warm-up without the generator: %s", exc)
         extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
         self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends)
 
