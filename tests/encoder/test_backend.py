@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from inclet.encoder.backends import hf
 from inclet.encoder.backends.base import Sampling, TokenBoundaryError
 from inclet.encoder.backends.hf import _token_ending_at
 
@@ -65,9 +66,11 @@ def test_the_guide_is_told_the_tokens_sampled_since_it_last_wrote(tiny_lm):
         assert g.n_tokens == 3 + 3 + 2  # sampled, written (a byte a token), sampled
 
 
-def test_rows_written_to_at_different_times_do_not_disturb_each_other(tiny_lm):
-    """Written text goes in with the row's next token in one forward, the other rows left-padded: each row still
-    comes out as it does alone (positions and masks right however the writes interleave)."""
+@pytest.mark.parametrize("wide_rows", [16, 0], ids=["written-at-once", "written-a-token-a-step"])
+def test_rows_written_to_at_different_times_do_not_disturb_each_other(tiny_lm, monkeypatch, wide_rows):
+    """Written text goes in with the row's next token in one forward (few rows), the other rows left-padded, or a
+    token a step (many rows): each row still comes out as it does alone, however the writes interleave."""
+    monkeypatch.setattr(hf, "WIDE_WRITE_ROWS", wide_rows)
 
     def write_then_stop(text: str, sampled: int) -> bool | str:
         if "XYZW" in text:

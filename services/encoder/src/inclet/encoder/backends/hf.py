@@ -7,6 +7,7 @@ prompt prefix that all rows share (chat header and the template up to the instru
 
 import copy
 import logging
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
@@ -18,6 +19,9 @@ from inclet.encoder.backends.base import Generation, Guide, Sampling, TokenBound
 from inclet.encoder.backends.sources import LoadedModel
 
 log = logging.getLogger(__name__)
+
+# Most rows in a batch for which written text goes in with one forward (see `_generate_rows`).
+WIDE_WRITE_ROWS = 16
 
 
 class TransformersLM:
@@ -164,32 +168,42 @@ class TransformersLM:
 
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         tokens: list[list[int]] = [[] for _ in range(rows)]
-        written: list[list[int]] = [[] for _ in range(rows)]  # guide's text, fed with the row's next token
+        forced: list[deque[int]] = [deque() for _ in range(rows)]  # written tokens still to feed, one a step
         sampled = [0] * rows  # tokens sampled since the guide last wrote text (the current state's length)
         texts = [""] * rows
         abandoned: set[int] = set()
         ended: set[int] = set()  # rows that sampled an end of sequence (a decoded token, not in the text)
         active = list(range(rows))  # original row ids still generating, in batch order
         while active:
+            # A few rows: decoding is memory-bound, so text the guide writes goes in at once, with the row's next
+            # token. Many rows: a wide step would cost as many forwards as it saves; one token a step.
+            wide = len(active) <= WIDE_WRITE_ROWS
+            feed: dict[int, list[int]] = {}
             # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
             probs = next_token_probs(logits.float().cpu(), [tokens[r] for r in active], sampling)
-            drawn = draw_tokens(probs, [generators[r] for r in active])
+            drawn = draw_tokens(probs, [None if forced[r] else generators[r] for r in active])
             keep = []
-            for i, (r, tok) in enumerate(zip(active, drawn, strict=True)):
+            for i, r in enumerate(active):
+                was_written = bool(forced[r])
+                tok = forced[r].popleft() if was_written else drawn[i]
                 if tok in self._eos_ids:
                     ended.add(r)
                 else:
                     tokens[r].append(tok)
-                    sampled[r] += 1
+                    feed[r] = [tok]
+                    sampled[r] += not was_written
                     texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                    decision = guide(r, texts[r], sampled[r])
-                    while isinstance(decision, str) and decision:  # written at once, then the guide asks again
+                    decision = False if forced[r] else guide(r, texts[r], sampled[r])
+                    while isinstance(decision, str) and decision:
                         ids = self.tokenizer(decision, add_special_tokens=False).input_ids
-                        tokens[r] += ids
-                        written[r] += ids
                         sampled[r] = 0
+                        if not wide:
+                            forced[r].extend(ids)
+                            break
+                        tokens[r] += ids
+                        feed[r] += ids
                         texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                        decision = guide(r, texts[r], 0)
+                        decision = guide(r, texts[r], 0)  # then the guide asks again, as after any write
                     if decision is not True and len(tokens[r]) < max_new_tokens:
                         keep.append(i)
                         continue
@@ -203,17 +217,14 @@ class TransformersLM:
                 attention_mask = attention_mask[select]
                 positions = positions[select]
                 active = [active[i] for i in keep]
-            # Each row's new token and, right after it, any text the guide wrote: one forward for all of it
-            # (left-padded, so that every row's last position is its real last token).
-            feed = [[tokens[r][-1 - len(written[r])], *written[r]] for r in active]
-            for r in active:
-                written[r] = []
-            width = max(len(f) for f in feed)
-            step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed])
+            # Left-padded, so that every row's last position is its real last token.
+            feed_rows = [feed[r] for r in active]
+            width = max(len(f) for f in feed_rows)
+            step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed_rows])
             step_positions = positions.unsqueeze(1) + step_mask.cumsum(1)
             attention_mask = torch.cat([attention_mask, step_mask], 1)
             out = self.sampler(
-                input_ids=self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed]),
+                input_ids=self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed_rows]),
                 attention_mask=attention_mask,
                 position_ids=step_positions,
                 cache=cache,
