@@ -25,18 +25,13 @@ def plain_generate_s(model: str, repeats: int = 3) -> float:
     code = f"""
 import statistics, time, torch
 from pathlib import Path
+from inclet.encoder.backends.hf import TransformersLM
 from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
 from inclet.encoder.settings import EncoderSettings
-lm = load_model({model!r}, converted_dir=Path(EncoderSettings().converted_model_dir).expanduser())
-tok = lm.tokenizer
-prompt = prompts.generation_prompt("Push the red ball")
-if tok.chat_template:
-    text = tok.apply_chat_template([{{"role": "user", "content": prompt}}], tokenize=False, add_generation_prompt=True)
-    ids = tok(text + prompts.RESPONSE_PREFIX, return_tensors="pt", add_special_tokens=False).input_ids
-else:
-    ids = tok(prompt + "\\n" + prompts.RESPONSE_PREFIX, return_tensors="pt").input_ids
-ids = ids.repeat(5, 1)
+lm = TransformersLM(load_model({model!r}, converted_dir=Path(EncoderSettings().converted_model_dir).expanduser()))
+text = lm.render_prompt(prompts.generation_prompt("Push the red ball"), prompts.RESPONSE_PREFIX)
+ids = lm.tokenizer(text, return_tensors="pt", add_special_tokens=not lm.tokenizer.chat_template).input_ids.repeat(5, 1)
 times = []
 with torch.inference_mode():
     for _ in range({repeats + 1}):

@@ -14,7 +14,7 @@ from inclet.encoder.backends.openai_api import OpenAIGenerator
 from inclet.encoder.backends.sources import SMOLLM2_FILE
 from inclet.encoder.core import prompts
 from inclet.encoder.settings import EncoderSettings
-from tests.conftest import free_port, running_service, service_process
+from tests.conftest import BIN, free_port, running_service, service_process
 
 INSTRUCTION = "Push the red ball behind the blue ball"
 # transformers serve samples greedily with the GGUF's generation config unless told otherwise.
@@ -133,7 +133,7 @@ def test_openai_settings_need_a_url_and_a_model():
     with pytest.raises(ValueError, match="GENERATOR_URL"):
         EncoderSettings(generator_backend="openai", generator_model="m")
     result = subprocess.run(
-        [str(Path(__import__("sys").executable).parent / "inclet-encoder"), "serve"],
+        [str(BIN / "inclet-encoder"), "serve"],
         env={"INCLET_ENCODER_GENERATOR_BACKEND": "openai", "PATH": "/usr/bin:/bin"},
         capture_output=True,
         text=True,
