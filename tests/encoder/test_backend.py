@@ -5,9 +5,16 @@ import pytest
 
 from inclet.encoder.backends import hf
 from inclet.encoder.backends.base import Sampling, TokenBoundaryError
-from inclet.encoder.backends.hf import _token_ending_at
+from inclet.encoder.backends.hf import TransformersLM, _token_ending_at
+from inclet.encoder.backends.sources import load_model
 
 PROMPTS = ["Push the red ball behind the blue ball", "Please turn on the lights", "Open the sliding cabinet door"]
+
+
+@pytest.fixture(scope="module", params=["llama", "transformers"])
+def tiny_lm(request) -> TransformersLM:
+    """Every sampling property holds for both decoders."""
+    return TransformersLM(load_model("tiny-random"), decoder=request.param)
 
 
 def _generate(lm, prompts, seeds, **kw):
@@ -113,15 +120,13 @@ def test_token_boundary_is_checked():
 
 
 def test_the_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
-    from inclet.encoder.backends.hf import TransformersLM
-    from inclet.encoder.backends.sources import load_model
     from inclet.encoder.core import prompts
 
     def sample(lm, instruction):
         kw = dict(prompt_head=prompts.generation_head("a3"), response_prefix=prompts.RESPONSE_PREFIX)
         return _generate(lm, [prompts.generation_prompt(instruction)] * 2, [4, 5], **kw)
 
-    fresh = TransformersLM(load_model("tiny-random"))
+    fresh = TransformersLM(load_model("tiny-random"), decoder=tiny_lm.decoder)
     expected = sample(fresh, PROMPTS[0])
     head = fresh._prefix
     sample(fresh, PROMPTS[1])

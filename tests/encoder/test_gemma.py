@@ -12,6 +12,7 @@ def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
     monkeypatch.setenv("INCLET_ENCODER_MODEL", "gemma3-270m")
     lm = load_language_model(EncoderSettings())
     assert lm.name == "gemma-3-270m" and lm.hidden_size == 640
+    assert lm.decoder == "transformers"  # not a Llama: `auto` samples with transformers' own forward
     (generation,) = lm.generate(
         [prompts.generation_prompt("Please turn on the lights")],
         [3],

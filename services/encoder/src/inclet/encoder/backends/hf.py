@@ -9,16 +9,22 @@ import copy
 import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
+from typing import Literal
 
 import numpy as np
 import torch
 from transformers import PreTrainedModel
 from transformers.cache_utils import DynamicCache
 
+from inclet.encoder.backends import llama_decoder
 from inclet.encoder.backends.base import Generation, Guide, Sampling, TokenBoundaryError
 from inclet.encoder.backends.sources import LoadedModel
 
 log = logging.getLogger(__name__)
+
+# Which forward samples: `llama` (this project's own decoder, Llama architectures only), `transformers` (any
+# model), `auto` (the first that supports the model).
+Decoder = Literal["auto", "llama", "transformers"]
 
 # Most rows in a batch for which written text goes in with one forward (see `_generate_rows`).
 WIDE_WRITE_ROWS = 16
@@ -30,16 +36,27 @@ class TransformersLM:
     backend = "transformers"
 
     def __init__(
-        self, loaded: LoadedModel, *, max_batch_rows: int = 64, generation_dtype: torch.dtype | None = None
+        self,
+        loaded: LoadedModel,
+        *,
+        max_batch_rows: int = 64,
+        generation_dtype: torch.dtype | None = None,
+        decoder: Decoder = "auto",
     ) -> None:
         self.model: PreTrainedModel = loaded.model.eval()
+        self.device = self.model.device
         # Decoding is memory-bound, so sampling can run on a lower-precision copy; hidden states for the
         # vectors always come from the model as loaded.
-        self.device = self.model.device
-        self.sampler: PreTrainedModel = self.model
-        if generation_dtype is not None and generation_dtype != self.model.dtype:
-            self.sampler = copy.deepcopy(self.model).to(generation_dtype).eval()
-        self.sampler_id = str(self.sampler.dtype).removeprefix("torch.")
+        dtype = generation_dtype or self.model.dtype
+        if decoder == "llama" or (decoder == "auto" and llama_decoder.supports(self.model)):
+            self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder = llama_decoder.LlamaDecoder(self.model, dtype)
+            decoded_by = f"-{llama_decoder.VERSION}"
+        else:
+            self.sampler = self.model if dtype == self.model.dtype else copy.deepcopy(self.model).to(dtype).eval()
+            decoded_by = ""
+        self.decoder = "llama" if decoded_by else "transformers"
+        # Part of the demos' cache key: each decoder rounds its own way.
+        self.sampler_id = str(dtype).removeprefix("torch.") + decoded_by
         self.tokenizer = loaded.tokenizer
         self.name = loaded.name
         self.revision = loaded.revision

@@ -23,7 +23,10 @@ def load_language_model(settings: EncoderSettings, model: str | None = None) -> 
             converted_dir=Path(settings.converted_model_dir).expanduser(),
         )
         return TransformersLM(
-            loaded, max_batch_rows=settings.batch_rows, generation_dtype=getattr(torch, settings.generation_dtype)
+            loaded,
+            max_batch_rows=settings.batch_rows,
+            generation_dtype=getattr(torch, settings.generation_dtype),
+            decoder=settings.decoder,
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
 

@@ -1,0 +1,176 @@
+"""A lean decoder for Llama-architecture models (SmolLM2 and the like), used to sample demonstrations.
+
+transformers' forward costs about as much again as its matrix products for a small model on a CPU: a decode step
+of SmolLM2-135M for one row takes ~52 ms there, of which the linear layers are ~26 ms. The rest is per-step
+bookkeeping: the KV cache is re-concatenated every step, a 4-D mask is rebuilt, every module is a Python call.
+This forward keeps the KV cache in preallocated tensors written in place, fuses the q/k/v and gate/up
+projections into one matrix each, and calls the attention kernel directly. It computes what the model computes
+(the equivalence is tested against transformers), with different rounding: a decoder is part of the demos'
+cache key.
+
+Hidden states for the vectors never come from here; the extractor is always the transformers model.
+"""
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from transformers import PreTrainedModel
+from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
+
+VERSION = "llama-decoder-v1"  # names its rounding in the demos' cache key; bump when that changes
+
+# Extra positions allocated whenever the cache must grow, so that it grows rarely.
+_GROWTH = 64
+
+
+def supports(model: PreTrainedModel) -> bool:
+    """Whether `model` is a Llama whose every part this decoder implements."""
+    config = model.config
+    return (
+        config.model_type == "llama"
+        and config.hidden_act == "silu"
+        and not getattr(config, "attention_bias", False)
+        and not getattr(config, "mlp_bias", False)
+    )
+
+
+class KVCache:
+    """Keys and values of every layer, [rows, kv heads, capacity, head dim], the first `length` positions used."""
+
+    def __init__(self, keys: list[torch.Tensor], values: list[torch.Tensor], length: int) -> None:
+        self.keys, self.values, self.length = keys, values, length
+
+    def reserve(self, extra: int) -> None:
+        """Room for `extra` more positions."""
+        capacity = self.keys[0].shape[2]
+        if self.length + extra <= capacity:
+            return
+        grow = self.length + extra + _GROWTH - capacity
+
+        def grown(t: torch.Tensor) -> torch.Tensor:
+            return torch.cat([t, t.new_zeros(t.shape[0], t.shape[1], grow, t.shape[3])], 2)
+
+        self.keys = [grown(t) for t in self.keys]
+        self.values = [grown(t) for t in self.values]
+
+    def batch_select_indices(self, index: torch.Tensor) -> None:
+        self.keys = [t[index] for t in self.keys]
+        self.values = [t[index] for t in self.values]
+
+    def batch_repeat_interleave(self, repeats: int) -> None:
+        self.keys = [t.repeat_interleave(repeats, 0) for t in self.keys]
+        self.values = [t.repeat_interleave(repeats, 0) for t in self.values]
+
+    def __deepcopy__(self, memo: dict) -> "KVCache":
+        return KVCache([t.clone() for t in self.keys], [t.clone() for t in self.values], self.length)
+
+
+@dataclass(frozen=True)
+class _Layer:
+    input_norm: torch.Tensor
+    qkv: torch.Tensor  # q, k and v projections stacked: one matrix product
+    out: torch.Tensor
+    post_norm: torch.Tensor
+    gate_up: torch.Tensor  # gate and up projections stacked
+    down: torch.Tensor
+
+
+@dataclass
+class DecoderOutput:
+    logits: torch.Tensor  # [rows, 1, vocab]: at each row's last position
+    cache: KVCache
+
+
+class LlamaDecoder:
+    """Forward of a Llama causal LM in `dtype`, called like the transformers model by the sampling loop:
+    `decoder(input_ids=, attention_mask=, position_ids=, cache=)` gives the last position's logits and the cache."""
+
+    def __init__(self, model: PreTrainedModel, dtype: torch.dtype) -> None:
+        if not supports(model):
+            raise ValueError(
+                f"{model.config.model_type} model: not a Llama this decoder implements (use the transformers decoder)"
+            )
+        config = model.config
+        self.dtype = dtype
+        self.heads = config.num_attention_heads
+        self.kv_heads = config.num_key_value_heads
+        self.head_dim = getattr(config, "head_dim", None) or config.hidden_size // self.heads
+        self.eps = config.rms_norm_eps
+        base = model.model
+
+        def cast(t: torch.Tensor) -> torch.Tensor:
+            return t.detach().to(dtype).contiguous()
+
+        self.embed = cast(base.embed_tokens.weight)
+        self.rotary = base.rotary_emb  # HF's own: every RoPE variant (scaling types) as the model defines it
+        self.layers = [
+            _Layer(
+                cast(layer.input_layernorm.weight),
+                cast(torch.cat([attn.q_proj.weight, attn.k_proj.weight, attn.v_proj.weight])),
+                cast(attn.o_proj.weight),
+                cast(layer.post_attention_layernorm.weight),
+                cast(torch.cat([layer.mlp.gate_proj.weight, layer.mlp.up_proj.weight])),
+                cast(layer.mlp.down_proj.weight),
+            )
+            for layer, attn in ((layer, layer.self_attn) for layer in base.layers)
+        ]
+        self.norm = cast(base.norm.weight)
+        self.lm_head = self.embed if model.lm_head.weight is base.embed_tokens.weight else cast(model.lm_head.weight)
+
+    def _rms_norm(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        # As transformers does it: the statistics in float32, the scale in the model's dtype.
+        x32 = x.float()
+        return weight * (x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)).to(x.dtype)
+
+    def empty_cache(self, rows: int, capacity: int) -> KVCache:
+        shape = (rows, self.kv_heads, capacity, self.head_dim)
+        return KVCache(
+            [self.embed.new_zeros(shape) for _ in self.layers], [self.embed.new_zeros(shape) for _ in self.layers], 0
+        )
+
+    @torch.inference_mode()
+    def __call__(
+        self,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor | None = None,
+        position_ids: torch.Tensor | None = None,
+        cache: KVCache | None = None,
+        **_: object,  # use_cache, logits_to_keep: always on, always the last position
+    ) -> DecoderOutput:
+        rows, width = input_ids.shape
+        cache = cache if cache is not None else self.empty_cache(rows, width + _GROWTH)
+        start, end = cache.length, cache.length + width
+        if attention_mask is None:
+            attention_mask = input_ids.new_ones(rows, end)
+        device = input_ids.device
+        if position_ids is None:
+            position_ids = torch.arange(start, end, device=device).expand(rows, width)
+        cache.reserve(width)
+
+        # Each query sees the unpadded keys up to its own position, and always itself: a pad query would
+        # otherwise see nothing at all, and its NaNs would reach the cache.
+        query_at = torch.arange(start, end, device=device).unsqueeze(1)
+        key_at = torch.arange(end, device=device).unsqueeze(0)
+        mask = (attention_mask.bool()[:, None, None, :] & (key_at <= query_at)) | (key_at == query_at)
+
+        hidden = F.embedding(input_ids, self.embed)
+        cos, sin = self.rotary(hidden, position_ids)
+        q_size, kv_size = self.heads * self.head_dim, self.kv_heads * self.head_dim
+        for i, layer in enumerate(self.layers):
+            qkv = F.linear(self._rms_norm(hidden, layer.input_norm), layer.qkv)
+            q, k, v = qkv.split([q_size, kv_size, kv_size], -1)
+            q = q.view(rows, width, self.heads, self.head_dim).transpose(1, 2)
+            k = k.view(rows, width, self.kv_heads, self.head_dim).transpose(1, 2)
+            q, k = apply_rotary_pos_emb(q, k, cos, sin)
+            cache.keys[i][:, :, start:end] = k
+            cache.values[i][:, :, start:end] = v.view(rows, width, self.kv_heads, self.head_dim).transpose(1, 2)
+            attended = F.scaled_dot_product_attention(
+                q, cache.keys[i][:, :, :end], cache.values[i][:, :, :end], attn_mask=mask, enable_gqa=True
+            )
+            hidden = hidden + F.linear(attended.transpose(1, 2).reshape(rows, width, q_size), layer.out)
+            gate, up = F.linear(self._rms_norm(hidden, layer.post_norm), layer.gate_up).chunk(2, -1)
+            hidden = hidden + F.linear(F.silu(gate) * up, layer.down)
+        cache.length = end
+        last = self._rms_norm(hidden[:, -1:], self.norm)
+        return DecoderOutput(F.linear(last, self.lm_head), cache)

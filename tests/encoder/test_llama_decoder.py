@@ -1,0 +1,77 @@
+"""The lean Llama decoder computes what transformers computes: same logits over padded batches, cache growth,
+row selection and the shared-prefix copy; it is chosen for Llamas only."""
+
+import copy
+
+import pytest
+import torch
+
+from inclet.encoder.backends import llama_decoder
+from inclet.encoder.backends.hf import TransformersLM
+from inclet.encoder.backends.llama_decoder import LlamaDecoder
+from inclet.encoder.backends.sources import load_model
+
+
+@pytest.fixture(scope="module", params=["tiny-random", "smollm2"])
+def llama(request) -> torch.nn.Module:
+    return load_model(request.param).model.eval()
+
+
+def _steps(forward, ids: torch.Tensor, mask: torch.Tensor, tokens: list[torch.Tensor], cache=None) -> list:
+    """Logits after a left-padded prefill, then after each of `tokens` ([rows, width] each, fed with full masks)."""
+    positions = (mask.cumsum(1) - 1).clamp(min=0)
+    out = forward(input_ids=ids, attention_mask=mask, position_ids=positions, cache=cache, use_cache=True)
+    logits, cache, last = [out.logits[:, -1]], out.cache, positions[:, -1:]
+    for step in tokens:
+        mask = torch.cat([mask, torch.ones_like(step)], 1)
+        positions = last + torch.arange(1, step.shape[1] + 1)
+        out = forward(input_ids=step, attention_mask=mask, position_ids=positions, cache=cache, use_cache=True)
+        logits.append(out.logits[:, -1])
+        cache, last = out.cache, positions[:, -1:]
+    return logits
+
+
+@torch.inference_mode()
+def test_float32_logits_match_transformers_over_padded_rows(llama):
+    generator = torch.Generator().manual_seed(0)
+    ids = torch.randint(3, 200, (3, 12), generator=generator)
+    mask = torch.ones_like(ids)
+    mask[1, :4] = 0  # left padding of different lengths
+    mask[2, :7] = 0
+    # single tokens, then a two-token step (text the guide writes goes in at once), past the first allocation
+    tokens = [torch.randint(3, 200, (3, 1), generator=generator) for _ in range(70)]
+    tokens.insert(2, torch.randint(3, 200, (3, 2), generator=generator))
+    ours = _steps(LlamaDecoder(llama, torch.float32), ids, mask, tokens)
+    theirs = _steps(llama, ids, mask, tokens)
+    for a, b in zip(ours, theirs, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+@torch.inference_mode()
+def test_selected_repeated_and_copied_caches_continue_as_fresh_rows(llama):
+    decoder = LlamaDecoder(llama, torch.float32)
+    ids = torch.randint(3, 200, (2, 9), generator=torch.Generator().manual_seed(1))
+    out = decoder(input_ids=ids)
+    prefix = copy.deepcopy(out.cache)
+    out.cache.batch_repeat_interleave(2)  # rows 0, 0, 1, 1
+    out.cache.batch_select_indices(torch.tensor([2, 1]))  # rows 1, 0
+    nxt = torch.tensor([[5], [6]])
+    mask = torch.ones(2, 10, dtype=torch.long)
+    positions = torch.full((2, 1), 9)
+    moved = decoder(input_ids=nxt, attention_mask=mask, position_ids=positions, cache=out.cache).logits
+    direct = decoder(input_ids=nxt.flip(0), attention_mask=mask, position_ids=positions, cache=prefix).logits
+    torch.testing.assert_close(moved, direct.flip(0), rtol=1e-5, atol=1e-5)
+    assert prefix.length == 10 and out.cache.length == 10
+
+
+def test_auto_takes_the_llama_decoder_for_llamas_only():
+    loaded = load_model("tiny-random")
+    assert TransformersLM(loaded).decoder == "llama"
+    assert TransformersLM(loaded, decoder="transformers").decoder == "transformers"
+    # the decoder's rounding is part of the demos' cache key
+    assert TransformersLM(loaded).sampler_id != TransformersLM(loaded, decoder="transformers").sampler_id
+    loaded.model.config.hidden_act = "gelu"  # a part the decoder does not implement
+    assert not llama_decoder.supports(loaded.model)
+    assert TransformersLM(loaded).decoder == "transformers"
+    with pytest.raises(ValueError, match="not a Llama this decoder implements"):
+        TransformersLM(loaded, decoder="llama")
