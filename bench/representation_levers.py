@@ -40,9 +40,7 @@ PROJECTIONS = [("gaussian", K), ("uniform", K), ("gaussian", 64), (None, 0)]
 
 def _config(**sampling: float) -> GenerationConfig:
     # 48 new tokens, as the main job encodes; whole sets decoded together for speed.
-    return GenerationConfig(
-        max_new_tokens=48, share_batches=True, oversample=0.0, sampling_overrides=tuple(sampling.items())
-    )
+    return GenerationConfig(max_new_tokens=48, oversample=0.0, sampling_overrides=tuple(sampling.items()))
 
 
 # name -> (generator model, its sampling dtype, how demos are imagined, generation settings)
@@ -90,7 +88,9 @@ class Models:
         if (name, dtype) not in self._lms:
             if name not in self._loaded:
                 self._loaded[name] = load_model(name, dtype=torch.float32, device="cpu")
-            self._lms[name, dtype] = TransformersLM(self._loaded[name], generation_dtype=getattr(torch, dtype))
+            self._lms[name, dtype] = TransformersLM(
+                self._loaded[name], generation_dtype=getattr(torch, dtype), share_batches=True
+            )
         return self._lms[name, dtype]
 
 

@@ -20,6 +20,7 @@ def test_health_ready_info(tiny_encoder_url):
     assert httpx.get(tiny_encoder_url + "/healthz").json() == {"status": "ok"}
     ready = httpx.get(tiny_encoder_url + "/readyz").json()
     assert ready["ready"] and ready["model_loaded"] and ready["cache"] == "redis" and ready["cache_status"] == "ok"
+    assert ready["generator_status"] == "ok" and ready["detail"] is None
     info = httpx.get(tiny_encoder_url + "/info").json()
     assert info["model"] == "tiny-random-llama" and info["hidden_size"] == 64 and info["k"] == 16
     assert info["prompt_version"] and "inclet-norp" in info["methods"] and info["max_batch"] == 64

@@ -75,3 +75,48 @@ def test_auto_takes_the_llama_decoder_for_llamas_only():
     assert TransformersLM(loaded).decoder == "transformers"
     with pytest.raises(ValueError, match="not a Llama this decoder implements"):
         TransformersLM(loaded, decoder="llama")
+
+
+@pytest.fixture(scope="module")
+def smollm2_lm() -> TransformersLM:
+    return TransformersLM(load_model("smollm2"), generation_dtype=torch.bfloat16)  # the service's default
+
+
+@pytest.mark.parametrize("wide_rows", [16, 2], ids=["written-at-once", "both-ways"])
+def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch, wide_rows):
+    """The decoder shares its matrix products between instructions' batches, yet each batch gets the bits it gets
+    alone: a vector never depends on what else was being encoded."""
+    from inclet.encoder.backends import hf
+    from inclet.encoder.backends.base import Sampling
+    from inclet.encoder.core import prompts
+
+    monkeypatch.setattr(hf, "WIDE_WRITE_ROWS", wide_rows)  # 2: rows go from a token a step to written at once
+    assert smollm2_lm._merges  # this machine's bfloat16 kernels: a row has the same bits in any block of <= 32
+
+    def generate(instructions: list[str], per: int = 4) -> list:
+        return smollm2_lm.generate(
+            [prompts.generation_prompt(t) for t in instructions for _ in range(per)],
+            [hash((t, j)) % 10_000 for t in instructions for j in range(per)],
+            max_new_tokens=40,
+            sampling=Sampling(),
+            guide=prompts.DemoGuide(),
+            response_prefix=[prompts.response_prefix(t) for t in instructions for _ in range(per)],
+            prompt_head=prompts.generation_head(),
+        )
+
+    instructions = ["Push the red ball behind the blue ball", "Turn on the lights", "Open the microwave door"]
+    together = generate(instructions)
+    alone = [g for text in instructions for g in generate([text])]
+    assert [(g.text, g.n_tokens) for g in together] == [(g.text, g.n_tokens) for g in alone]
+    assert all(g.text.count("Terminal state:") == 1 for g in together)
+
+
+def test_transformers_decoder_shares_batches_only_when_allowed():
+    loaded = load_model("tiny-random")
+    prompts = [[1, 2, 3], [1, 2, 3], [1, 2, 4]]
+    assert TransformersLM(loaded, decoder="transformers")._groups(prompts) == [[0, 1], [2]]
+    shared = TransformersLM(loaded, decoder="transformers", share_batches=True)
+    assert shared._groups(prompts) == [[0, 1, 2]] and shared.sampler_id.endswith("-shared")
+    merging = TransformersLM(loaded, decoder="llama", share_batches=True, generation_dtype=torch.bfloat16)
+    assert merging._merges  # it shares anyway, bit-exactly
+    assert not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]

@@ -53,6 +53,7 @@ def test_a_server_imagines_the_demos_and_the_same_request_gives_the_same_vector(
         with running_service("inclet-encoder", _encoder_env(url, model)) as encoder:
             info = httpx.get(encoder + "/info").json()
             assert info["generator"] == model and info["model"] == "SmolLM2-135M-Instruct"
+            assert httpx.get(encoder + "/readyz").json()["generator_status"] == "ok"
             response = httpx.post(encoder + "/encode", json=body, timeout=600)
             assert response.status_code == 200, response.text
             (result,) = response.json()["results"]
@@ -95,6 +96,9 @@ def test_a_generator_that_is_down_gives_503_with_the_reason_and_hits_still_answe
         assert response.status_code == 503
         assert f"the generator at http://127.0.0.1:{port}/v1 did not answer" in response.json()["detail"]
         assert response.headers["Retry-After"]
+        ready = httpx.get(encoder + "/readyz").json()
+        assert ready["ready"] and ready["generator_status"] == "down"
+        assert f"generator server http://127.0.0.1:{port}/v1 unreachable" in ready["detail"]
         # What needs no generator still works.
         assert httpx.post(encoder + "/encode", json={"instruction": INSTRUCTION, "method": "llm"}).status_code == 200
 

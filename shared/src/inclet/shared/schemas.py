@@ -183,7 +183,12 @@ class ReadyResponse(BaseModel):
     cache_status: Literal["ok", "degraded"] = Field(
         description="`degraded`: Redis is configured but unreachable; requests are served uncached."
     )
-    detail: str | None = Field(None, description="Why the cache is degraded, when it is.")
+    generator_status: Literal["ok", "down"] = Field(
+        "ok",
+        description="`down`: the server that imagines demonstrations does not answer; requests that need new "
+        "demonstrations get 503, cached vectors and the methods that imagine nothing are still served.",
+    )
+    detail: str | None = Field(None, description="Why the cache is degraded or the generator down, when either is.")
 
 
 class ErrorResponse(BaseModel):

@@ -58,7 +58,6 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             sampling_overrides=settings.sampling_overrides(),
             samples_per_demo=settings.samples_per_demo,
             oversample=settings.oversample,
-            share_batches=settings.share_batches,
         )
         pipeline = EncodingPipeline(
             extractor, generator, embedder_factory=load_sentence_embedder, generation=generation

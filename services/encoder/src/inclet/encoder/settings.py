@@ -130,8 +130,9 @@ class EncoderSettings(ServiceSettings):
     )
     share_batches: bool = Field(
         False,
-        description="Decode different instructions' samples together: faster batches, but a vector may then "
-        "depend (slightly) on its batch-mates.",
+        description="transformers decoder: decode different instructions' samples in one batch, faster but a "
+        "vector may then depend (slightly) on its batch-mates. The llama decoder always shares its matrix "
+        "products between instructions, bit-exactly (checked at start), so this changes nothing there.",
     )
     batch_rows: int = Field(64, ge=1, le=1024, description="Most sequences decoded together.")
     host: str = Field("127.0.0.1", description="Bind address of `inclet-encoder serve`.")

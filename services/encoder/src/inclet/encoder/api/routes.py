@@ -150,15 +150,18 @@ def healthz() -> dict[str, str]:
 
 @health.get("/readyz", response_model=schemas.ReadyResponse, tags=["health"])
 def readyz(encoder: EncoderDep) -> schemas.ReadyResponse:
-    """Readiness: the model is loaded; the cache is reachable or the service runs degraded (uncached)."""
+    """Readiness: the model is loaded; the cache is reachable or the service runs degraded (uncached); the
+    generator answers, or only what needs no new demonstrations is served."""
     healthy, reason = encoder.cache.status()
     encoder.metrics.cache_degraded.set(0 if healthy else 1)
+    generator_down = encoder.generator_status()
     return schemas.ReadyResponse(
         ready=True,
         model_loaded=True,
         cache=encoder.cache.kind,
         cache_status="ok" if healthy else "degraded",
-        detail=reason,
+        generator_status="down" if generator_down else "ok",
+        detail="; ".join(r for r in (reason, generator_down) if r) or None,
     )
 
 

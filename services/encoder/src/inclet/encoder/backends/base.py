@@ -53,6 +53,10 @@ class Generator(Protocol):
     backend: str
     sampler_id: str  # what else shapes the samples (e.g. the sampling dtype, the server); part of cache keys
 
+    def status(self) -> str | None:
+        """None when it can generate now, else why not (a server that does not answer)."""
+        ...
+
     def generate(
         self,
         prompts: Sequence[str],

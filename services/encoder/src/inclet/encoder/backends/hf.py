@@ -8,7 +8,7 @@ prompt prefix that all rows share (chat header and the template up to the instru
 import copy
 import logging
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Generator, Iterable, Sequence
 from typing import Literal
 
 import numpy as np
@@ -26,6 +26,11 @@ log = logging.getLogger(__name__)
 # model), `auto` (the first that supports the model).
 Decoder = Literal["auto", "llama", "transformers"]
 
+# The keyword arguments of one forward (a transformers model's, which the llama decoder takes too).
+ForwardRequest = dict[str, object]
+# A batch's decoding loop: yields forward requests, is sent their outputs, returns the batch's generations.
+Decoding = Generator[ForwardRequest, object, list[Generation]]
+
 # Most rows in a batch for which written text goes in with one forward (see `_generate_rows`).
 WIDE_WRITE_ROWS = 16
 
@@ -42,6 +47,7 @@ class TransformersLM:
         max_batch_rows: int = 64,
         generation_dtype: torch.dtype | None = None,
         decoder: Decoder = "auto",
+        share_batches: bool = False,
     ) -> None:
         self.model: PreTrainedModel = loaded.model.eval()
         self.device = self.model.device
@@ -55,8 +61,13 @@ class TransformersLM:
             self.sampler = self.model if dtype == self.model.dtype else copy.deepcopy(self.model).to(dtype).eval()
             decoded_by = ""
         self.decoder = "llama" if decoded_by else "transformers"
+        # Instructions decoded together come out bit for bit as alone where the decoder's row products do not
+        # depend on their batch (checked on this machine's kernels); transformers' forward may only share them
+        # when allowed to, and then a sample may depend on its batch-mates.
+        self._merges = isinstance(self.sampler, llama_decoder.LlamaDecoder) and self.sampler.rows_independent
+        self.share_batches = share_batches and not self._merges
         # Part of the demos' cache key: each decoder rounds its own way.
-        self.sampler_id = str(dtype).removeprefix("torch.") + decoded_by
+        self.sampler_id = str(dtype).removeprefix("torch.") + decoded_by + ("-shared" if self.share_batches else "")
         self.tokenizer = loaded.tokenizer
         self.name = loaded.name
         self.revision = loaded.revision
@@ -69,6 +80,9 @@ class TransformersLM:
             self._pad_id = self.tokenizer.eos_token_id or 0
         self._eos_ids = _eos_ids(self.model, self.tokenizer)
         self._prefix: tuple[tuple[int, ...], DynamicCache] | None = None
+
+    def status(self) -> str | None:
+        return None  # in process: ready once loaded
 
     def _tensor(self, data: list) -> torch.Tensor:
         return torch.tensor(data, device=self.device)
@@ -110,24 +124,64 @@ class TransformersLM:
         prompt_ids = [self._prompt_ids(p, prefix) for p, prefix in zip(prompts, prefixes, strict=True)]
         head_ids = self._head_ids(prompt_head)
         finished: list[str | None] = [None] * len(prompts)
-        results: list[Generation] = []
-        for start in range(0, len(prompt_ids), self.max_batch_rows):
-            chunk = slice(start, start + self.max_batch_rows)
+        groups = self._groups(prompt_ids)
+        jobs = []
+        for rows in groups:
 
-            def on_finish(row: int, text: str, start: int = start) -> set[int]:
-                finished[start + row] = prefixes[start + row] + text
-                return {i - start for i in abandon(finished)} if abandon else set()
+            def on_finish(row: int, text: str, rows: list[int] = rows) -> set[int]:
+                finished[rows[row]] = prefixes[rows[row]] + text
+                gone = set(abandon(finished)) if abandon else set()
+                return {k for k, r in enumerate(rows) if r in gone}
 
-            results += self._generate_rows(
-                prompt_ids[chunk],
-                head_ids,
-                seeds[chunk],
-                max_new_tokens,
-                sampling,
-                lambda row, text, sampled, start=start: guide(prefixes[start + row] + text, sampled),
-                on_finish,
+            def guide_row(row: int, text: str, sampled: int, rows: list[int] = rows) -> bool | str:
+                return guide(prefixes[rows[row]] + text, sampled)
+
+            group_seeds = [seeds[r] for r in rows]
+            jobs.append(
+                self._generate_rows(
+                    [prompt_ids[r] for r in rows], head_ids, group_seeds, max_new_tokens, sampling, guide_row, on_finish
+                )
             )
-        return [Generation(p + g.text, g.n_tokens, g.complete) for p, g in zip(prefixes, results, strict=True)]
+        results: list[Generation] = [Generation("", 0, False)] * len(prompts)
+        for rows, generations in zip(groups, self._run(jobs, [len(rows) for rows in groups]), strict=True):
+            for r, g in zip(rows, generations, strict=True):
+                results[r] = Generation(prefixes[r] + g.text, g.n_tokens, g.complete)
+        return results
+
+    def _groups(self, prompt_ids: list[list[int]]) -> list[list[int]]:
+        """Rows decoded as one batch, at most `max_batch_rows` each: one prompt's rows (an instruction's samples),
+        so that they come out as they would alone; any rows together when the transformers decoder may share."""
+        ordered = [list(range(len(prompt_ids)))] if self.share_batches else list(_rows_by_prompt(prompt_ids).values())
+        step = self.max_batch_rows
+        return [rows[i : i + step] for rows in ordered for i in range(0, len(rows), step)]
+
+    def _run(self, jobs: list[Decoding], rows: list[int]) -> list[list[Generation]]:
+        """Drive the batches' decoding loops side by side, admitting one when its rows fit within `max_batch_rows`
+        beside those running. Each loop asks for its forwards; they go in together where the decoder merges
+        them (a batch's results never depend on its neighbours), else one after another."""
+        results: list[list[Generation]] = [[] for _ in jobs]
+        waiting = deque(range(len(jobs)))
+        asked: dict[int, ForwardRequest] = {}
+
+        def advance(j: int, out: object) -> None:
+            try:
+                asked[j] = jobs[j].send(out)
+            except StopIteration as stop:
+                asked.pop(j, None)
+                results[j] = stop.value
+
+        while waiting or asked:
+            running = sum(len(r["input_ids"]) for r in asked.values())
+            while waiting and (not asked or running + rows[waiting[0]] <= self.max_batch_rows):
+                running += rows[waiting[0]]
+                advance(waiting.popleft(), None)
+            if self._merges:
+                outs = self.sampler.forward_many(list(asked.values()))
+            else:
+                outs = [self.sampler(**request) for request in asked.values()]
+            for j, out in zip(list(asked), outs, strict=True):
+                advance(j, out)
+        return results
 
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
         """KV cache of the prompts' common head, computed once and copied per use."""
@@ -145,7 +199,8 @@ class TransformersLM:
         sampling: Sampling,
         guide: Callable[[int, str, int], bool | str],
         on_finish: Callable[[int, str], set[int]],
-    ) -> list[Generation]:
+    ) -> Decoding:
+        """One batch's decoding loop: it yields each forward it needs (the arguments) and is sent the output."""
         rows = len(prompt_ids)
         # The head is computed once per process. The split depends on the head and the prompt only (never on
         # earlier requests), so a prompt is always computed the same way. Every row keeps a token to prefill.
@@ -168,14 +223,7 @@ class TransformersLM:
         if prefix_len:
             cache = self._prefix_cache(prefix)
             cache.batch_repeat_interleave(len(uniq))
-        out = self.sampler(
-            input_ids=input_ids,
-            attention_mask=attention_mask,
-            position_ids=position_ids,
-            cache=cache,
-            use_cache=True,
-            logits_to_keep=1,
-        )
+        out = yield _request(input_ids, attention_mask, position_ids, cache)
         index = self._tensor(row_to_distinct)
         cache = out.cache
         cache.batch_select_indices(index)
@@ -240,14 +288,8 @@ class TransformersLM:
             step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed_rows])
             step_positions = positions.unsqueeze(1) + step_mask.cumsum(1)
             attention_mask = torch.cat([attention_mask, step_mask], 1)
-            out = self.sampler(
-                input_ids=self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed_rows]),
-                attention_mask=attention_mask,
-                position_ids=step_positions,
-                cache=cache,
-                use_cache=True,
-                logits_to_keep=1,
-            )
+            step_ids = self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed_rows])
+            out = yield _request(step_ids, attention_mask, step_positions, cache)
             positions = step_positions[:, -1]
             cache = out.cache
             logits = out.logits[:, -1]
@@ -328,6 +370,26 @@ def _token_ending_at(offsets: Sequence[tuple[int, int]], char_end: int, text: st
         if start < char_end < end:
             raise TokenBoundaryError(f"offset {char_end} falls inside token {text[start:end]!r} (chars {start}..{end})")
     raise TokenBoundaryError(f"no token ends at offset {char_end}")
+
+
+def _request(
+    input_ids: torch.Tensor, attention_mask: torch.Tensor, position_ids: torch.Tensor, cache: object
+) -> ForwardRequest:
+    return {
+        "input_ids": input_ids,
+        "attention_mask": attention_mask,
+        "position_ids": position_ids,
+        "cache": cache,
+        "use_cache": True,
+        "logits_to_keep": 1,
+    }
+
+
+def _rows_by_prompt(prompt_ids: list[list[int]]) -> dict[tuple[int, ...], list[int]]:
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for row, ids in enumerate(prompt_ids):
+        groups.setdefault(tuple(ids), []).append(row)
+    return groups
 
 
 def _common_prefix_len(sequences: list[list[int]], limit: int) -> int:

@@ -11,6 +11,7 @@ cache key.
 Hidden states for the vectors never come from here; the extractor is always the transformers model.
 """
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -19,6 +20,10 @@ from transformers import PreTrainedModel
 from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
 
 VERSION = "llama-decoder-v1"  # names its rounding in the demos' cache key; bump when that changes
+
+# Rows per matrix product: up to 32, oneDNN's bfloat16 kernels give each row the bits it gets alone (above,
+# another kernel rounds differently), so batches can share products without changing each other's results.
+ROW_BLOCK = 32
 
 # Extra positions allocated whenever the cache must grow, so that it grows rarely.
 _GROWTH = 64
@@ -129,48 +134,106 @@ class LlamaDecoder:
             [self.embed.new_zeros(shape) for _ in self.layers], [self.embed.new_zeros(shape) for _ in self.layers], 0
         )
 
+    def __call__(self, **request: object) -> DecoderOutput:
+        """One forward, with a transformers model's arguments (`input_ids`, `attention_mask`, `position_ids`,
+        `cache`; `use_cache` and `logits_to_keep` are implied): the logits at each row's last position."""
+        return self.forward_many([request])[0]
+
     @torch.inference_mode()
-    def __call__(
+    def forward_many(self, requests: list[dict]) -> list[DecoderOutput]:
+        """Several batches' forwards at once. The linear layers run over all their tokens together, in blocks of
+        `ROW_BLOCK` rows; everything else (norms, attention over each batch's own cache) runs per batch, with the
+        shapes it has alone. So where `rows_independent`, each batch gets exactly what it would alone."""
+        steps = [self._begin(**request) for request in requests]
+        hidden = [F.embedding(s.input_ids, self.embed).flatten(0, 1) for s in steps]
+        q_size, kv_size = self.heads * self.head_dim, self.kv_heads * self.head_dim
+        for i, layer in enumerate(self.layers):
+            qkv = self._linear([self._rms_norm(h, layer.input_norm) for h in hidden], layer.qkv)
+            attended = [
+                self._attend(s, i, part.split([q_size, kv_size, kv_size], -1))
+                for s, part in zip(steps, qkv, strict=True)
+            ]
+            hidden = [h + o for h, o in zip(hidden, self._linear(attended, layer.out), strict=True)]
+            gate_up = self._linear([self._rms_norm(h, layer.post_norm) for h in hidden], layer.gate_up)
+            acts = [F.silu(gate) * up for gate, up in (part.chunk(2, -1) for part in gate_up)]
+            hidden = [h + d for h, d in zip(hidden, self._linear(acts, layer.down), strict=True)]
+        lasts = [
+            self._rms_norm(h.view(s.rows, s.width, -1)[:, -1], self.norm) for s, h in zip(steps, hidden, strict=True)
+        ]
+        outputs = []
+        for s, logits in zip(steps, self._linear(lasts, self.lm_head), strict=True):
+            s.cache.length += s.width
+            outputs.append(DecoderOutput(logits.unsqueeze(1), s.cache))
+        return outputs
+
+    def _begin(
         self,
         input_ids: torch.Tensor,
         attention_mask: torch.Tensor | None = None,
         position_ids: torch.Tensor | None = None,
         cache: KVCache | None = None,
         **_: object,  # use_cache, logits_to_keep: always on, always the last position
-    ) -> DecoderOutput:
+    ) -> "_Step":
         rows, width = input_ids.shape
+        device = input_ids.device
         cache = cache if cache is not None else self.empty_cache(rows, width + _GROWTH)
         start, end = cache.length, cache.length + width
         if attention_mask is None:
             attention_mask = input_ids.new_ones(rows, end)
-        device = input_ids.device
         if position_ids is None:
             position_ids = torch.arange(start, end, device=device).expand(rows, width)
         cache.reserve(width)
-
         # Each query sees the unpadded keys up to its own position, and always itself: a pad query would
         # otherwise see nothing at all, and its NaNs would reach the cache.
         query_at = torch.arange(start, end, device=device).unsqueeze(1)
         key_at = torch.arange(end, device=device).unsqueeze(0)
         mask = (attention_mask.bool()[:, None, None, :] & (key_at <= query_at)) | (key_at == query_at)
+        cos, sin = self.rotary(self.embed[:1], position_ids)
+        return _Step(input_ids, rows, width, start, cache, mask, cos, sin)
 
-        hidden = F.embedding(input_ids, self.embed)
-        cos, sin = self.rotary(hidden, position_ids)
-        q_size, kv_size = self.heads * self.head_dim, self.kv_heads * self.head_dim
-        for i, layer in enumerate(self.layers):
-            qkv = F.linear(self._rms_norm(hidden, layer.input_norm), layer.qkv)
-            q, k, v = qkv.split([q_size, kv_size, kv_size], -1)
-            q = q.view(rows, width, self.heads, self.head_dim).transpose(1, 2)
-            k = k.view(rows, width, self.kv_heads, self.head_dim).transpose(1, 2)
-            q, k = apply_rotary_pos_emb(q, k, cos, sin)
-            cache.keys[i][:, :, start:end] = k
-            cache.values[i][:, :, start:end] = v.view(rows, width, self.kv_heads, self.head_dim).transpose(1, 2)
-            attended = F.scaled_dot_product_attention(
-                q, cache.keys[i][:, :, :end], cache.values[i][:, :, :end], attn_mask=mask, enable_gqa=True
-            )
-            hidden = hidden + F.linear(attended.transpose(1, 2).reshape(rows, width, q_size), layer.out)
-            gate, up = F.linear(self._rms_norm(hidden, layer.post_norm), layer.gate_up).chunk(2, -1)
-            hidden = hidden + F.linear(F.silu(gate) * up, layer.down)
-        cache.length = end
-        last = self._rms_norm(hidden[:, -1:], self.norm)
-        return DecoderOutput(F.linear(last, self.lm_head), cache)
+    def _attend(self, step: "_Step", layer: int, qkv: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        rows, width, start, end = step.rows, step.width, step.start, step.start + step.width
+        q, k, v = (t.reshape(rows, width, -1, self.head_dim).transpose(1, 2) for t in qkv)
+        q, k = apply_rotary_pos_emb(q, k, step.cos, step.sin)
+        keys, values = step.cache.keys[layer], step.cache.values[layer]
+        keys[:, :, start:end] = k
+        values[:, :, start:end] = v
+        attended = F.scaled_dot_product_attention(
+            q, keys[:, :, :end], values[:, :, :end], attn_mask=step.mask, enable_gqa=True
+        )
+        return attended.transpose(1, 2).reshape(rows * width, -1)
+
+    def _linear(self, parts: list[torch.Tensor], weight: torch.Tensor) -> list[torch.Tensor]:
+        """`parts @ weight.T`, over all parts' rows in blocks of `ROW_BLOCK`, split back into the parts."""
+        rows = torch.cat(parts) if len(parts) > 1 else parts[0]
+        out = torch.cat([F.linear(rows[i : i + ROW_BLOCK], weight) for i in range(0, len(rows), ROW_BLOCK)])
+        return list(out.split([len(p) for p in parts]))
+
+    @functools.cached_property
+    def rows_independent(self) -> bool:
+        """Whether a row's product with each weight matrix is the same bits in any block of up to `ROW_BLOCK`
+        rows as alone: true of oneDNN's bfloat16 and MKL's strict-mode float32 kernels where measured, but a
+        property of the machine's kernels, so checked here on random rows."""
+        generator = torch.Generator().manual_seed(0)
+        weights = {tuple(w.shape): w for layer in self.layers[:1] for w in vars(layer).values() if w.dim() == 2}
+        weights[tuple(self.lm_head.shape)] = self.lm_head
+        for weight in weights.values():
+            rows = torch.randn(ROW_BLOCK, weight.shape[1], generator=generator).to(self.dtype)
+            alone = torch.cat([F.linear(rows[i : i + 1], weight) for i in range(ROW_BLOCK)])
+            if not all(torch.equal(F.linear(rows[:m], weight), alone[:m]) for m in (2, 5, ROW_BLOCK)):
+                return False
+        return True
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One batch's part of a forward."""
+
+    input_ids: torch.Tensor
+    rows: int
+    width: int
+    start: int  # cache positions written: start .. start + width
+    cache: KVCache
+    mask: torch.Tensor
+    cos: torch.Tensor
+    sin: torch.Tensor

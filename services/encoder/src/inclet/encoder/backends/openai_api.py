@@ -55,6 +55,16 @@ class OpenAIGenerator:
         self._extra_body = extra_body or {}  # server-specific fields; the protocol's own fields win
         self._transport = transport
 
+    def status(self) -> str | None:
+        """Whether the server answers `GET <url>/models` within a second (its health, as the API has none)."""
+        try:
+            response = httpx.get(f"{self.url}/models", headers=self._headers, timeout=1.0)
+        except httpx.HTTPError as exc:
+            return f"generator server {self.url} unreachable: {type(exc).__name__}: {exc}"
+        if response.status_code >= 400:
+            return f"generator server {self.url}/models answered {response.status_code}"
+        return None
+
     def generate(
         self,
         prompts: Sequence[str],

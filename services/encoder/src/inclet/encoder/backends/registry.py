@@ -27,6 +27,7 @@ def load_language_model(settings: EncoderSettings, model: str | None = None) -> 
             max_batch_rows=settings.batch_rows,
             generation_dtype=getattr(torch, settings.generation_dtype),
             decoder=settings.decoder,
+            share_batches=settings.share_batches,
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
 

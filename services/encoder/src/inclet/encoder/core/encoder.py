@@ -99,6 +99,10 @@ class InstructionEncoder:
     def info(self) -> ModelInfo:
         return self.pipeline.info
 
+    def generator_status(self) -> str | None:
+        """None when new demonstrations can be imagined now, else why not."""
+        return self.pipeline.generator.status()
+
     def warm_up(self) -> None:
         self.pipeline.warm_up()
 

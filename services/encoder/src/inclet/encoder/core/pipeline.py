@@ -57,9 +57,6 @@ class GenerationConfig:
     # order they finish (fewest decoded tokens, then sample index), so extra samples let the n shortest win
     # instead of waiting for the longest of n: part of the demos' definition (and of their cache key).
     oversample: float = 1.0
-    # Decode the samples of different instructions in one batch. Faster for big requests, but CPU kernels round
-    # differently with the batch shape, so a vector could then depend on its batch-mates; off by default.
-    share_batches: bool = False
 
 
 @dataclass
@@ -182,7 +179,7 @@ class EncodingPipeline:
             sampling=self.sampling(imagination).id,
             n=n,
             seed=seed,
-            generation=[g.max_new_tokens, g.max_state_tokens, g.samples_per_demo, g.oversample, g.share_batches],
+            generation=[g.max_new_tokens, g.max_state_tokens, g.samples_per_demo, g.oversample],
         )
 
     def run(
@@ -231,6 +228,10 @@ class EncodingPipeline:
     def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
         """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,
         fallback) counts. Sample j of a text is seeded from (seed, text, j) alone. Runs on the model thread."""
+        unique = list(dict.fromkeys(texts))
+        if len(unique) < len(texts):  # a text's samples are decoded as one batch, once
+            imagined = dict(zip(unique, self.imagine(unique, n, seed, imagination), strict=True))
+            return [imagined[t] for t in texts]
         config = self.generation
         limit = config.samples_per_demo * n
         samples: list[list[tuple[int, str]]] = [[] for _ in texts]  # (sample index, completion), finished ones
@@ -250,18 +251,14 @@ class EncodingPipeline:
                     drawn[i] += count
             if not rows:
                 break
-            instructions = dict.fromkeys(i for i, _ in rows)
-            groups = [rows] if config.share_batches else [[r for r in rows if r[0] == i] for i in instructions]
-            generations = []
-            for group in groups:
-                generations += self._sample(
-                    [texts[i] for i, _ in group],
-                    [_sample_seed(seed, texts[i], j) for i, j in group],
-                    imagination,
-                    max_new_tokens=config.max_new_tokens,
-                    abandon=lambda finished, group=group: _settled_rows(group, finished, parsed, n, counts),
-                )
-            rows = [r for group in groups for r in group]
+            # All instructions' samples in one call: the generator decides what to decode together.
+            generations = self._sample(
+                [texts[i] for i, _ in rows],
+                [_sample_seed(seed, texts[i], j) for i, j in rows],
+                imagination,
+                max_new_tokens=config.max_new_tokens,
+                abandon=lambda finished, rows=rows: _settled_rows(rows, finished, parsed, n, counts),
+            )
             self.metrics.demo_samples.inc(len(rows))
             self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
             # In the order samples finish: a text's demos are the first n that count.
