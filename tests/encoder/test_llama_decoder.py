@@ -78,8 +78,13 @@ def test_auto_takes_the_llama_decoder_for_llamas_only():
 
 
 @pytest.fixture(scope="module")
-def smollm2_lm() -> TransformersLM:
-    return TransformersLM(load_model("smollm2"), generation_dtype=torch.bfloat16)  # the service's default
+def smollm2_loaded():
+    return load_model("smollm2")
+
+
+@pytest.fixture(scope="module")
+def smollm2_lm(smollm2_loaded) -> TransformersLM:
+    return TransformersLM(smollm2_loaded, generation_dtype=torch.bfloat16)  # the service's default
 
 
 @pytest.mark.parametrize("wide_rows", [16, 2], ids=["written-at-once", "both-ways"])
@@ -111,12 +116,13 @@ def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch
     assert all(g.text.count("Terminal state:") == 1 for g in together)
 
 
-def test_transformers_decoder_shares_batches_only_when_allowed():
-    loaded = load_model("tiny-random")
+def test_batches_are_merged_only_where_the_result_cannot_change(smollm2_loaded):
     prompts = [[1, 2, 3], [1, 2, 3], [1, 2, 4]]
-    assert TransformersLM(loaded, decoder="transformers")._groups(prompts) == [[0, 1], [2]]
-    shared = TransformersLM(loaded, decoder="transformers", share_batches=True)
+    assert TransformersLM(smollm2_loaded, decoder="transformers")._groups(prompts) == [[0, 1], [2]]
+    shared = TransformersLM(smollm2_loaded, decoder="transformers", share_batches=True)
     assert shared._groups(prompts) == [[0, 1, 2]] and shared.sampler_id.endswith("-shared")
-    merging = TransformersLM(loaded, decoder="llama", share_batches=True, generation_dtype=torch.bfloat16)
-    assert merging._merges  # it shares anyway, bit-exactly
-    assert not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]
+    merging = TransformersLM(smollm2_loaded, share_batches=True, generation_dtype=torch.bfloat16)  # shares anyway
+    assert merging._merges and not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]
+    # the tiny model's small matrices take other oneDNN kernels, whose rows do depend on their block: the probe
+    # sees it, and its batches run one after another
+    assert not TransformersLM(load_model("tiny-random"), generation_dtype=torch.bfloat16)._merges
