@@ -123,6 +123,11 @@ def test_batches_are_merged_only_where_the_result_cannot_change(smollm2_loaded):
     assert shared._groups(prompts) == [[0, 1, 2]] and shared.sampler_id.endswith("-shared")
     merging = TransformersLM(smollm2_loaded, share_batches=True, generation_dtype=torch.bfloat16)  # shares anyway
     assert merging._merges and not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]
-    # the tiny model's small matrices take other oneDNN kernels, whose rows do depend on their block: the probe
-    # sees it, and its batches run one after another
-    assert not TransformersLM(load_model("tiny-random"), generation_dtype=torch.bfloat16)._merges
+
+
+def test_where_kernels_round_by_block_size_batches_run_apart(monkeypatch):
+    """On a machine whose products give a row other bits in a bigger block, batches are not merged."""
+    linear = torch.nn.functional.linear
+    monkeypatch.setattr(torch.nn.functional, "linear", lambda x, weight: linear(x, weight) * (1 + len(x) * 1e-2))
+    lm = TransformersLM(load_model("tiny-random"), generation_dtype=torch.bfloat16)
+    assert lm.decoder == "llama" and not lm._merges

@@ -141,29 +141,36 @@ class LlamaDecoder:
 
     @torch.inference_mode()
     def forward_many(self, requests: list[dict]) -> list[DecoderOutput]:
-        """Several batches' forwards at once. The linear layers run over all their tokens together, in blocks of
-        `ROW_BLOCK` rows; everything else (norms, attention over each batch's own cache) runs per batch, with the
-        shapes it has alone. So where `rows_independent`, each batch gets exactly what it would alone."""
+        """Several batches' forwards at once. Everything but attention runs over all their tokens together (the
+        products in blocks of `ROW_BLOCK` rows); attention runs per batch, over its own cache, with the shapes it
+        has alone. So where `rows_independent`, each batch gets exactly what it would alone.
+
+        Padding (the left pads of rows that feed fewer tokens) is skipped: only attention sees its place, with
+        zero keys and values, which the mask hides from every real token."""
         steps = [self._begin(**request) for request in requests]
-        hidden = [F.embedding(s.input_ids, self.embed).flatten(0, 1) for s in steps]
+        sizes = [len(s.tokens) for s in steps]
+        hidden = F.embedding(torch.cat([s.tokens for s in steps]), self.embed)
+        cos, sin = torch.cat([s.cos for s in steps]), torch.cat([s.sin for s in steps])
         q_size, kv_size = self.heads * self.head_dim, self.kv_heads * self.head_dim
         for i, layer in enumerate(self.layers):
-            qkv = self._linear([self._rms_norm(h, layer.input_norm) for h in hidden], layer.qkv)
-            attended = [
-                self._attend(s, i, part.split([q_size, kv_size, kv_size], -1))
-                for s, part in zip(steps, qkv, strict=True)
-            ]
-            hidden = [h + o for h, o in zip(hidden, self._linear(attended, layer.out), strict=True)]
-            gate_up = self._linear([self._rms_norm(h, layer.post_norm) for h in hidden], layer.gate_up)
-            acts = [F.silu(gate) * up for gate, up in (part.chunk(2, -1) for part in gate_up)]
-            hidden = [h + d for h, d in zip(hidden, self._linear(acts, layer.down), strict=True)]
-        lasts = [
-            self._rms_norm(h.view(s.rows, s.width, -1)[:, -1], self.norm) for s, h in zip(steps, hidden, strict=True)
-        ]
+            q, k, v = self._linear(self._rms_norm(hidden, layer.input_norm), layer.qkv).split(
+                [q_size, kv_size, kv_size], -1
+            )
+            q, k = apply_rotary_pos_emb(
+                q.unflatten(-1, (-1, self.head_dim)), k.unflatten(-1, (-1, self.head_dim)), cos, sin
+            )
+            parts = zip(steps, q.split(sizes), k.split(sizes), v.split(sizes), strict=True)
+            attended = torch.cat([self._attend(s, i, *qkv) for s, *qkv in parts])
+            hidden = hidden + self._linear(attended, layer.out)
+            gate, up = self._linear(self._rms_norm(hidden, layer.post_norm), layer.gate_up).chunk(2, -1)
+            hidden = hidden + self._linear(F.silu(gate) * up, layer.down)
+        offsets = torch.tensor([0, *sizes[:-1]]).cumsum(0)
+        lasts = torch.cat([s.last + offset for s, offset in zip(steps, offsets.tolist(), strict=True)])
+        logits = self._linear(self._rms_norm(hidden[lasts], self.norm), self.lm_head)
         outputs = []
-        for s, logits in zip(steps, self._linear(lasts, self.lm_head), strict=True):
+        for s, rows in zip(steps, logits.split([s.rows for s in steps]), strict=True):
             s.cache.length += s.width
-            outputs.append(DecoderOutput(logits.unsqueeze(1), s.cache))
+            outputs.append(DecoderOutput(rows.unsqueeze(1), s.cache))
         return outputs
 
     def _begin(
@@ -188,39 +195,58 @@ class LlamaDecoder:
         query_at = torch.arange(start, end, device=device).unsqueeze(1)
         key_at = torch.arange(end, device=device).unsqueeze(0)
         mask = (attention_mask.bool()[:, None, None, :] & (key_at <= query_at)) | (key_at == query_at)
-        cos, sin = self.rotary(self.embed[:1], position_ids)
-        return _Step(input_ids, rows, width, start, cache, mask, cos, sin)
+        cos, sin = (t.flatten(0, 1) for t in self.rotary(self.embed[:1], position_ids))
+        new = attention_mask[:, start:end].bool().flatten()
+        real = None if bool(new.all()) else new.nonzero().squeeze(1)
+        tokens = input_ids.flatten()
+        if real is not None:
+            tokens, cos, sin = tokens[real], cos[real], sin[real]
+        # where each row's last token (always real: pads are on the left) is among the real ones
+        last = new.cumsum(0).view(rows, width)[:, -1] - 1
+        return _Step(tokens, real, last, cos, sin, rows, width, start, cache, mask)
 
-    def _attend(self, step: "_Step", layer: int, qkv: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    def _attend(self, step: "_Step", layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Attention of one batch's real tokens ([tokens, heads, head dim] each) over its cache."""
         rows, width, start, end = step.rows, step.width, step.start, step.start + step.width
-        q, k, v = (t.reshape(rows, width, -1, self.head_dim).transpose(1, 2) for t in qkv)
-        q, k = apply_rotary_pos_emb(q, k, step.cos, step.sin)
+        v = v.unflatten(-1, (-1, self.head_dim))
+        if step.real is not None:  # pads: zero queries, keys and values
+            q, k, v = (t.new_zeros(rows * width, *t.shape[1:]).index_copy_(0, step.real, t) for t in (q, k, v))
+        q, k, v = (t.view(rows, width, *t.shape[1:]).transpose(1, 2) for t in (q, k, v))
         keys, values = step.cache.keys[layer], step.cache.values[layer]
         keys[:, :, start:end] = k
         values[:, :, start:end] = v
         attended = F.scaled_dot_product_attention(
             q, keys[:, :, :end], values[:, :, :end], attn_mask=step.mask, enable_gqa=True
         )
-        return attended.transpose(1, 2).reshape(rows * width, -1)
+        attended = attended.transpose(1, 2).reshape(rows * width, -1)
+        return attended if step.real is None else attended[step.real]
 
-    def _linear(self, parts: list[torch.Tensor], weight: torch.Tensor) -> list[torch.Tensor]:
-        """`parts @ weight.T`, over all parts' rows in blocks of `ROW_BLOCK`, split back into the parts."""
-        rows = torch.cat(parts) if len(parts) > 1 else parts[0]
-        out = torch.cat([F.linear(rows[i : i + ROW_BLOCK], weight) for i in range(0, len(rows), ROW_BLOCK)])
-        return list(out.split([len(p) for p in parts]))
+    def _linear(self, rows: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """`rows @ weight.T` in blocks of `ROW_BLOCK` rows."""
+        if len(rows) <= ROW_BLOCK:
+            return F.linear(rows, weight)
+        return torch.cat([F.linear(rows[i : i + ROW_BLOCK], weight) for i in range(0, len(rows), ROW_BLOCK)])
 
     @functools.cached_property
     def rows_independent(self) -> bool:
-        """Whether a row's product with each weight matrix is the same bits in any block of up to `ROW_BLOCK`
-        rows as alone: true of oneDNN's bfloat16 and MKL's strict-mode float32 kernels where measured, but a
-        property of the machine's kernels, so checked here on random rows."""
+        """Whether every step but attention gives a row the same bits in any block of up to `ROW_BLOCK` rows as
+        alone: the products with each weight matrix, the norm and the activation. True of oneDNN's bfloat16 and
+        MKL's strict-mode float32 kernels where measured, but a property of the machine's kernels, so checked
+        here on random rows."""
         generator = torch.Generator().manual_seed(0)
-        weights = {tuple(w.shape): w for layer in self.layers[:1] for w in vars(layer).values() if w.dim() == 2}
-        weights[tuple(self.lm_head.shape)] = self.lm_head
-        for weight in weights.values():
-            rows = torch.randn(ROW_BLOCK, weight.shape[1], generator=generator).to(self.dtype)
-            alone = torch.cat([F.linear(rows[i : i + 1], weight) for i in range(ROW_BLOCK)])
-            if not all(torch.equal(F.linear(rows[:m], weight), alone[:m]) for m in (2, 5, ROW_BLOCK)):
+        layer = self.layers[0]
+        steps = [functools.partial(F.linear, weight=w) for w in (layer.qkv, layer.out, layer.gate_up, layer.down)]
+        steps += [
+            functools.partial(F.linear, weight=self.lm_head),
+            functools.partial(self._rms_norm, weight=layer.input_norm),
+            lambda x: F.silu(x.chunk(2, -1)[0]) * x.chunk(2, -1)[1],
+        ]
+        widths = [layer.qkv.shape[1], layer.out.shape[1], layer.gate_up.shape[1], layer.down.shape[1]]
+        widths += [self.lm_head.shape[1], layer.input_norm.shape[0], layer.gate_up.shape[0]]
+        for step, width in zip(steps, widths, strict=True):
+            rows = (3 * torch.randn(ROW_BLOCK, width, generator=generator)).to(self.dtype)
+            alone = torch.cat([step(rows[i : i + 1]) for i in range(ROW_BLOCK)])
+            if not all(torch.equal(step(rows[:m]), alone[:m]) for m in (2, 5, ROW_BLOCK)):
                 return False
         return True
 
@@ -229,11 +255,13 @@ class LlamaDecoder:
 class _Step:
     """One batch's part of a forward."""
 
-    input_ids: torch.Tensor
+    tokens: torch.Tensor  # the real (unpadded) tokens, flattened
+    real: torch.Tensor | None  # their places among rows x width; None: no padding
+    last: torch.Tensor  # each row's last token, as an index into `tokens`
+    cos: torch.Tensor  # the rotary embedding of each real token
+    sin: torch.Tensor
     rows: int
     width: int
     start: int  # cache positions written: start .. start + width
     cache: KVCache
     mask: torch.Tensor
-    cos: torch.Tensor
-    sin: torch.Tensor
