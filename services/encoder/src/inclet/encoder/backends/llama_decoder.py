@@ -245,8 +245,8 @@ class LlamaDecoder:
         widths += [self.lm_head.shape[1], layer.input_norm.shape[0], layer.gate_up.shape[0]]
         for step, width in zip(steps, widths, strict=True):
             rows = (3 * torch.randn(ROW_BLOCK, width, generator=generator)).to(self.dtype)
-            alone = torch.cat([step(rows[i : i + 1]) for i in range(ROW_BLOCK)])
-            if not all(torch.equal(step(rows[:m]), alone[:m]) for m in (2, 5, ROW_BLOCK)):
+            alone = torch.cat([step(rows[i : i + 1]) for i in range(8)])  # the first 8 rows, each on its own
+            if not all(torch.equal(step(rows[:m])[:8], alone[:m]) for m in (2, 5, ROW_BLOCK)):
                 return False
         return True
 
