@@ -64,15 +64,19 @@ def test_selected_repeated_and_copied_caches_continue_as_fresh_rows(llama):
     assert prefix.length == 10 and out.cache.length == 10
 
 
-def test_auto_takes_the_llama_decoder_for_llamas_only():
-    loaded = load_model("tiny-random")
-    assert TransformersLM(loaded).decoder == "llama"
-    assert TransformersLM(loaded, decoder="transformers").decoder == "transformers"
+def test_auto_takes_the_llama_decoder_for_llamas_with_a_sampling_copy():
+    loaded = load_model("tiny-random")  # float32
+    bf16 = torch.bfloat16
+    assert TransformersLM(loaded, generation_dtype=bf16).decoder == "llama"
+    assert TransformersLM(loaded, generation_dtype=bf16, decoder="transformers").decoder == "transformers"
+    # one dtype for both roles: no copy of the weights for the decoder unless asked for
+    assert TransformersLM(loaded).decoder == "transformers"
+    assert TransformersLM(loaded, decoder="llama").decoder == "llama"
     # the decoder's rounding is part of the demos' cache key
-    assert TransformersLM(loaded).sampler_id != TransformersLM(loaded, decoder="transformers").sampler_id
+    assert TransformersLM(loaded, decoder="llama").sampler_id != TransformersLM(loaded).sampler_id
     loaded.model.config.hidden_act = "gelu"  # a part the decoder does not implement
     assert not llama_decoder.supports(loaded.model)
-    assert TransformersLM(loaded).decoder == "transformers"
+    assert TransformersLM(loaded, generation_dtype=bf16).decoder == "transformers"
     with pytest.raises(ValueError, match="not a Llama this decoder implements"):
         TransformersLM(loaded, decoder="llama")
 

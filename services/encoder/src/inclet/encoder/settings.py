@@ -66,7 +66,8 @@ class EncoderSettings(ServiceSettings):
         "auto",
         description="Forward that samples the demonstrations in process: `llama` (the project's lean decoder for "
         "Llama-architecture models such as SmolLM2: ~35% less per decode step), `transformers` (any model), "
-        "`auto` (`llama` where it applies).",
+        "`auto` (`llama` where it applies and sampling has a copy of its own, i.e. `generation_dtype` differs from "
+        "`dtype`, as by default).",
     )
     torch_threads: int = Field(
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."

@@ -54,7 +54,10 @@ class TransformersLM:
         # Decoding is memory-bound, so sampling can run on a lower-precision copy; hidden states for the
         # vectors always come from the model as loaded.
         dtype = generation_dtype or self.model.dtype
-        if decoder == "llama" or (decoder == "auto" and llama_decoder.supports(self.model)):
+        # `auto` takes the llama decoder where a sampling copy is made anyway (another dtype): with one dtype for
+        # both roles (a large model on a GPU) its fused matrices would cost memory the transformers forward does not.
+        lean = dtype != self.model.dtype and llama_decoder.supports(self.model)
+        if decoder == "llama" or (decoder == "auto" and lean):
             self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder = llama_decoder.LlamaDecoder(self.model, dtype)
             decoded_by = f"-{llama_decoder.VERSION}"
         else:
