@@ -182,3 +182,12 @@ def test_inner_layers_are_read_by_index(tiny_lm):
     with pytest.raises(ValueError, match="outside"):
         tiny_lm.hidden_states_at(text, [5], tiny_lm.num_layers + 1)
     assert tiny_lm.token_ends(text)[-1] == len(text) and 5 in tiny_lm.token_ends(text)
+
+
+def test_the_thread_hook_runs_before_every_decode_step():
+    """The service re-fits its thread count there: a long batch that starts on a busy host speeds up once the
+    host is idle again, instead of keeping the thread count it started with."""
+    calls = []
+    lm = TransformersLM(load_model("tiny-random"), before_step=lambda: calls.append(1))
+    (generation,) = _generate(lm, [PROMPTS[0]], [1], max_new_tokens=12)
+    assert generation.n_tokens == 12 and len(calls) == 12  # the prefill and 11 steps, each one forward

@@ -40,13 +40,15 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         free_cores = FreeCores(settings.torch_threads) if settings.adaptive_threads else None
-        # loading, warm-up and every request's model work: all on this thread, each item on the cores free then
-        model_thread = ModelThread(thread_count_setter(free_cores.threads) if free_cores else None)
+        # loading, warm-up and every request's model work: all on this thread, each item (and each decode step
+        # within it) on the cores free then
+        fit_threads = thread_count_setter(free_cores.threads) if free_cores else None
+        model_thread = ModelThread(fit_threads)
         loop = asyncio.get_running_loop()
         if lm is not None:
             extractor, generator = lm, None
         else:
-            extractor, generator = await loop.run_in_executor(model_thread, load_models, settings)
+            extractor, generator = await loop.run_in_executor(model_thread, load_models, settings, fit_threads)
         log.info("model %s (%s) loaded, hidden size %d", extractor.name, extractor.revision, extractor.hidden_size)
         if generator is not None:
             log.info(

@@ -48,6 +48,7 @@ class TransformersLM:
         generation_dtype: torch.dtype | None = None,
         decoder: Decoder = "auto",
         share_batches: bool = False,
+        before_step: Callable[[], None] | None = None,
     ) -> None:
         self.model: PreTrainedModel = loaded.model.eval()
         self.device = self.model.device
@@ -78,6 +79,9 @@ class TransformersLM:
         self.hidden_size = int(text_config.hidden_size)
         self.num_layers = int(text_config.num_hidden_layers)
         self.max_batch_rows = max_batch_rows
+        # Called before every decode step, on the thread that decodes: the service fits its thread count to the
+        # cores free now there, as a long batch may start on a busy host and go on on an idle one.
+        self._before_step = before_step
         self._pad_id = self.tokenizer.pad_token_id
         if self._pad_id is None:
             self._pad_id = self.tokenizer.eos_token_id or 0
@@ -178,6 +182,8 @@ class TransformersLM:
             while waiting and (not asked or running + rows[waiting[0]] <= self.max_batch_rows):
                 running += rows[waiting[0]]
                 advance(waiting.popleft(), None)
+            if self._before_step is not None:
+                self._before_step()
             if self._merges:
                 outs = self.sampler.forward_many(list(asked.values()))
             else:

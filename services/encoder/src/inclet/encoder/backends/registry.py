@@ -9,8 +9,11 @@ from inclet.encoder.backends.base import Generator, LanguageModel, TextEmbedder
 from inclet.encoder.settings import EncoderSettings
 
 
-def load_language_model(settings: EncoderSettings, model: str | None = None) -> LanguageModel:
-    """`model` (default: the settings' own) on the configured backend."""
+def load_language_model(
+    settings: EncoderSettings, model: str | None = None, before_step: Callable[[], None] | None = None
+) -> LanguageModel:
+    """`model` (default: the settings' own) on the configured backend; `before_step` runs before each decode
+    step (on the decoding thread)."""
     torch.set_num_threads(settings.torch_threads)
     if settings.backend == "transformers":
         from inclet.encoder.backends.hf import TransformersLM
@@ -28,6 +31,7 @@ def load_language_model(settings: EncoderSettings, model: str | None = None) -> 
             generation_dtype=getattr(torch, settings.generation_dtype),
             decoder=settings.decoder,
             share_batches=settings.share_batches,
+            before_step=before_step,
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
 
@@ -43,9 +47,11 @@ def thread_count_setter(threads: Callable[[], int]) -> Callable[[], None]:
     return apply
 
 
-def load_models(settings: EncoderSettings) -> tuple[LanguageModel, Generator | None]:
+def load_models(
+    settings: EncoderSettings, before_step: Callable[[], None] | None = None
+) -> tuple[LanguageModel, Generator | None]:
     """(extractor, generator): the generator is None when the extractor also imagines (the paper's set-up)."""
-    extractor = load_language_model(settings)
+    extractor = load_language_model(settings, before_step=before_step)
     if settings.generator_backend == "openai":
         from inclet.encoder.backends.openai_api import OpenAIGenerator
 
@@ -62,7 +68,7 @@ def load_models(settings: EncoderSettings) -> tuple[LanguageModel, Generator | N
         )
     if settings.generator_model in (None, settings.model):
         return extractor, None
-    return extractor, load_language_model(settings, settings.generator_model)
+    return extractor, load_language_model(settings, settings.generator_model, before_step)
 
 
 def load_sentence_embedder() -> TextEmbedder:
