@@ -125,7 +125,8 @@ class EncoderVectors:
         vector then does not drown the state at the start of training, when its coordinates are noise to the
         policy (measured in `bench/ppo_study.md`).
         """
-        stacked = np.stack([self._table[t] for t in texts])
+        # In float64: a dimension's mean can be ~100x its spread, and float32 sums then leave a visible offset.
+        stacked = np.stack([self._table[t] for t in texts]).astype(np.float64)
         self._shift = stacked.mean(axis=0)
         self._scale = np.maximum(stacked.std(axis=0), 1e-6) * (np.sqrt(stacked.shape[1]) if unit else 1.0)
         return {"mean": self._shift.tolist(), "std": self._scale.tolist()}
