@@ -175,19 +175,37 @@ def test_stopping_rows_early_never_changes_the_demos(tiny_lm):
 
 
 def test_rows_after_the_nth_counted_sample_are_settled():
-    from inclet.encoder.core.pipeline import _settled_rows
+    from inclet.encoder.core.pipeline import _Settled
 
     good, bad = "Initial state: off\nTerminal state: on\n", "no format"
     rows = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]
     # Text 0 needs 2: samples 0 and 1 parsed -> 2 and 3 settled. Text 1 needs 2 but sample 1 still runs.
-    assert _settled_rows(rows, [good, good, None, None, good, None], [[], []], 2) == {2, 3}
+    assert _Settled(rows, [[], []], 2)([good, good, None, None, good, None]) == {2, 3}
     # Whichever finish first count, whatever their sample index.
-    assert _settled_rows(rows, [None, good, good, None, good, None], [[], []], 2) == {0, 3}
+    assert _Settled(rows, [[], []], 2)([None, good, good, None, good, None]) == {0, 3}
     # Parsed demos from an earlier round count; unparsed samples do not.
-    assert _settled_rows(rows, [bad, good, None, None, None, None], [[(9, None)], []], 2) == {2, 3}
-    assert _settled_rows(rows, [bad, None, None, None, None, None], [[(9, None)], []], 2) == set()
+    assert _Settled(rows, [[(9, None)], []], 2)([bad, good, None, None, None, None]) == {2, 3}
+    assert _Settled(rows, [[(9, None)], []], 2)([bad, None, None, None, None, None]) == set()
 
 
+def test_settled_rows_judge_each_finished_row_once_as_rows_finish():
+    from inclet.encoder.core.pipeline import _Settled
+
+    good, bad = "Initial state: off\nTerminal state: on\n", "no format"
+    judged = []
+
+    def counts(i: int, completion: str) -> bool:
+        judged.append(i)
+        return completion == good
+
+    rows = [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1)]
+    settled = _Settled(rows, [[], []], 2, counts)
+    finished: list[str | None] = [None] * 5
+    for k, text, expected in [(0, good, set()), (3, bad, set()), (2, good, {1}), (4, good, {1})]:
+        finished[k] = text
+        assert settled(finished) == expected
+    assert sorted(judged) == [0, 0, 1, 1]  # four rows finished, each parsed once
+    # text 1 still lacks one (its bad sample does not count), so nothing of it is settled
 def test_methods_that_imagine_alike_share_their_demos(tiny_lm):
     counting = CountingLM(tiny_lm)
     encoder = make_encoder(counting)

@@ -257,7 +257,7 @@ class EncodingPipeline:
                 [_sample_seed(seed, texts[i], j) for i, j in rows],
                 imagination,
                 max_new_tokens=config.max_new_tokens,
-                abandon=lambda finished, rows=rows: _settled_rows(rows, finished, parsed, n, counts),
+                abandon=_Settled(rows, parsed, n, counts),
             )
             self.metrics.demo_samples.inc(len(rows))
             self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
@@ -342,22 +342,39 @@ def _accept(completion: str, instruction: str, imagination: Imagination) -> prom
     return demo
 
 
-def _settled_rows(
-    rows: list[tuple[int, int]],
-    finished: list[str | None],
-    parsed: list[list],
-    n: int,
-    counts: Callable[[int, str], bool] = lambda i, completion: prompts.parse_demo(completion) is not None,
-) -> set[int]:
-    """Running rows no longer needed: a text's demos are the first n samples that count (`counts(text index,
-    completion)`) in the order they finish, so once n have, the text's running rows cannot change them."""
-    settled = set()
-    for i in dict.fromkeys(i for i, _ in rows):
-        positions = [k for k, (text, _) in enumerate(rows) if text == i]
-        have = len(parsed[i]) + sum(counts(i, finished[k]) for k in positions if finished[k] is not None)
-        if have >= n:
-            settled.update(k for k in positions if finished[k] is None)
-    return settled
+class _Settled:
+    """The `abandon` callback of one sampling round: running rows no longer needed. A text's demos are the first n
+    samples that count (`counts(text index, completion)`) in the order they finish, so once n have, the text's
+    running rows cannot change them. Each finished row is judged once, when it is first seen finished."""
+
+    def __init__(
+        self,
+        rows: list[tuple[int, int]],
+        parsed: list[list],
+        n: int,
+        counts: Callable[[int, str], bool] = lambda i, completion: prompts.parse_demo(completion) is not None,
+    ) -> None:
+        self._text_of = [i for i, _ in rows]
+        self._positions: dict[int, list[int]] = {}
+        for k, i in enumerate(self._text_of):
+            self._positions.setdefault(i, []).append(k)
+        self._have = {i: len(parsed[i]) for i in self._positions}
+        self._n, self._counts = n, counts
+        self._judged: set[int] = set()
+        self._done = {i for i, have in self._have.items() if have >= n}
+
+    def __call__(self, finished: list[str | None]) -> set[int]:
+        for k, completion in enumerate(finished):
+            if completion is None or k in self._judged:
+                continue
+            self._judged.add(k)
+            i = self._text_of[k]
+            if i not in self._done:
+                self._have[i] += self._counts(i, completion)
+                if self._have[i] >= self._n:
+                    self._done.add(i)
+        # every settled text's running rows, each time: a text's rows may run in several batches
+        return {k for i in self._done for k in self._positions[i] if finished[k] is None}
 
 
 def _sample_seed(seed: int, text: str, index: int) -> int:
