@@ -3,7 +3,7 @@
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -20,19 +20,31 @@ BIN = Path(sys.executable).parent
 
 @contextmanager
 def running_service(
-    command: str, env: dict[str, str], *, port: int | None = None, ready_path: str = "/readyz", timeout_s: float = 180
+    command: str,
+    env: dict[str, str],
+    *,
+    args: Sequence[str] = ("serve",),
+    port: int | None = None,
+    ready_path: str = "/readyz",
+    timeout_s: float = 180,
 ) -> Iterator[str]:
-    """Start `inclet-<service> serve` on a free port as a real uvicorn process; yield its base URL."""
-    with start_service(command, env, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
-        yield service.url
+    """Start `inclet-<service> serve` (or `command args`) on a free port as a real process; yield its base URL."""
+    with service_process(command, env, args=args, port=port, ready_path=ready_path, timeout_s=timeout_s) as (url, _):
+        yield url
 
 
 @contextmanager
 def service_process(
-    command: str, env: dict[str, str], *, port: int | None = None, ready_path: str = "/readyz", timeout_s: float = 180
+    command: str,
+    env: dict[str, str],
+    *,
+    args: Sequence[str] = ("serve",),
+    port: int | None = None,
+    ready_path: str = "/readyz",
+    timeout_s: float = 180,
 ) -> Iterator[tuple[str, subprocess.Popen]]:
     """`running_service`, yielding the process too (for tests that kill it)."""
-    with start_service(command, env, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
+    with start_service(command, env, args=args, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
         yield service.url, service.process
 
 

@@ -206,6 +206,8 @@ def test_settled_rows_judge_each_finished_row_once_as_rows_finish():
         assert settled(finished) == expected
     assert sorted(judged) == [0, 0, 1, 1]  # four rows finished, each parsed once
     # text 1 still lacks one (its bad sample does not count), so nothing of it is settled
+
+
 def test_methods_that_imagine_alike_share_their_demos(tiny_lm):
     counting = CountingLM(tiny_lm)
     encoder = make_encoder(counting)

@@ -2,6 +2,7 @@
 row selection and the shared-prefix copy; it is chosen for Llamas only."""
 
 import copy
+import zlib
 
 import pytest
 import torch
@@ -105,7 +106,7 @@ def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch
     def generate(instructions: list[str], per: int = 4) -> list:
         return smollm2_lm.generate(
             [prompts.generation_prompt(t) for t in instructions for _ in range(per)],
-            [hash((t, j)) % 10_000 for t in instructions for j in range(per)],
+            [zlib.crc32(f"{t}{j}".encode()) for t in instructions for j in range(per)],
             max_new_tokens=40,
             sampling=Sampling(),
             guide=prompts.DemoGuide(),

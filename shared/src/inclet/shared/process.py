@@ -10,7 +10,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,14 +65,15 @@ def start_service(
     command: str,
     env: dict[str, str | None] | None = None,
     *,
+    args: Sequence[str] = ("serve",),
     port: int | None = None,
     log_path: Path | None = None,
     ready_path: str = "/readyz",
     timeout_s: float = 180.0,
     on_wait: Callable[[], None] = lambda: None,
 ) -> Service:
-    """Run `<command> serve` (an entry point beside this Python) on 127.0.0.1 with `env` over this environment
-    (a None value unsets the variable); return once `ready_path` answers 200.
+    """Run `<command> <args> --host 127.0.0.1 --port <port>` (`command`: an entry point beside this Python) with
+    `env` over this environment (a None value unsets the variable); return once `ready_path` answers 200.
 
     Output goes to `log_path` (default: a file in the temp folder named after the command and port). Raises
     `RuntimeError` with the log's tail when the process exits or is not ready in time; `on_wait` is called between
@@ -82,7 +83,7 @@ def start_service(
     executable = str(Path(sys.executable).parent / command)
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
-            [executable, "serve", "--host", "127.0.0.1", "--port", str(port)],
+            [executable, *args, "--host", "127.0.0.1", "--port", str(port)],
             env={k: v for k, v in {**os.environ, **(env or {})}.items() if v is not None},
             stdout=log,
             stderr=subprocess.STDOUT,

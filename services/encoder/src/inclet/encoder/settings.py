@@ -62,12 +62,13 @@ class EncoderSettings(ServiceSettings):
     generation_dtype: Literal["float32", "bfloat16", "float16"] = Field(
         "bfloat16", description="Dtype of the copy that samples demonstrations (decoding is memory-bound)."
     )
-    decoder: Literal["auto", "llama", "transformers"] = Field(
+    decoder: Literal["auto", "llama", "llamacpp", "transformers"] = Field(
         "auto",
         description="Forward that samples the demonstrations in process: `llama` (the project's lean decoder for "
-        "Llama-architecture models such as SmolLM2: ~35% less per decode step), `transformers` (any model), "
-        "`auto` (`llama` where it applies and sampling has a copy of its own, i.e. `generation_dtype` differs from "
-        "`dtype`, as by default).",
+        "Llama-architecture models such as SmolLM2: ~35% less per decode step), `llamacpp` (llama.cpp over the "
+        "model's GGUF file, any architecture it knows: fastest for one or a few rows, slowest for wide batches; "
+        "needs the `llamacpp` extra), `transformers` (any model), `auto` (`llama` where it applies and sampling has "
+        "a copy of its own, i.e. `generation_dtype` differs from `dtype`, as by default).",
     )
     torch_threads: int = Field(
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."

@@ -9,7 +9,7 @@ import copy
 import logging
 from collections import deque
 from collections.abc import Callable, Generator, Iterable, Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -18,13 +18,16 @@ from transformers.cache_utils import DynamicCache
 
 from inclet.encoder.backends import llama_decoder
 from inclet.encoder.backends.base import Generation, Guide, Sampling, TokenBoundaryError
-from inclet.encoder.backends.sources import LoadedModel
+from inclet.encoder.backends.sources import LoadedModel, ModelSourceError
+
+if TYPE_CHECKING:
+    from inclet.encoder.backends.llamacpp_decoder import LlamaCppDecoder
 
 log = logging.getLogger(__name__)
 
-# Which forward samples: `llama` (this project's own decoder, Llama architectures only), `transformers` (any
-# model), `auto` (the first that supports the model).
-Decoder = Literal["auto", "llama", "transformers"]
+# Which forward samples: `llama` (this project's own decoder, Llama architectures only), `llamacpp` (llama.cpp over
+# the model's GGUF file), `transformers` (any model), `auto` (the llama decoder where it applies, else transformers).
+Decoder = Literal["auto", "llama", "llamacpp", "transformers"]
 
 # The keyword arguments of one forward (a transformers model's, which the llama decoder takes too).
 ForwardRequest = dict[str, object]
@@ -58,20 +61,24 @@ class TransformersLM:
         # `auto` takes the llama decoder where a sampling copy is made anyway (another dtype): with one dtype for
         # both roles (a large model on a GPU) its fused matrices would cost memory the transformers forward does not.
         lean = dtype != self.model.dtype and llama_decoder.supports(self.model)
-        if decoder == "llama" or (decoder == "auto" and lean):
-            self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder = llama_decoder.LlamaDecoder(self.model, dtype)
-            decoded_by = f"-{llama_decoder.VERSION}"
+        precision = str(dtype).removeprefix("torch.")
+        self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder | LlamaCppDecoder
+        if decoder == "llamacpp":
+            self.sampler = _llamacpp_decoder(loaded, max_batch_rows)
+            self.decoder, decoded_by = "llamacpp", self.sampler.version  # the GGUF's own formats, whatever dtype
+        elif decoder == "llama" or (decoder == "auto" and lean):
+            self.sampler = llama_decoder.LlamaDecoder(self.model, dtype)
+            self.decoder, decoded_by = "llama", f"{precision}-{llama_decoder.VERSION}"
         else:
             self.sampler = self.model if dtype == self.model.dtype else copy.deepcopy(self.model).to(dtype).eval()
-            decoded_by = ""
-        self.decoder = "llama" if decoded_by else "transformers"
+            self.decoder, decoded_by = "transformers", precision
         # Instructions decoded together come out bit for bit as alone where the decoder's row products do not
-        # depend on their batch (checked on this machine's kernels); transformers' forward may only share them
-        # when allowed to, and then a sample may depend on its batch-mates.
+        # depend on their batch (checked on this machine's kernels); other decoders may only share them when
+        # allowed to, and then a sample may depend on its batch-mates.
         self._merges = isinstance(self.sampler, llama_decoder.LlamaDecoder) and self.sampler.rows_independent
         self.share_batches = share_batches and not self._merges
         # Part of the demos' cache key: each decoder rounds its own way.
-        self.sampler_id = str(dtype).removeprefix("torch.") + decoded_by + ("-shared" if self.share_batches else "")
+        self.sampler_id = decoded_by + ("-shared" if self.share_batches else "")
         self.tokenizer = loaded.tokenizer
         self.name = loaded.name
         self.revision = loaded.revision
@@ -408,6 +415,22 @@ def _common_prefix_len(sequences: list[list[int]], limit: int) -> int:
     while length < limit and all(seq[length] == first[length] for seq in sequences):
         length += 1
     return length
+
+
+def _llamacpp_decoder(loaded: LoadedModel, max_rows: int) -> "LlamaCppDecoder":
+    if loaded.gguf is None:
+        raise ModelSourceError(
+            f"INCLET_ENCODER_DECODER=llamacpp reads the model's GGUF file, and {loaded.name} did not come from one "
+            "(use a packaged alias or a .gguf path)"
+        )
+    try:
+        from inclet.encoder.backends.llamacpp_decoder import LlamaCppDecoder
+    except ImportError as exc:
+        raise ModelSourceError(
+            f"INCLET_ENCODER_DECODER=llamacpp needs llama-cpp-python (pip install 'inclet-encoder[llamacpp]'): {exc}"
+        ) from exc
+    vocab_size = int(loaded.model.config.get_text_config().vocab_size)
+    return LlamaCppDecoder(loaded.gguf, vocab_size=vocab_size, max_rows=max_rows)
 
 
 def _eos_ids(model: PreTrainedModel, tokenizer) -> frozenset[int]:

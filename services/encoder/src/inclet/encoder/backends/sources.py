@@ -35,6 +35,7 @@ class LoadedModel:
     tokenizer: object
     name: str
     revision: str
+    gguf: Path | None = None  # the file it came from, when it came from one (llama.cpp reads it as it is)
 
 
 def load_model(
@@ -81,7 +82,7 @@ def _load_gguf(path: Path, name: str, dtype: torch.dtype, converted_dir: Path | 
     converted = converted_dir / f"{name}-{revision}" if converted_dir is not None else None
     if converted is not None and (converted / "config.json").is_file():
         model = AutoModelForCausalLM.from_pretrained(converted, dtype=dtype)
-        return LoadedModel(model, AutoTokenizer.from_pretrained(converted), name, revision)
+        return LoadedModel(model, AutoTokenizer.from_pretrained(converted), name, revision, path)
     # Dequantised to float32 whatever `dtype`, so the kept copy holds the GGUF's values exactly.
     model = AutoModelForCausalLM.from_pretrained(path.parent, gguf_file=path.name, dtype=torch.float32)
     tokenizer = AutoTokenizer.from_pretrained(path.parent, gguf_file=path.name)
@@ -91,7 +92,7 @@ def _load_gguf(path: Path, name: str, dtype: torch.dtype, converted_dir: Path | 
         del model.config.quantization_config
     if converted is not None:
         _keep_converted(model, tokenizer, converted)
-    return LoadedModel(model.to(dtype), tokenizer, name, revision)
+    return LoadedModel(model.to(dtype), tokenizer, name, revision, path)
 
 
 def _keep_converted(model: PreTrainedModel, tokenizer: object, target: Path) -> None:
