@@ -1,7 +1,6 @@
 """Fixtures shared by all test packages: real servers on free ports, the real Redis."""
 
 import os
-import subprocess
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -12,7 +11,7 @@ import redis
 
 from inclet.shared.process import free_port, start_service
 
-__all__ = ["free_port", "running_service", "service_process"]
+__all__ = ["free_port", "running_service"]
 
 REDIS_URL = os.environ.get("INCLET_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 BIN = Path(sys.executable).parent
@@ -28,24 +27,10 @@ def running_service(
     ready_path: str = "/readyz",
     timeout_s: float = 180,
 ) -> Iterator[str]:
-    """Start `inclet-<service> serve` (or `command args`) on a free port as a real process; yield its base URL."""
-    with service_process(command, env, args=args, port=port, ready_path=ready_path, timeout_s=timeout_s) as (url, _):
-        yield url
-
-
-@contextmanager
-def service_process(
-    command: str,
-    env: dict[str, str],
-    *,
-    args: Sequence[str] = ("serve",),
-    port: int | None = None,
-    ready_path: str = "/readyz",
-    timeout_s: float = 180,
-) -> Iterator[tuple[str, subprocess.Popen]]:
-    """`running_service`, yielding the process too (for tests that kill it)."""
+    """Start `inclet-<service> serve` (or `command args`) on a free port as a real process; yield its base URL.
+    (`start_service` itself yields the process too, for tests that kill it.)"""
     with start_service(command, env, args=args, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
-        yield service.url, service.process
+        yield service.url
 
 
 @pytest.fixture(scope="session")

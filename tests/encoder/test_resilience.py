@@ -15,7 +15,8 @@ import redis
 
 from inclet.encoder.core.cache import CLAIM_PREFIX
 from inclet.shared.client import EncoderClient
-from tests.conftest import TINY_ENCODER_ENV, running_service, service_process
+from inclet.shared.process import start_service
+from tests.conftest import TINY_ENCODER_ENV, running_service
 
 # Long demos: a few seconds of tiny-model decoding per request, enough to overlap requests on purpose.
 SLOW = {**TINY_ENCODER_ENV, "INCLET_ENCODER_MAX_NEW_TOKENS": "128"}
@@ -112,10 +113,10 @@ def test_a_dead_replicas_claim_lapses_and_another_computes(own_redis):
     store = redis.Redis.from_url(own_redis.url)
     body = expensive("claimed by the dead", count=2)
     with running_service("inclet-encoder", env) as survivor:
-        with service_process("inclet-encoder", env) as (doomed, process):
-            in_background(doomed, body, 30)
+        with start_service("inclet-encoder", env) as doomed:
+            in_background(doomed.url, body, 30)
             wait_for(lambda: store.keys(CLAIM_PREFIX + "*"), what="a claim")
-            process.send_signal(signal.SIGKILL)  # dies holding its claims
+            doomed.process.send_signal(signal.SIGKILL)  # dies holding its claims
         response = post(survivor, body)
         assert response.status_code == 200 and len(response.json()["results"]) == 2
         assert metric(survivor, "inclet_encoder_computed_instructions_total") == 2
