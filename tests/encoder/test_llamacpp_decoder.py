@@ -9,7 +9,7 @@ import torch
 
 from inclet.encoder.backends.base import Sampling
 from inclet.encoder.backends.hf import TransformersLM
-from inclet.encoder.backends.llamacpp_decoder import LlamaCppDecoder
+from inclet.encoder.backends.llamacpp_decoder import LlamaCppDecoder, LlamaCppError
 from inclet.encoder.backends.sources import ModelSourceError, load_model
 from inclet.encoder.core import prompts
 from inclet.encoder.settings import EncoderSettings
@@ -111,3 +111,11 @@ def test_the_thread_count_follows_torch_and_changes_no_bits(lm):
         torch.set_num_threads(before)
     torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
     torch.testing.assert_close(runs[0], runs[2], rtol=0, atol=0)
+
+
+@torch.inference_mode()
+def test_a_row_longer_than_its_kv_stream_is_refused_with_the_reason(lm):
+    too_long = torch.randint(3, 200, (1, 600))  # the stream holds 384 prompt cells + 64 new, rounded up: 512
+    with pytest.raises(LlamaCppError, match="a row longer than 512 tokens"):
+        lm.sampler(input_ids=too_long)
+    assert lm.sampler(input_ids=too_long[:, :100]).logits.shape == (1, 1, lm.sampler.vocab_size)  # still usable

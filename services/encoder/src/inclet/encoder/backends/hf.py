@@ -52,6 +52,7 @@ class TransformersLM:
         decoder: Decoder = "auto",
         share_batches: bool = False,
         before_step: Callable[[], None] | None = None,
+        max_new_tokens: int = 64,
     ) -> None:
         self.model: PreTrainedModel = loaded.model.eval()
         self.device = self.model.device
@@ -64,7 +65,7 @@ class TransformersLM:
         precision = str(dtype).removeprefix("torch.")
         self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder | LlamaCppDecoder
         if decoder == "llamacpp":
-            self.sampler = _llamacpp_decoder(loaded, max_batch_rows)
+            self.sampler = _llamacpp_decoder(loaded, max_batch_rows, max_new_tokens)
             self.decoder, decoded_by = "llamacpp", self.sampler.version  # the GGUF's own formats, whatever dtype
         elif decoder == "llama" or (decoder == "auto" and lean):
             self.sampler = llama_decoder.LlamaDecoder(self.model, dtype)
@@ -86,6 +87,7 @@ class TransformersLM:
         self.hidden_size = int(text_config.hidden_size)
         self.num_layers = int(text_config.num_hidden_layers)
         self.max_batch_rows = max_batch_rows
+        # (`max_new_tokens`: the longest completion asked for, which sizes llama.cpp's KV streams.)
         # Called before every decode step, on the thread that decodes: the service fits its thread count to the
         # cores free now there, as a long batch may start on a busy host and go on on an idle one.
         self._before_step = before_step
@@ -417,7 +419,7 @@ def _common_prefix_len(sequences: list[list[int]], limit: int) -> int:
     return length
 
 
-def _llamacpp_decoder(loaded: LoadedModel, max_rows: int) -> "LlamaCppDecoder":
+def _llamacpp_decoder(loaded: LoadedModel, max_rows: int, max_new_tokens: int) -> "LlamaCppDecoder":
     if loaded.gguf is None:
         raise ModelSourceError(
             f"INCLET_ENCODER_DECODER=llamacpp reads the model's GGUF file, and {loaded.name} did not come from one "
@@ -430,7 +432,7 @@ def _llamacpp_decoder(loaded: LoadedModel, max_rows: int) -> "LlamaCppDecoder":
             f"INCLET_ENCODER_DECODER=llamacpp needs llama-cpp-python (pip install 'inclet-encoder[llamacpp]'): {exc}"
         ) from exc
     vocab_size = int(loaded.model.config.get_text_config().vocab_size)
-    return LlamaCppDecoder(loaded.gguf, vocab_size=vocab_size, max_rows=max_rows)
+    return LlamaCppDecoder(loaded.gguf, vocab_size=vocab_size, max_rows=max_rows, max_new_tokens=max_new_tokens)
 
 
 def _eos_ids(model: PreTrainedModel, tokenizer) -> frozenset[int]:

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 VERSION = f"llamacpp-{lc.__version__}"
-# KV cells per sequence: the longest prompt plus its new tokens (a SmolLM2 demo prompt is ~150 tokens, 64 new).
-CELLS_PER_SEQUENCE = 512
+# KV cells a sequence has beyond its new tokens: room for the prompt (a SmolLM2 demo prompt is ~150 tokens).
+PROMPT_CELLS = 384
 # Tokens per llama_decode call; longer inputs go in several calls.
 BATCH_TOKENS = 512
 
@@ -90,7 +90,7 @@ class LlamaCppDecoder:
 
     version = VERSION
 
-    def __init__(self, gguf: Path, *, vocab_size: int, max_rows: int) -> None:
+    def __init__(self, gguf: Path, *, vocab_size: int, max_rows: int, max_new_tokens: int) -> None:
         lc.llama_backend_init()
         lc.llama_log_set(_quiet, None)
         self._model = lc.llama_model_load_from_file(str(gguf).encode(), lc.llama_model_default_params())
@@ -101,8 +101,9 @@ class LlamaCppDecoder:
             raise LlamaCppError(f"{gguf.name}: llama.cpp reads {self.vocab_size} tokens, transformers {vocab_size}")
         # the loop holds a batch's rows, the shared head and its copy at once
         sequences = min(max_rows + 4, 256)
+        self._cells = -(-(PROMPT_CELLS + max_new_tokens) // 256) * 256  # rounded up to 256
         params = lc.llama_context_default_params()
-        params.n_ctx = CELLS_PER_SEQUENCE * sequences
+        params.n_ctx = self._cells * sequences
         params.n_batch = params.n_ubatch = BATCH_TOKENS
         params.n_seq_max = sequences
         params.kv_unified = False  # a stream per sequence
@@ -165,7 +166,8 @@ class LlamaCppDecoder:
         status = lc.llama_decode(self._context, batch)
         if status != 0:
             raise LlamaCppError(
-                f"llama_decode failed ({status}): a row longer than {CELLS_PER_SEQUENCE} tokens has no KV cell left"
+                f"llama_decode failed ({status}): a row longer than {self._cells} tokens (prompt and completion) "
+                "has no KV cell left"
                 if status == 1
                 else f"llama_decode failed ({status})"
             )

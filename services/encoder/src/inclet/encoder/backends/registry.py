@@ -32,6 +32,7 @@ def load_language_model(
             decoder=settings.decoder,
             share_batches=settings.share_batches,
             before_step=before_step,
+            max_new_tokens=settings.max_new_tokens,  # sizes llama.cpp's KV streams
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
 
