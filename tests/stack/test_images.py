@@ -85,6 +85,18 @@ def test_base_image_and_torch_pin(service: str) -> None:
     assert "docker/wheels /wheels" in image.all("COPY")
 
 
+# Extras the images leave out: llama-cpp-python compiles llama.cpp, the slim bases have no compiler, and no default
+# uses it (the README's configuration table says so).
+IMAGE_LEAVES_OUT = {"llamacpp"}
+
+
+def without_left_out_extras(target: str) -> str:
+    """`path[a,b]` with the extras the images leave out removed."""
+    path, _, extras = target.partition("[")
+    kept = [e for e in extras.rstrip("]").split(",") if e and e not in IMAGE_LEAVES_OUT]
+    return f"{path}[{','.join(kept)}]" if kept else path
+
+
 def requirements_targets(image: Dockerfile) -> list[str]:
     """The projects whose third-party requirements docker/requirements.py lists, extras included."""
     (command,) = [args for args in image.all("RUN") if "requirements.py" in args]
@@ -101,7 +113,7 @@ def test_local_installs_are_the_service_closure(service: str) -> None:
     makefile = makefile_local_targets()
     image = dockerfile(service)
     # third-party requirements first, from the pyproject files alone (with the Makefile's extras) ...
-    assert sorted(requirements_targets(image)) == sorted(makefile[path] for path in wanted)
+    assert sorted(requirements_targets(image)) == sorted(without_left_out_extras(makefile[path]) for path in wanted)
     # ... then the projects themselves, without their dependencies
     (local,) = [words for words in image.pip_installs() if any(w.startswith(APP) for w in words)]
     assert local[0] == "--no-deps" and sorted(w.removeprefix(APP) for w in local[1:]) == sorted(wanted)
