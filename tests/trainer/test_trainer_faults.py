@@ -149,7 +149,12 @@ def test_stopping_the_service_checkpoints_and_stops_the_runs_of_its_local_ray(tm
     run_dir = Path(state["run_dir"])
     status = json.loads((run_dir / "status.json").read_text())
     assert status["status"] == "STOPPED" and status["resumable"], status
-    assert checkpoint_steps(run_dir)[-1] >= 1024 and not alive(worker)
+    assert checkpoint_steps(run_dir)[-1] >= 1024
+    # Ray reaps its worker processes after its shutdown returns: the worker goes within seconds, not with the run
+    deadline = time.monotonic() + 10
+    while alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not alive(worker)
     assert "stop requested at" in (run_dir / "train.log").read_text()
 
 
