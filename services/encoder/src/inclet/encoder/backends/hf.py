@@ -65,6 +65,7 @@ class TransformersLM:
         precision = str(dtype).removeprefix("torch.")
         self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder | LlamaCppDecoder
         if decoder == "llamacpp":
+            # its KV streams are sized for the longest completion asked for
             self.sampler = _llamacpp_decoder(loaded, max_batch_rows, max_new_tokens)
             self.decoder, decoded_by = "llamacpp", self.sampler.version  # the GGUF's own formats, whatever dtype
         elif decoder == "llama" or (decoder == "auto" and lean):
@@ -87,7 +88,6 @@ class TransformersLM:
         self.hidden_size = int(text_config.hidden_size)
         self.num_layers = int(text_config.num_hidden_layers)
         self.max_batch_rows = max_batch_rows
-        # (`max_new_tokens`: the longest completion asked for, which sizes llama.cpp's KV streams.)
         # Called before every decode step, on the thread that decodes: the service fits its thread count to the
         # cores free now there, as a long batch may start on a busy host and go on on an idle one.
         self._before_step = before_step
