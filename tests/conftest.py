@@ -2,6 +2,7 @@
 
 import os
 import sys
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -11,7 +12,7 @@ import redis
 
 from inclet.shared.process import free_port, start_service
 
-__all__ = ["free_port", "running_service"]
+__all__ = ["free_port", "running_service", "wait_until"]
 
 REDIS_URL = os.environ.get("INCLET_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 BIN = Path(sys.executable).parent
@@ -31,6 +32,14 @@ def running_service(
     (`start_service` itself yields the process too, for tests that kill it.)"""
     with start_service(command, env, args=args, port=port, ready_path=ready_path, timeout_s=timeout_s) as service:
         yield service.url
+
+
+def wait_until(condition, timeout_s: float = 10, what: str = "condition") -> None:
+    """Poll `condition()` until it holds; fail after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"{what} not reached within {timeout_s}s"
+        time.sleep(0.05)
 
 
 @pytest.fixture(scope="session")

@@ -4,6 +4,7 @@ import time
 import pytest
 
 from inclet.encoder.core.cache import MemoryCache, RedisCache, cache_key
+from tests.conftest import wait_until
 
 BASE = dict(
     text="Push the red ball",
@@ -57,13 +58,6 @@ def test_redis_cache_round_trip(redis_url):
     cache.close()
 
 
-def wait_for(condition, timeout_s: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-
-
 def test_redis_down_opens_the_breaker_buffers_stores_and_writes_them_back(own_redis):
     async def scenario() -> None:  # one event loop for the cache's async client throughout
         cache = RedisCache(own_redis.url, probe_every_s=0.05)
@@ -71,14 +65,14 @@ def test_redis_down_opens_the_breaker_buffers_stores_and_writes_them_back(own_re
         assert await cache.get_many(["k"]) == [b"v"]
         own_redis.stop()
         assert await cache.get_many(["k"]) == [None]  # a miss, not an exception; the breaker opens
-        await asyncio.to_thread(wait_for, lambda: not cache.available)
+        await asyncio.to_thread(wait_until, lambda: not cache.available, 5.0)
         healthy, reason = cache.status()
         assert not healthy and "redis unreachable" in reason
         assert await cache.get_many(["k"]) == [None]  # at once: the breaker is open
         assert cache.claim(["k"], "me", 1.0) == [True], "without Redis a replica computes for itself"
         cache.set_many({"k2": b"v2"})  # kept for write-back, not raised
         own_redis.start()  # same port, empty (nothing on disk)
-        await asyncio.to_thread(wait_for, lambda: cache.available)
+        await asyncio.to_thread(wait_until, lambda: cache.available, 5.0)
         assert cache.status() == (True, None)
         assert await cache.get_many(["k", "k2"]) == [None, b"v2"], "the store made while down was written back"
         cache.close()
@@ -98,6 +92,6 @@ def test_a_claim_is_held_by_one_owner_until_released_or_lapsed(redis_url):
     assert second.claimed(keys) == [False, True]
     assert second.claim(keys[:1], "second", 0.2) == [True]
     first.refresh_claims(keys[:1], "first", 5.0)  # not its claim any more: no effect
-    wait_for(lambda: first.claimed(keys[:1]) == [False])  # second's short claim lapsed
+    wait_until(lambda: first.claimed(keys[:1]) == [False], 5.0)  # second's short claim lapsed
     first.close()
     second.close()

@@ -16,7 +16,7 @@ import redis
 from inclet.encoder.core.cache import CLAIM_PREFIX
 from inclet.shared.client import EncoderClient
 from inclet.shared.process import start_service
-from tests.conftest import TINY_ENCODER_ENV, running_service
+from tests.conftest import TINY_ENCODER_ENV, running_service, wait_until
 
 # Long demos: a few seconds of tiny-model decoding per request, enough to overlap requests on purpose.
 SLOW = {**TINY_ENCODER_ENV, "INCLET_ENCODER_MAX_NEW_TOKENS": "128"}
@@ -30,13 +30,6 @@ def metric(url: str, name: str) -> float:
     match = re.search(rf"^{name} (\S+)$", httpx.get(url + "/metrics").text, re.M)
     assert match, name
     return float(match.group(1))
-
-
-def wait_for(condition, timeout_s: float = 10, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, f"{what} not reached within {timeout_s}s"
-        time.sleep(0.05)
 
 
 def in_background(url: str, body: dict, timeout: float = 120) -> None:
@@ -76,7 +69,7 @@ def test_redis_outage_under_load_serves_every_hit_and_writes_back(own_redis):
             clients = [pool.submit(client, i) for i in range(8)]
             time.sleep(0.5)
             own_redis.process.send_signal(signal.SIGKILL)  # the hard way: no goodbye to the connections
-            wait_for(lambda: httpx.get(url + "/readyz").json()["cache_status"] == "degraded", what="degraded")
+            wait_until(lambda: httpx.get(url + "/readyz").json()["cache_status"] == "degraded", what="degraded")
             during = post(url, {"instruction": "Keep the green ball in front of the purple ball", "n": 1, "seed": 5})
             time.sleep(0.5)
             stop.set()
@@ -88,7 +81,7 @@ def test_redis_outage_under_load_serves_every_hit_and_writes_back(own_redis):
         assert again.json()["results"][0]["cached"], "computed during the outage, kept in process"
 
         own_redis.start()  # same port, empty (nothing on disk)
-        wait_for(lambda: httpx.get(url + "/readyz").json()["cache_status"] == "ok", what="ok again")
+        wait_until(lambda: httpx.get(url + "/readyz").json()["cache_status"] == "ok", what="ok again")
         stored = redis.Redis.from_url(own_redis.url).keys("inclet:enc:*")
         assert len(stored) >= 1, "the result computed during the outage was written back to Redis"
 
@@ -115,7 +108,7 @@ def test_a_dead_replicas_claim_lapses_and_another_computes(own_redis):
     with running_service("inclet-encoder", env) as survivor:
         with start_service("inclet-encoder", env) as doomed:
             in_background(doomed.url, body, 30)
-            wait_for(lambda: store.keys(CLAIM_PREFIX + "*"), what="a claim")
+            wait_until(lambda: store.keys(CLAIM_PREFIX + "*"), what="a claim")
             doomed.process.send_signal(signal.SIGKILL)  # dies holding its claims
         response = post(survivor, body)
         assert response.status_code == 200 and len(response.json()["results"]) == 2
@@ -130,7 +123,7 @@ def test_a_flood_of_expensive_requests_is_refused_while_hits_are_served():
         post(url, hit)
         with ThreadPoolExecutor(6) as pool:
             flood = [pool.submit(post, url, expensive(f"flood {i}")) for i in range(6)]
-            wait_for(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work queued")
+            wait_until(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work queued")
             during = post(url, hit, timeout=5)
             statuses = [f.result().status_code for f in flood]
         assert during.status_code == 200 and during.json()["results"][0]["cached"], "cache hits are never refused"
@@ -142,7 +135,7 @@ def test_a_flood_of_expensive_requests_is_refused_while_hits_are_served():
         # The typed client backs off for Retry-After and gets its vectors once the queue has room.
         before = metric(url, 'inclet_encoder_requests_total{method="inclet",status="429"}')
         in_background(url, expensive("busy again"))
-        wait_for(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work queued")
+        wait_until(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work queued")
         with EncoderClient(url, deadline_s=120, backoff_s=0.05) as client:
             vectors = client.encode(expensive("patient")["instructions"], n=16)
         assert len(vectors) == 4
@@ -161,8 +154,8 @@ def test_a_caller_that_leaves_cancels_its_queued_work():
         computed = "inclet_encoder_computed_instructions_total"
         base = metric(url, computed)
         in_background(url, expensive("running", count=3))
-        wait_for(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work running")
+        wait_until(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work running")
         with pytest.raises(httpx.TimeoutException):
             post(url, expensive("abandoned", count=3), timeout=0.3)  # queued behind the first, then the caller leaves
-        wait_for(lambda: metric(url, "inclet_encoder_queued_samples") == 0, timeout_s=60, what="the queue drained")
+        wait_until(lambda: metric(url, "inclet_encoder_queued_samples") == 0, timeout_s=60, what="the queue drained")
         assert metric(url, computed) - base == 3, "only the running job was computed; the abandoned one was dropped"

@@ -17,7 +17,7 @@ import pytest
 from inclet.trainer.config import RunConfig
 from inclet.trainer.runs import RunStore, run_lock
 from inclet.trainer.training import train
-from tests.conftest import running_service
+from tests.conftest import running_service, wait_until
 from tests.trainer.test_trainer_service import AUTH, SMALL, TOKEN, finished, submit, wait_for
 
 # On top of SMALL (rollouts of 512, a checkpoint each): an evaluation each rollout too, 4 episodes per split.
@@ -151,10 +151,7 @@ def test_stopping_the_service_checkpoints_and_stops_the_runs_of_its_local_ray(tm
     assert status["status"] == "STOPPED" and status["resumable"], status
     assert checkpoint_steps(run_dir)[-1] >= 1024
     # Ray reaps its worker processes after its shutdown returns: the worker goes within seconds, not with the run
-    deadline = time.monotonic() + 10
-    while alive(worker) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not alive(worker)
+    wait_until(lambda: not alive(worker), what="the run's Ray worker gone")
     assert "stop requested at" in (run_dir / "train.log").read_text()
 
 
