@@ -34,8 +34,10 @@ $(STAMP): $(PROJECTS)
 run: $(STAMP)
 	$(VENV)/bin/inclet-trainer main
 
+# Redis, Docker's engine and debootstrap come up (installed from Debian's packages where missing) for the
+# tests and go down after them.
 test: $(STAMP)
-	$(PY) -m pytest
+	tests/with_services.sh $(PY) -m pytest
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

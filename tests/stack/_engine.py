@@ -28,10 +28,10 @@ def binary(name: str, hint: str) -> str:
 
 def require_engine() -> str:
     """The docker client, once the engine answers; a failure with the engine's reason otherwise (never a skip)."""
-    docker = binary("docker", ".ci/run installs Debian's docker.io and starts dockerd")
+    docker = binary("docker", "make test installs Debian's docker.io and starts dockerd")
     result = subprocess.run([docker, "info", "--format", "{{.ServerVersion}}"], capture_output=True, text=True)
     if result.returncode != 0:
-        pytest.fail(f"the Docker engine does not answer (.ci/run starts dockerd): {result.stderr.strip()}")
+        pytest.fail(f"the Docker engine does not answer (make test starts dockerd): {result.stderr.strip()}")
     return docker
 
 

@@ -24,7 +24,7 @@ def compose(*args: str, env: dict[str, str] | None = None) -> subprocess.Complet
     binary = shutil.which("docker-compose")
     if binary is None:
         if os.environ.get("INCLET_STACK_REQUIRE_COMPOSE"):
-            pytest.fail("docker-compose is not installed (.ci/run installs Debian's package)")
+            pytest.fail("docker-compose is not installed (make test installs Debian's package)")
         pytest.skip("docker-compose not installed (apt-get install docker-compose)")
     return subprocess.run(
         [binary, "-f", str(COMPOSE), *args],

@@ -3,7 +3,7 @@ in compose's order and used from the host over the published ports, then restart
 
 Base images: where no container registry is reachable (as on CI), docker/build-local-bases.sh makes them from
 Debian's packages and docker/local.env selects them; INCLET_STACK_BASES=public builds on python:3.11-slim and
-redis:7-alpine instead. .ci/run starts the engine; without one these tests fail with the reason, never skip.
+redis:7-alpine instead. make test starts the engine; without one these tests fail with the reason, never skip.
 The measured facts (image sizes, build and start-up times) are printed in pytest's summary, and written as JSON
 to $INCLET_STACK_REPORT when it is set.
 """
