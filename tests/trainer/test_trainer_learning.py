@@ -9,7 +9,8 @@ import gymnasium as gym
 from inclet.trainer.conditioning import OracleVectors
 from inclet.trainer.config import RunConfig
 from inclet.trainer.evaluation import RandomPolicy, evaluate_split
-from inclet.trainer.training import EVAL_SEED_OFFSET, make_env, train
+from inclet.trainer.env_factory import make_vec_env
+from inclet.trainer.training import EVAL_SEED_OFFSET, train
 
 TASKS = ["red_behind_blue"]  # one goal: learnable in tens of thousands of steps (all eight need far more)
 EPISODES = 60
@@ -32,7 +33,7 @@ def test_oracle_ppo_beats_a_random_policy(tmp_path: Path) -> None:
     env_id_space = gym.make(config.gym_id).action_space
     random = evaluate_split(
         RandomPolicy(env_id_space),
-        lambda split: make_env(config, OracleVectors(config.env), split),
+        lambda split, n: make_vec_env(config, OracleVectors(config.env), split, n, autoreset=False),
         "train",
         TASKS,
         EPISODES,

@@ -2,7 +2,7 @@
 
 Importing this package registers ``inclet/ClevrRobot-v0`` and ``inclet/FrankaKitchen-v0``. Entry points are
 strings, so MuJoCo scenes and gymnasium-robotics load only when an environment is made. The instruction
-sets are in :mod:`inclet.envs.instructions`.
+sets are in :mod:`inclet.envs.instructions`; many scenes in one process: :func:`inclet.envs.vector.make_vec`.
 """
 
 from gymnasium.envs.registration import register, registry
@@ -11,10 +11,12 @@ CLEVR_ROBOT_ID = "inclet/ClevrRobot-v0"
 FRANKA_KITCHEN_ID = "inclet/FrankaKitchen-v0"
 # Gymnasium id -> instruction-set name (the ``env`` argument of inclet.envs.instructions).
 ENV_OF_ID = {CLEVR_ROBOT_ID: "clevr_robot", FRANKA_KITCHEN_ID: "franka_kitchen"}
+# Gymnasium id -> a VecEnv stepping many of its scenes natively; other ids get inclet.envs.vector.ThreadedVecEnv.
+VEC_ENTRY_POINTS = {CLEVR_ROBOT_ID: "inclet.envs.clevr_robot_vec:ClevrRobotVecEnv"}
 
 if CLEVR_ROBOT_ID not in registry:  # re-importing (e.g. importlib.reload) must not warn about re-registration
     register(id=CLEVR_ROBOT_ID, entry_point="inclet.envs.clevr_robot:ClevrRobotEnv")
 if FRANKA_KITCHEN_ID not in registry:
     register(id=FRANKA_KITCHEN_ID, entry_point="inclet.envs.franka_kitchen:FrankaKitchenEnv")
 
-__all__ = ["CLEVR_ROBOT_ID", "ENV_OF_ID", "FRANKA_KITCHEN_ID"]
+__all__ = ["CLEVR_ROBOT_ID", "ENV_OF_ID", "FRANKA_KITCHEN_ID", "VEC_ENTRY_POINTS"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -10,6 +9,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from numpy.typing import ArrayLike
 
 from inclet.envs import instructions as ins
 
@@ -74,12 +74,72 @@ def scene_xml() -> str:
 """
 
 
-def relation_holds(first_xy: Sequence[float], second_xy: Sequence[float], direction: Sequence[float]) -> bool:
-    """Whether ``first`` lies in the 90-degree sector of ``second`` along ``direction`` and near enough."""
-    dx, dy = first_xy[0] - second_xy[0], first_xy[1] - second_xy[1]
-    along = dx * direction[0] + dy * direction[1]
-    across = dy * direction[0] - dx * direction[1]
-    return bool(along > abs(across) and math.hypot(dx, dy) < SUCCESS_DISTANCE)
+# qpos: 7 per free ball (x, y, z, quaternion), then the agent's two slides; qvel: 6 per ball, then the agent's.
+BALL_XY = np.array([[7 * i, 7 * i + 1] for i in range(N_BALLS)]).ravel()
+AGENT_QPOS = 7 * N_BALLS
+AGENT_QVEL = 6 * N_BALLS
+
+
+def sample_start(rng: np.random.Generator) -> np.ndarray:
+    """Uniform ball centres inside the reachable box, pairwise at least one diameter apart, shape (5, 2)."""
+    low, high = np.array(BOX_LOW), np.array(BOX_HIGH)
+    xy = np.empty((N_BALLS, 2))
+    i = 0
+    while i < N_BALLS:
+        xy[i] = rng.uniform(low, high)
+        if i == 0 or np.min(np.hypot(*(xy[:i] - xy[i]).T)) >= 2 * BALL_RADIUS:
+            i += 1
+    return xy
+
+
+def place_balls(model: mujoco.MjModel, data: mujoco.MjData, xy: np.ndarray) -> None:
+    """Reset ``data`` with the balls at rest at ``xy`` (shape (5, 2)) and the agent parked outside the walls."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(N_BALLS, 2)
+    mujoco.mj_resetData(model, data)
+    qpos = data.qpos
+    for i in range(N_BALLS):
+        qpos[7 * i : 7 * i + 7] = (xy[i, 0], xy[i, 1], BALL_RADIUS, 1.0, 0.0, 0.0, 0.0)
+    # Outside the walls the agent touches nothing until the first push.
+    qpos[AGENT_QPOS : AGENT_QPOS + 2] = (0.0, -1.0)
+    mujoco.mj_forward(model, data)
+
+
+def push(model: mujoco.MjModel, data: mujoco.MjData, action: int) -> None:
+    """One action: the agent jumps behind ball ``action // 8`` and pushes it along ``DIRECTIONS[action % 8]``
+    for ``SUBSTEPS`` physics steps (the GIL is released while MuJoCo steps)."""
+    ball, direction = divmod(action, len(DIRECTIONS))
+    dx, dy = DIRECTIONS[direction]
+    qpos = data.qpos
+    qpos[AGENT_QPOS] = qpos[7 * ball] - PUSH_OFFSET * dx
+    qpos[AGENT_QPOS + 1] = qpos[7 * ball + 1] - PUSH_OFFSET * dy
+    data.qvel[AGENT_QVEL : AGENT_QVEL + 2] = 0.0
+    data.ctrl[0] = dx
+    data.ctrl[1] = dy
+    mujoco.mj_step(model, data, SUBSTEPS)
+
+
+def task_goal(task: ins.Task) -> tuple[int, tuple[float, float], int]:
+    """(moved ball, unit direction of the relation, reference ball) of a CLEVR-Robot task."""
+    first, relation, second = task.goal
+    colours = ins.clevr_colours()
+    return colours.index(first), ins.clevr_relations()[relation], colours.index(second)
+
+
+def relation_holds(first_xy: ArrayLike, second_xy: ArrayLike, direction: ArrayLike) -> np.ndarray:
+    """Whether ``first`` lies in the 90-degree sector of ``second`` along ``direction`` and near enough.
+
+    Broadcasts over leading axes (the last holds x, y), so one definition serves one scene and many."""
+    d = np.asarray(first_xy) - np.asarray(second_xy)
+    u = np.asarray(direction)
+    along = d[..., 0] * u[..., 0] + d[..., 1] * u[..., 1]
+    across = d[..., 1] * u[..., 0] - d[..., 0] * u[..., 1]
+    return (along > np.abs(across)) & (np.hypot(d[..., 0], d[..., 1]) < SUCCESS_DISTANCE)
+
+
+def target_distance(first_xy: ArrayLike, second_xy: ArrayLike, direction: ArrayLike) -> np.ndarray:
+    """Distance of ``first`` to the point the relation asks for: ``second + TARGET_OFFSET * direction``."""
+    gap = np.asarray(first_xy) - np.asarray(second_xy) - TARGET_OFFSET * np.asarray(direction)
+    return np.hypot(gap[..., 0], gap[..., 1])
 
 
 class ClevrRobotEnv(gym.Env):
@@ -98,20 +158,10 @@ class ClevrRobotEnv(gym.Env):
         self.split = split
         self.tasks = ins.select_tasks(ins.CLEVR_ROBOT, tasks)
         self.max_steps = max_steps
-        colours = ins.clevr_colours()
-        relations = ins.clevr_relations()
-        # task id -> (moved ball, relation direction, reference ball)
-        self._goal_of = {}
-        for t in self.tasks:
-            first, relation, second = t.goal
-            self._goal_of[t.id] = (colours.index(first), relations[relation], colours.index(second))
+        self._goal_of = {t.id: task_goal(t) for t in self.tasks}
 
         self.model = mujoco.MjModel.from_xml_string(scene_xml())
         self.data = mujoco.MjData(self.model)
-        # qpos: 7 per free ball (x, y, z, quaternion), then the agent's two slides.
-        self._ball_xy = np.array([[7 * i, 7 * i + 1] for i in range(N_BALLS)]).ravel()
-        self._agent_qpos = 7 * N_BALLS
-        self._agent_qvel = 6 * N_BALLS
 
         self.action_space = spaces.Discrete(N_BALLS * len(DIRECTIONS))
         self.observation_space = spaces.Box(-1.0, 1.0, shape=(2 * N_BALLS,), dtype=np.float32)
@@ -125,36 +175,28 @@ class ClevrRobotEnv(gym.Env):
 
     def ball_positions(self) -> np.ndarray:
         """Ball centres as a (5, 2) array."""
-        return self.data.qpos[self._ball_xy].reshape(N_BALLS, 2).copy()
+        return self.data.qpos[BALL_XY].reshape(N_BALLS, 2).copy()
 
     def set_ball_positions(self, xy: np.ndarray) -> np.ndarray:
         """Place the balls at rest at ``xy`` (shape (5, 2)); returns the observation. For tests and demos."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(N_BALLS, 2)
-        mujoco.mj_resetData(self.model, self.data)
-        qpos = self.data.qpos
-        for i in range(N_BALLS):
-            qpos[7 * i : 7 * i + 7] = (xy[i, 0], xy[i, 1], BALL_RADIUS, 1.0, 0.0, 0.0, 0.0)
-        # Park the agent outside the walls, where it touches nothing until the first push.
-        qpos[self._agent_qpos : self._agent_qpos + 2] = (0.0, -1.0)
-        mujoco.mj_forward(self.model, self.data)
+        place_balls(self.model, self.data, xy)
         self._distance = self._target_distance()
         return self._obs()
 
     def is_success(self) -> bool:
         """Whether the current task's relation holds now."""
-        first, direction, second = self._goal_of[self._task.id]
-        xy = self.data.qpos[self._ball_xy]
-        return relation_holds(xy[2 * first : 2 * first + 2], xy[2 * second : 2 * second + 2], direction)
+        return bool(relation_holds(*self._goal_points()))
 
     def _target_distance(self) -> float:
+        return float(target_distance(*self._goal_points()))
+
+    def _goal_points(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
         first, direction, second = self._goal_of[self._task.id]
-        xy = self.data.qpos[self._ball_xy]
-        tx = xy[2 * second] + TARGET_OFFSET * direction[0]
-        ty = xy[2 * second + 1] + TARGET_OFFSET * direction[1]
-        return math.hypot(xy[2 * first] - tx, xy[2 * first + 1] - ty)
+        xy = self.data.qpos[BALL_XY]
+        return xy[2 * first : 2 * first + 2], xy[2 * second : 2 * second + 2], direction
 
     def _obs(self) -> np.ndarray:
-        return self.data.qpos[self._ball_xy].astype(np.float32)
+        return self.data.qpos[BALL_XY].astype(np.float32)
 
     def _info(self, success: bool) -> dict[str, Any]:
         return ins.episode_info(self._task, self._instruction, success)
@@ -170,21 +212,12 @@ class ClevrRobotEnv(gym.Env):
         self._task, self._instruction = task, sentence
         self._steps = 0
         while True:
-            obs = self.set_ball_positions(self._sample_start())
+            obs = self.set_ball_positions(sample_start(self.np_random))
             if not self.is_success():
                 return obs, self._info(False)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        ball, direction = divmod(int(action), len(DIRECTIONS))
-        dx, dy = DIRECTIONS[direction]
-        data = self.data
-        a = self._agent_qpos
-        data.qpos[a] = data.qpos[7 * ball] - PUSH_OFFSET * dx
-        data.qpos[a + 1] = data.qpos[7 * ball + 1] - PUSH_OFFSET * dy
-        data.qvel[self._agent_qvel : self._agent_qvel + 2] = 0.0
-        data.ctrl[0] = dx
-        data.ctrl[1] = dy
-        mujoco.mj_step(self.model, data, SUBSTEPS)
+        push(self.model, self.data, int(action))
         self._steps += 1
 
         distance = self._target_distance()
@@ -197,16 +230,3 @@ class ClevrRobotEnv(gym.Env):
         elif truncated:
             reward += TIMEOUT_PENALTY
         return self._obs(), reward, success, truncated, self._info(success)
-
-    # --- sampling ------------------------------------------------------------------------------------
-
-    def _sample_start(self) -> np.ndarray:
-        """Uniform ball centres inside the reachable box, pairwise at least one diameter apart."""
-        low, high = np.array(BOX_LOW), np.array(BOX_HIGH)
-        xy = np.empty((N_BALLS, 2))
-        i = 0
-        while i < N_BALLS:
-            xy[i] = self.np_random.uniform(low, high)
-            if i == 0 or np.min(np.hypot(*(xy[:i] - xy[i]).T)) >= 2 * BALL_RADIUS:
-                i += 1
-        return xy

@@ -15,6 +15,8 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from inclet.envs import instructions as ins
 from inclet.shared.client import EncoderClient
@@ -179,3 +181,48 @@ class InstructionConditioned(gym.Wrapper):
 
     def _observe(self, obs: np.ndarray) -> np.ndarray:
         return np.concatenate((np.asarray(obs, dtype=np.float32).ravel(), self._vector))
+
+
+class VecInstructionConditioned(VecEnvWrapper):
+    """The same for a VecEnv: each env's vector is chosen from its reset info (SB3's `reset_infos`), the vectors of
+    envs starting an episode together fetched in one batched request, and a finished episode's
+    `terminal_observation` keeps the vector it was played with."""
+
+    def __init__(self, venv: VecEnv, provider: VectorProvider) -> None:
+        if provider.dim <= 0:
+            raise ValueError("the provider's dimension is unknown: prefetch its instructions first")
+        self.provider = provider
+        self.state_dim = int(np.prod(venv.observation_space.shape))
+        space = spaces.Box(-np.inf, np.inf, shape=(self.state_dim + provider.dim,), dtype=np.float32)
+        super().__init__(venv, observation_space=space)
+        self._vectors = np.zeros((venv.num_envs, provider.dim), dtype=np.float32)
+
+    def reset(self) -> np.ndarray:
+        obs = self.venv.reset()
+        self._choose(range(self.num_envs))
+        return self._observe(obs)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        restarted = []
+        for i in np.flatnonzero(dones):
+            terminal = infos[i].get("terminal_observation")
+            if terminal is not None:  # the env has started its next episode
+                infos[i]["terminal_observation"] = np.concatenate(
+                    (np.asarray(terminal, dtype=np.float32).ravel(), self._vectors[i])
+                )
+                restarted.append(int(i))
+        self._choose(restarted)
+        return self._observe(obs), rewards, dones, infos
+
+    def _choose(self, indices: Sequence[int]) -> None:
+        reset_infos = self.unwrapped.reset_infos
+        episodes = [(i, reset_infos[i]["instruction"], reset_infos[i]["task_index"]) for i in indices]
+        if episodes:
+            self.provider.prefetch([text for _, text, _ in episodes])
+        for i, text, task_index in episodes:
+            self._vectors[i] = self.provider.vector(text, task_index)
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        states = np.asarray(obs, dtype=np.float32).reshape(self.num_envs, self.state_dim)
+        return np.concatenate((states, self._vectors), axis=1)

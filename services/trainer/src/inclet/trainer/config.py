@@ -125,8 +125,15 @@ class RunConfig(BaseModel):
     method: MethodName = Field("inclet", description="Task representation: an encoder method, `onehot` or `oracle`.")
     total_steps: int = Field(description="Environment steps to train for (rounded up to whole rollouts).", gt=0)
     seed: int = Field(0, ge=0, description="Seed of PPO, the envs and the evaluation episodes.")
-    n_envs: int = Field(16, ge=1, le=256, description="Envs stepped in parallel (one process each).")
-    vec_env: Literal["subproc", "dummy"] = Field("subproc", description="`subproc`: one process per env.")
+    n_envs: int = Field(16, ge=1, le=256, description="Envs stepped side by side; each rollout takes n_steps of each.")
+    vec_env: Literal["batched", "subproc", "dummy"] = Field(
+        "batched",
+        description="`batched`: every env in the run's process, the physics on `env_threads` threads; `subproc`: "
+        "one forked process per env (for an env that is not thread-safe); `dummy`: in process, one at a time.",
+    )
+    env_threads: int | None = Field(
+        None, ge=1, description="Threads stepping a batched env's physics; unset: one per CPU the run reserved."
+    )
     tasks: list[str] | None = Field(None, description="Task ids to train and evaluate on; unset: all.")
     eval_every: int = Field(100_000, ge=0, description="Steps between evaluations; 0: final evaluation only.")
     eval_episodes: int = Field(40, ge=1, description="Episodes per split and evaluation.")

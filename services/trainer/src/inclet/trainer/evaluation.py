@@ -7,6 +7,7 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.vec_env import VecEnv
 
 from inclet.envs import instructions as ins
 
@@ -18,14 +19,14 @@ class Predictor(Protocol):
 
 
 class RandomPolicy:
-    """Uniform random actions: the baseline a trained policy must beat."""
+    """Uniform random actions (one per row of a batch of observations): the baseline a trained policy must beat."""
 
     def __init__(self, action_space: gym.Space, seed: int = 0) -> None:
         self.action_space = action_space
         self.action_space.seed(seed)
 
     def predict(self, observation: np.ndarray, deterministic: bool = False) -> tuple[Any, None]:
-        return self.action_space.sample(), None
+        return np.array([self.action_space.sample() for _ in range(len(observation))]), None
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -51,7 +52,7 @@ def summarise(successes: list[bool], returns: list[float]) -> dict[str, Any]:
 
 def evaluate_split(
     model: Predictor,
-    make_env: Callable[[str], gym.Env],
+    make_envs: Callable[[str, int], VecEnv],
     split: ins.Split,
     task_ids: list[str],
     episodes: int,
@@ -59,28 +60,31 @@ def evaluate_split(
     seed: int,
     deterministic: bool = True,
 ) -> dict[str, Any]:
-    """`episodes` episodes on instructions of `split`, tasks taken in turn so each gets an equal share."""
-    env = make_env(split)
-    per_task: dict[str, tuple[list[bool], list[float]]] = defaultdict(lambda: ([], []))
-    all_success: list[bool] = []
-    all_returns: list[float] = []
+    """`episodes` episodes on instructions of `split`, side by side in one VecEnv of that many envs
+    (`make_envs(split, episodes)`); tasks taken in turn so each gets an equal share; episode `e` is seeded
+    `seed + e`. Each env's first episode counts (a VecEnv that runs its envs once stops stepping them)."""
+    env = make_envs(split, episodes)
+    env.seed(seed)
+    env.set_options([{"task_id": task_ids[e % len(task_ids)]} for e in range(episodes)])
+    returns = np.zeros(episodes)
+    success = np.zeros(episodes, dtype=bool)
+    finished = np.zeros(episodes, dtype=bool)
     try:
-        for episode in range(episodes):
-            task_id = task_ids[episode % len(task_ids)]
-            obs, info = env.reset(seed=seed + episode, options={"task_id": task_id})
-            total, done = 0.0, False
-            while not done:
-                action, _ = model.predict(obs, deterministic=deterministic)
-                obs, reward, terminated, truncated, info = env.step(action)
-                total += float(reward)
-                done = terminated or truncated
-            success = bool(info["is_success"])
-            per_task[task_id][0].append(success)
-            per_task[task_id][1].append(total)
-            all_success.append(success)
-            all_returns.append(total)
+        obs = env.reset()
+        while not finished.all():
+            actions, _ = model.predict(obs, deterministic=deterministic)
+            obs, rewards, dones, infos = env.step(actions)
+            returns += np.where(finished, 0.0, rewards)
+            for i in np.flatnonzero(dones & ~finished):
+                success[i] = bool(infos[i]["is_success"])
+                finished[i] = True
     finally:
         env.close()
-    result = summarise(all_success, all_returns)
+    result = summarise(success.tolist(), returns.tolist())
+    per_task: dict[str, tuple[list[bool], list[float]]] = defaultdict(lambda: ([], []))
+    for e in range(episodes):
+        task = per_task[task_ids[e % len(task_ids)]]
+        task[0].append(bool(success[e]))
+        task[1].append(float(returns[e]))
     result["per_task"] = {t: summarise(*per_task[t]) for t in task_ids if t in per_task}
     return result

@@ -195,10 +195,11 @@ class RayRuns:
             return None
 
     def cpus(self, config: RunConfig) -> float:
-        """CPUs to reserve: the setting, else one per env process, at most what the largest node has."""
+        """CPUs to reserve: the setting, else one per physics thread of a batched env (`env_threads`, else one per
+        env) or per env process, at most what the largest node has."""
         if self.run_cpus:
             return self.run_cpus
-        wanted = config.n_envs if config.vec_env == "subproc" else 1
+        wanted = {"batched": config.env_threads or config.n_envs, "subproc": config.n_envs}.get(config.vec_env, 1)
         largest = max((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["Alive"]), default=1.0)
         return max(1.0, min(float(wanted), largest))
 

@@ -32,7 +32,8 @@ class TrainerSettings(ServiceSettings):
     run_cpus: float | None = Field(
         None,
         gt=0,
-        description="CPUs Ray reserves for each run; unset: one per env process (n_envs), at most a node's CPUs.",
+        description="CPUs Ray reserves for each run; unset: one per physics thread or env process (n_envs), "
+        "at most a node's CPUs.",
     )
     ray_namespace: str = Field("inclet-trainer", description="Ray namespace of the trainer's runs.")
     host: str = Field("127.0.0.1", description="Bind address of `inclet-trainer serve`.")

@@ -5,7 +5,6 @@ vector lookups hoisted out of the rollout (every instruction of the split is fet
 """
 
 import logging
-import os
 import platform
 import random
 import subprocess
@@ -16,26 +15,18 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
 from inclet.envs import instructions as ins
-from inclet.shared.process import die_with_parent
-from inclet.trainer.conditioning import (
-    EncoderVectors,
-    InstructionConditioned,
-    VectorProvider,
-    build_provider,
-    split_texts,
-)
+from inclet.trainer.conditioning import EncoderVectors, VectorProvider, build_provider, split_texts
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.env_factory import env_threads, make_vec_env
 from inclet.trainer.evaluation import evaluate_split
 from inclet.trainer.policy import InstructionFeatures
 from inclet.trainer.run_folder import RunPaths, read_json, write_atomic, write_json
@@ -84,6 +75,7 @@ def environment_record(config: RunConfig) -> dict[str, Any]:
         "packages": versions,
         "git": git_revision(),
         "torch_threads": torch.get_num_threads(),
+        "env_threads": env_threads(config) if config.vec_env == "batched" else None,
     }
 
 
@@ -97,26 +89,9 @@ def git_revision() -> dict[str, Any] | None:
     return {"revision": rev.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
 
 
-def make_env(config: RunConfig, provider: VectorProvider, split: ins.Split) -> gym.Env:
-    return InstructionConditioned(gym.make(config.gym_id, split=split, tasks=config.tasks), provider)
-
-
-def make_vec_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
-    trainer_pid = os.getpid()
-
-    def factory() -> gym.Env:
-        # In a forked env process: die with the trainer. Otherwise the env processes of a SIGKILLed trainer wait
-        # forever, each holding the others' pipes and the trainer's sockets open, so that nobody (Ray included)
-        # sees the trainer's process end.
-        if os.getpid() != trainer_pid:
-            die_with_parent(trainer_pid)
-        return Monitor(make_env(config, provider, "train"))
-
-    if config.vec_env == "subproc" and config.n_envs > 1:
-        # fork: workers inherit the filled vector table without re-importing anything.
-        env: VecEnv = SubprocVecEnv([factory] * config.n_envs, start_method="fork")
-    else:
-        env = DummyVecEnv([factory] * config.n_envs)
+def make_train_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
+    """The training envs: episode statistics (VecMonitor, raw rewards), then reward normalisation if configured."""
+    env: VecEnv = VecMonitor(make_vec_env(config, provider, "train", config.n_envs))
     if config.ppo.normalize_reward:
         # Rewards only: the policy sees raw states and vectors, so evaluation needs no statistics.
         env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.ppo.gamma)
@@ -184,7 +159,7 @@ class Evaluator:
             self.provider.prefetch(split_texts(self.config, split))
             record[split] = evaluate_split(
                 model,
-                lambda s: make_env(self.config, self.provider, s),
+                lambda s, n: make_vec_env(self.config, self.provider, s, n, autoreset=False),
                 split,
                 self.task_ids,
                 self.config.eval_episodes,
@@ -343,7 +318,7 @@ def train(
         write_json(paths.vector_scaling, scaling)
 
     hooks.stage("starting envs")
-    env = make_vec_env(config, provider)
+    env = make_train_env(config, provider)
     state_dim = int(env.observation_space.shape[0]) - provider.dim
     evaluator = Evaluator(config, provider, paths, hooks)
     model: PPO | None = None

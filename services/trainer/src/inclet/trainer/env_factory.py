@@ -1,0 +1,57 @@
+"""The VecEnvs a run trains and evaluates on, conditioned on its task vectors, sized to the CPUs it reserved."""
+
+import os
+import sys
+
+import gymnasium as gym
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from inclet.envs import instructions as ins
+from inclet.envs.vector import make_vec
+from inclet.shared.process import die_with_parent
+from inclet.trainer.conditioning import VecInstructionConditioned, VectorProvider
+from inclet.trainer.config import RunConfig
+
+
+def reserved_cpus() -> int:
+    """CPUs this run may use: what Ray reserved for it inside a Ray worker, else the CPUs this process may run on."""
+    ray = sys.modules.get("ray")  # only a Ray worker has it imported; importing it here would cost seconds
+    if ray is not None and ray.is_initialized():
+        cpus = ray.get_runtime_context().get_assigned_resources().get("CPU")
+        if cpus:
+            return max(1, int(cpus))
+    return len(os.sched_getaffinity(0))
+
+
+def env_threads(config: RunConfig) -> int:
+    """Threads that step a batched env's physics: the setting, else one per reserved CPU."""
+    return config.env_threads or reserved_cpus()
+
+
+def make_vec_env(
+    config: RunConfig, provider: VectorProvider, split: ins.Split, num_envs: int, *, autoreset: bool = True
+) -> VecEnv:
+    """`num_envs` envs of the run's env on `split`, observing `[state, vector]`.
+
+    `batched` (the default): all in this process, their physics on `env_threads(config)` threads; `subproc`:
+    one forked process per env (for a user's env that is not thread-safe); `dummy`: in this process, one after
+    another. `autoreset=False` (evaluation): a batched env runs each env's episode once; the others keep
+    resetting (the caller counts first episodes), and evaluation never forks.
+    """
+    kwargs = {"split": split, "tasks": config.tasks}
+    if config.vec_env == "batched":
+        env = make_vec(config.gym_id, num_envs, threads=env_threads(config), autoreset=autoreset, **kwargs)
+    elif config.vec_env == "subproc" and num_envs > 1 and autoreset:
+        trainer_pid = os.getpid()
+
+        def factory() -> gym.Env:
+            # In a forked env process: die with the trainer. Otherwise the env processes of a SIGKILLed trainer
+            # wait forever, each holding the others' pipes and the trainer's sockets open, so that nobody (Ray
+            # included) sees the trainer's process end.
+            die_with_parent(trainer_pid)
+            return gym.make(config.gym_id, **kwargs)
+
+        env = SubprocVecEnv([factory] * num_envs, start_method="fork")
+    else:
+        env = DummyVecEnv([lambda: gym.make(config.gym_id, **kwargs)] * num_envs)
+    return VecInstructionConditioned(env, provider)
