@@ -100,7 +100,8 @@ def test_service_sigkilled_mid_run_then_restarted_resumes_without_lost_or_duplic
     marks the run interrupted and resumes it from its last checkpoint, each evaluation step exactly once."""
     total = 4096
     with trainer_on(tmp_path) as client:
-        run = submit(client, total, method="oracle", **DENSE)
+        # Forked env processes (the `subproc` option), so the kill must take them down too.
+        run = submit(client, total, method="oracle", vec_env="subproc", **DENSE)
         state, _ = wait_for(client, run["id"], lambda s: s["steps"] >= 1536 or finished(s))
         assert state["status"] == "RUNNING", state
         worker = state["pid"]

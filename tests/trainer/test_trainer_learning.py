@@ -8,8 +8,8 @@ import gymnasium as gym
 
 from inclet.trainer.conditioning import OracleVectors
 from inclet.trainer.config import RunConfig
-from inclet.trainer.evaluation import RandomPolicy, evaluate_split
 from inclet.trainer.env_factory import make_vec_env
+from inclet.trainer.evaluation import RandomPolicy, evaluate_split
 from inclet.trainer.training import EVAL_SEED_OFFSET, train
 
 TASKS = ["red_behind_blue"]  # one goal: learnable in tens of thousands of steps (all eight need far more)

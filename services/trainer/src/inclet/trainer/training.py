@@ -110,6 +110,9 @@ def build_ppo(config: RunConfig, env: VecEnv, provider: VectorProvider, state_di
         "share_features_extractor": False,  # policy and value nets fully separate (Table 2)
         "net_arch": {"pi": list(p.pi_layers), "vf": list(p.vf_layers)},
         "activation_fn": torch.nn.Tanh,
+        # One multi-tensor Adam step instead of a Python loop over the parameters: the same update, and most of
+        # the optimiser's cost for nets this small (bench/trainer_speed.md).
+        "optimizer_kwargs": {"foreach": True},
     }
     return PPO(
         "MlpPolicy",
@@ -294,7 +297,11 @@ def train(
     `EncoderUnavailable` once the retry deadline passes); the caller records the reason.
     """
     hooks = hooks or Hooks()
-    torch.set_num_threads(1)  # SB3's update phase slows down many-fold with more threads on a shared CPU
+    # One torch thread: these nets are too small to gain from more, and idle OpenMP threads spinning beside the
+    # env's physics threads slow both down (bench/trainer_speed.md).
+    torch.set_num_threads(1)
+    # SB3 builds a torch distribution per forward; checking its arguments each time costs more than sampling.
+    torch.distributions.Distribution.set_default_validate_args(False)
     paths = RunPaths(run_dir)
     paths.root.mkdir(parents=True, exist_ok=True)
     write_json(paths.config, config.model_dump(mode="json"))

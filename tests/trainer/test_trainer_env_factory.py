@@ -1,0 +1,75 @@
+"""The run's VecEnvs: `[state, vector]` per env, the vector following each env's episode, evaluation side by side."""
+
+import numpy as np
+import pytest
+
+from inclet.envs import instructions as ins
+from inclet.trainer.conditioning import OneHotVectors, OracleVectors, VecInstructionConditioned
+from inclet.trainer.config import RunConfig
+from inclet.trainer.env_factory import env_threads, make_vec_env, reserved_cpus
+from inclet.trainer.evaluation import evaluate_split
+
+
+class RecordingOneHot(OneHotVectors):
+    def __init__(self) -> None:
+        super().__init__("clevr_robot")
+        self.prefetched: list[list[str]] = []
+
+    def prefetch(self, texts):  # type: ignore[no-untyped-def]
+        self.prefetched.append(list(texts))
+
+
+class FirstBallPolicy:
+    """A deterministic policy of the state alone: push ball (step % 5) in a direction set by the vector's argmax."""
+
+    def predict(self, observation: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, None]:
+        direction = np.argmax(observation[:, 10:], axis=1) % 8
+        ball = (observation[:, 0] * 100).astype(int) % 5
+        return 8 * ball + direction, None
+
+
+@pytest.mark.parametrize("vec_env", ["batched", "dummy"])
+def test_each_env_observes_the_vector_of_its_own_episode(vec_env: str) -> None:
+    config = RunConfig(env="clevr_robot", method="onehot", total_steps=1024, n_envs=4, vec_env=vec_env)
+    provider = RecordingOneHot()
+    env = make_vec_env(config, provider, "train", 4)
+    assert isinstance(env, VecInstructionConditioned) and env.observation_space.shape == (10 + provider.dim,)
+    env.seed(0)
+    obs = env.reset()
+    assert provider.prefetched == [[i["instruction"] for i in env.unwrapped.reset_infos]]  # one batch for all four
+    rng = np.random.default_rng(0)
+    restarts = 0
+    for _ in range(120):
+        before = obs
+        obs, _, dones, infos = env.step(rng.integers(40, size=4))
+        for i, info in enumerate(env.unwrapped.reset_infos):
+            np.testing.assert_array_equal(obs[i, 10:], provider.vector(info["instruction"], info["task_index"]))
+        for i in np.flatnonzero(dones):
+            restarts += 1
+            terminal = infos[i]["terminal_observation"]
+            assert terminal.shape == obs[i].shape
+            np.testing.assert_array_equal(terminal[10:], before[i, 10:])  # the finished episode's own vector
+    assert restarts >= 4
+    env.close()
+
+
+def test_side_by_side_evaluation_scores_the_same_episodes_as_one_by_one() -> None:
+    """A run-once batched VecEnv and an auto-resetting one (first episodes counted) agree episode for episode."""
+    task_ids = [t.id for t in ins.tasks("clevr_robot")]
+    results = {}
+    for vec_env in ("batched", "dummy"):
+        config = RunConfig(env="clevr_robot", method="oracle", total_steps=1024, vec_env=vec_env)
+        make = lambda split, n, c=config: make_vec_env(c, OracleVectors("clevr_robot"), split, n, autoreset=False)  # noqa: E731
+        results[vec_env] = evaluate_split(FirstBallPolicy(), make, "test", task_ids, 16, seed=11)
+    assert results["batched"] == results["dummy"]
+    assert results["batched"]["episodes"] == 16 and len(results["batched"]["per_task"]) == 8
+    assert all(r["episodes"] == 2 for r in results["batched"]["per_task"].values())
+
+
+def test_physics_threads_follow_the_setting_or_the_reserved_cpus() -> None:
+    config = RunConfig(env="clevr_robot", method="oracle", total_steps=1024)
+    assert env_threads(config) == reserved_cpus() >= 1
+    assert env_threads(config.model_copy(update={"env_threads": 3})) == 3
+    env = make_vec_env(config.model_copy(update={"env_threads": 2}), OracleVectors("clevr_robot"), "train", 4)
+    assert env.unwrapped.threads == 2
+    env.close()
