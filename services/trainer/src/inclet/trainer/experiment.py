@@ -52,7 +52,10 @@ class ExperimentSpec(BaseModel):
         return refuse_owned_fields(value, owners)
 
     def run_config(self, method: str, seed: int, **fields: Any) -> RunConfig:
-        base = {"env": self.env, "method": method, "total_steps": self.total_steps, "seed": seed}
+        # One physics thread, so one CPU, per run: a grid then trains as many runs at once as there are cores, and
+        # one run's PPO update overlaps another's physics, where a run given every core waits on its own update
+        # (bench/trainer_speed.md). `--set env_threads=N` gives each run N.
+        base = {"env": self.env, "method": method, "total_steps": self.total_steps, "seed": seed, "env_threads": 1}
         return RunConfig.model_validate(merge_overrides(merge_overrides(base, self.overrides), fields))
 
     def grid(self) -> list[tuple[str, int]]:
