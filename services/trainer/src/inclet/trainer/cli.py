@@ -12,9 +12,9 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.config import PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget: well inside 15 minutes on 2 cores, SmolLM2 encoding included (measured 2026-12-15: 359 s in
-# all; encoding the 144 instructions 122 s, then 218 s for 307,200 steps of training and evaluation).
-MAIN_STEPS = 307_200
+# The main job's budget: well inside 15 minutes on 2 cores, SmolLM2 encoding included (its timings: README, quick
+# start). 7 evaluations' worth; batched envs train it in about the time 307,200 steps took on forked env processes.
+MAIN_STEPS = 430_080
 MAIN_EVAL_EVERY = 61_440
 
 
