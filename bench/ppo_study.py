@@ -24,15 +24,17 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 import inclet.envs  # noqa: F401
 from inclet.envs import instructions as ins
+from inclet.envs.clevr_robot_vec import ClevrRobotVecEnv
 from inclet.trainer.conditioning import (
     EncoderVectors,
     InstructionConditioned,
     OneHotVectors,
     OracleVectors,
+    VecInstructionConditioned,
     VectorProvider,
 )
 from inclet.trainer.config import RunConfig
@@ -95,6 +97,9 @@ def train_variant(
     def make(split: str = "train") -> gym.Env:
         return InstructionConditioned(gym.make(config.gym_id, split=split), vectors)
 
+    def make_eval(split: str, n: int) -> VecEnv:
+        return VecInstructionConditioned(ClevrRobotVecEnv(n, split=split, autoreset=False), vectors)
+
     env = DummyVecEnv([lambda: Monitor(make())] * config.n_envs)
     env.seed(seed)
     if p.normalize_reward:
@@ -113,7 +118,7 @@ def train_variant(
     def evaluate(steps: int) -> None:
         scores = {
             mode: evaluate_split(
-                Normalised(), make, "train", task_ids, EPISODES, seed=10**6, deterministic=mode == "greedy"
+                Normalised(), make_eval, "train", task_ids, EPISODES, seed=10**6, deterministic=mode == "greedy"
             )
             for mode in ("sampled", "greedy")
         }
