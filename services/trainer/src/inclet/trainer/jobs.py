@@ -37,18 +37,19 @@ MAIN_ENCODER_DEFAULTS = {
 
 
 # What the oracle (the ground-truth one-hot goal as task vector) reaches with the same defaults: the ceiling the
-# main job's policy is shown beside. Mean over seeds at each evaluation step; the report takes the nearest.
+# main job's policy is shown beside. Mean over seeds at each evaluation step; the report takes the nearest
+# (bench/results/clevr_oracle_batched_500k/).
 ORACLE_REFERENCE = Reference(
     label="oracle (same defaults)",
-    command="inclet-trainer experiment --methods oracle,inclet --seeds 0,1 --steps 500000",
-    date="2026-12-13",
+    command="inclet-trainer experiment --methods oracle --seeds 0,1 --steps 500000",
+    date="2026-12-16",
     seeds=2,
     success={
-        100_352: (0.4625, 0.5),
-        200_704: (0.825, 0.775),
-        301_056: (0.8625, 0.925),
-        401_408: (0.8875, 0.875),
-        501_760: (1.0, 1.0),
+        100_352: (0.5875, 0.55),
+        200_704: (0.8375, 0.8),
+        301_056: (0.925, 0.9),
+        401_408: (0.9875, 0.9875),
+        501_760: (1.0, 0.975),
     },
 )
 
