@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).",
     )  # fmt: skip
 
-    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (7-12 min on 2 cores).")
+    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (7-12 min).")
     main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
     main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
     main.add_argument("--method", default="inclet")
