@@ -81,7 +81,8 @@ def test_a_batch_gives_the_vectors_of_single_calls(smollm2_url):
     assert not any(r["cached"] for r in singles + batch)
     for single, batched in zip(singles, batch, strict=True):
         expected = project(np.asarray(single["vector"], dtype=np.float32), 16, 0)
-        np.testing.assert_allclose(batched["vector"], expected, atol=1e-5)
+        # float32 rounding of the projection only (its sums run in another order for a batch): ~1e-6 relative.
+        np.testing.assert_allclose(batched["vector"], expected, rtol=2e-6, atol=1e-5)
 
 
 def test_grounded_demos_stay_on_the_instruction(smollm2_url):

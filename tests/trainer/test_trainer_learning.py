@@ -1,11 +1,13 @@
 """Oracle PPO on CLEVR-Robot learns: after a CI-sized budget its success on train instructions clearly beats a
-uniform random policy measured on the same evaluation episodes."""
+uniform random policy measured on the same evaluation episodes, and on four goals it beats the same policy given
+a constant task vector (so the policy reads the vector)."""
 
 import json
 from pathlib import Path
 
 import gymnasium as gym
 
+from inclet.envs import instructions as ins
 from inclet.trainer.conditioning import OracleVectors
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import make_vec_env
@@ -42,3 +44,32 @@ def test_oracle_ppo_beats_a_random_policy(tmp_path: Path) -> None:
     assert trained["episodes"] == random["episodes"] == EPISODES
     assert trained["success_rate"] >= random["success_rate"] + 0.2, (trained, random)
     assert trained["ci_low"] > random["ci_high"], (trained, random)  # the 95% intervals do not overlap
+
+
+# Four goals on four different ball pairs. A policy blind to the goal can still try them one after another until
+# the episode ends in success (two goals are easily done in turn within 50 pushes); four in turn cost it dearly.
+FOUR_GOALS = ["red_behind_blue", "green_in_front_of_purple", "purple_right_of_cyan", "blue_left_of_green"]
+
+
+def test_the_policy_reads_the_task_vector(tmp_path: Path) -> None:
+    """The oracle-conditioned policy beats the same policy given one constant vector for every instruction, the
+    95% intervals apart (measured here: .84 [.78, .88] against .52 [.45, .59])."""
+    common = {
+        "env": "clevr_robot",
+        "tasks": FOUR_GOALS,
+        "total_steps": 122_880,
+        "n_envs": 8,
+        "eval_every": 0,
+        "eval_episodes": 200,
+        "checkpoint_every": 10**9,
+    }
+    assert train(tmp_path / "oracle", RunConfig(method="oracle", **common)) == "SUCCEEDED"
+    # An encoder method whose every instruction has the same vector (shipped with the run: no encoder involved).
+    constant = RunConfig(method="inclet", vector_scaling="none", **common)
+    vectors = {text: [0.25] * 16 for text in ins.instruction_texts("clevr_robot")}
+    assert train(tmp_path / "constant", constant, vectors=vectors) == "SUCCEEDED"
+    scores = {
+        name: json.loads((tmp_path / name / "final_evaluation.json").read_text())["train"]
+        for name in ("oracle", "constant")
+    }
+    assert scores["oracle"]["ci_low"] > scores["constant"]["ci_high"], scores
