@@ -1,9 +1,9 @@
-"""Instruction conditioning: a vector per instruction, and the wrapper that appends it to the state.
+"""Instruction conditioning: a vector per instruction, and the wrappers that append it to the state.
 
-Vector tables are filled in the run's main process (one batched encoder call per split) and travel to the env
-worker processes inside the wrapper's provider, so the rollout loop never waits on the network; a worker that
-meets an instruction outside its table fetches it once itself. Never a zero or stale vector: a provider returns
-the encoder's answer or raises.
+Vector tables are filled in the run's process (one batched encoder call per split), so the rollout loop never
+waits on the network; the VecEnv wrapper, in that same process whatever steps the envs, asks for the instructions
+it meets outside the table in one batch per step. Never a zero or stale vector: a provider returns the encoder's
+answer or raises.
 """
 
 import logging
