@@ -118,6 +118,19 @@ def push(model: mujoco.MjModel, data: mujoco.MjData, action: int) -> None:
     mujoco.mj_step(model, data, SUBSTEPS)
 
 
+def place_start(
+    model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator, goal: tuple[int, tuple[float, float], int]
+) -> np.ndarray:
+    """Place the balls at a start drawn from ``rng`` in which ``goal`` (see :func:`task_goal`) does not hold yet,
+    drawing again while it does; returns the ball centres ``(x0, y0, ..., x4, y4)``."""
+    first, direction, second = goal
+    while True:
+        place_balls(model, data, sample_start(rng))
+        xy = data.qpos[BALL_XY]
+        if not relation_holds(xy[2 * first : 2 * first + 2], xy[2 * second : 2 * second + 2], direction):
+            return xy
+
+
 def task_goal(task: ins.Task) -> tuple[int, tuple[float, float], int]:
     """(moved ball, unit direction of the relation, reference ball) of a CLEVR-Robot task."""
     first, relation, second = task.goal
@@ -211,10 +224,9 @@ class ClevrRobotEnv(gym.Env):
         task, sentence = ins.pick(ins.CLEVR_ROBOT, self.tasks, self.split, self.np_random, options or {})
         self._task, self._instruction = task, sentence
         self._steps = 0
-        while True:
-            obs = self.set_ball_positions(sample_start(self.np_random))
-            if not self.is_success():
-                return obs, self._info(False)
+        place_start(self.model, self.data, self.np_random, self._goal_of[task.id])
+        self._distance = self._target_distance()
+        return self._obs(), self._info(False)
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         push(self.model, self.data, int(action))

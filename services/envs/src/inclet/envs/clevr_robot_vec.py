@@ -24,10 +24,9 @@ from inclet.envs.clevr_robot import (
     REWARD_SCALE,
     SUCCESS_BONUS,
     TIMEOUT_PENALTY,
-    place_balls,
+    place_start,
     push,
     relation_holds,
-    sample_start,
     scene_xml,
     target_distance,
     task_goal,
@@ -90,10 +89,11 @@ class ClevrRobotVecEnv(InProcessVecEnv):
 
     def _outcome(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         self._steps += self.active
-        distance = target_distance(*self._goal_points())
+        points = self._goal_points()
+        distance = target_distance(*points)
         rewards = REWARD_SCALE * (self._distance - distance)
         self._distance = np.where(self.active, distance, self._distance)
-        success = relation_holds(*self._goal_points())
+        success = relation_holds(*points)
         truncated = ~success & (self._steps >= self.max_steps)
         rewards += np.where(success, SUCCESS_BONUS, np.where(truncated, TIMEOUT_PENALTY, 0.0))
         return self._xy.astype(np.float32), rewards, success, truncated
@@ -104,18 +104,15 @@ class ClevrRobotVecEnv(InProcessVecEnv):
         rng = self._rngs[index]
         task, sentence = ins.pick(ins.CLEVR_ROBOT, self.tasks, self.split, rng, options)
         self._episodes[index] = (task, sentence)
-        first, direction, second = self._goal_of[task.id]
-        self._first[index], self._direction[index], self._second[index] = first, direction, second
+        goal = self._goal_of[task.id]
+        first, direction, second = goal
+        self._first[index], self._direction[index], self._second[index] = goal
         self._steps[index] = 0
-        data = self.datas[index]
-        while True:  # a start in which the goal already holds is drawn again
-            place_balls(self.model, data, sample_start(rng))
-            xy = data.qpos[BALL_XY]
-            first_xy, second_xy = xy[2 * first : 2 * first + 2], xy[2 * second : 2 * second + 2]
-            if not relation_holds(first_xy, second_xy, direction):
-                break
+        xy = place_start(self.model, self.datas[index], rng, goal)
         self._xy[index] = xy
-        self._distance[index] = target_distance(first_xy, second_xy, direction)
+        self._distance[index] = target_distance(
+            xy[2 * first : 2 * first + 2], xy[2 * second : 2 * second + 2], direction
+        )
         return xy.astype(np.float32), ins.episode_info(task, sentence, False)
 
     def _final_info(self, index: int, terminated: bool) -> dict[str, Any]:
