@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import redis
 
+import inclet.encoder  # noqa: F401  (sets MKL's strict mode before any test runs a product)
 from inclet.shared.process import free_port, start_service
 
 __all__ = ["free_port", "running_service", "wait_until"]

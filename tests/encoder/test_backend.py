@@ -119,20 +119,24 @@ def test_token_boundary_is_checked():
         _token_ending_at(offsets, 20, text)
 
 
-def test_the_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
+def test_each_prompt_head_is_computed_once_and_history_never_matters(tiny_lm):
     from inclet.encoder.core import prompts
 
-    def sample(lm, instruction):
-        kw = dict(prompt_head=prompts.generation_head("a3"), response_prefix=prompts.RESPONSE_PREFIX)
-        return _generate(lm, [prompts.generation_prompt(instruction)] * 2, [4, 5], **kw)
+    def sample(lm, instruction, style="a3"):
+        prefix = prompts.response_prefix(instruction, style)
+        kw = dict(prompt_head=prompts.generation_head(style), response_prefix=prefix)
+        return _generate(lm, [prompts.generation_prompt(instruction, style)] * 2, [4, 5], **kw)
 
     fresh = TransformersLM(load_model("tiny-random"), decoder=tiny_lm.decoder)
     expected = sample(fresh, PROMPTS[0])
-    head = fresh._prefix
+    [(head, cache)] = fresh._prefixes.items()
     sample(fresh, PROMPTS[1])
-    assert fresh._prefix is head  # another instruction reused the head's cache
-    assert sample(fresh, PROMPTS[0]) == expected
-    assert len(head[0]) >= len(prompts.generation_head("a3")) - 5  # byte tokens: nearly the whole head is shared
+    assert fresh._prefixes == {head: cache}  # another instruction reused the head's cache
+    grounded = sample(fresh, PROMPTS[0], "a3-example-restate")  # another method's prompt: a head of its own
+    assert len(fresh._prefixes) == 2 and fresh._prefixes[head] is cache
+    assert sample(fresh, PROMPTS[0]) == expected and fresh._prefixes[head] is cache
+    assert sample(fresh, PROMPTS[0], "a3-example-restate") == grounded
+    assert len(head) >= len(prompts.generation_head("a3")) - 5  # byte tokens: nearly the whole head is shared
 
 
 def test_abandoned_rows_stop_early_and_are_marked(tiny_lm):
@@ -157,6 +161,11 @@ def test_sampling_cuts_follow_their_definitions():
     np.testing.assert_allclose(next_token_probs(logits, [[]], Sampling(top_k=2)), [[0.625, 0.375, 0, 0]], atol=1e-6)
     # top-p 0.7: the smallest head whose mass reaches 0.7 is {0.5, 0.3}.
     np.testing.assert_allclose(next_token_probs(logits, [[]], Sampling(top_p=0.7)), [[0.625, 0.375, 0, 0]], atol=1e-6)
+    # A nucleus found among the likeliest candidates is the one a full sort finds, also where it is wider.
+    assert torch.equal(hf.nucleus(torch.softmax(logits, -1), 0.7, candidates=2), torch.tensor([[0.5, 0.3, 0, 0]]))
+    wide = torch.softmax(torch.randn(8, 5000, generator=torch.Generator().manual_seed(0)) * 3, -1)
+    for top_p in (0.5, 0.9):
+        assert torch.equal(hf.nucleus(wide, top_p, candidates=64), hf.nucleus(wide, top_p, candidates=5000))
     # min-p 0.2: tokens below 0.2 x 0.5 = 0.1 go.
     kept = next_token_probs(logits, [[]], Sampling(min_p=0.2))
     np.testing.assert_allclose(kept, [[0.5, 0.3, 0.15, 0] / np.float32(0.95)], atol=1e-6)

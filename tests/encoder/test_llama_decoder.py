@@ -65,16 +65,15 @@ def test_selected_repeated_and_copied_caches_continue_as_fresh_rows(llama):
     assert prefix.length == 10 and out.cache.length == 10
 
 
-def test_auto_takes_the_llama_decoder_for_llamas_with_a_sampling_copy():
+def test_auto_takes_the_llama_decoder_for_llamas_on_a_cpu():
     loaded = load_model("tiny-random")  # float32
     bf16 = torch.bfloat16
     assert TransformersLM(loaded, generation_dtype=bf16).decoder == "llama"
     assert TransformersLM(loaded, generation_dtype=bf16, decoder="transformers").decoder == "transformers"
-    # one dtype for both roles: no copy of the weights for the decoder unless asked for
-    assert TransformersLM(loaded).decoder == "transformers"
-    assert TransformersLM(loaded, decoder="llama").decoder == "llama"
+    # on a CPU also with one dtype for both roles (on a GPU its fused copy of the weights would cost memory)
+    assert TransformersLM(loaded).decoder == "llama"
     # the decoder's rounding is part of the demos' cache key
-    assert TransformersLM(loaded, decoder="llama").sampler_id != TransformersLM(loaded).sampler_id
+    assert TransformersLM(loaded, decoder="transformers").sampler_id != TransformersLM(loaded).sampler_id
     loaded.model.config.hidden_act = "gelu"  # a part the decoder does not implement
     assert not llama_decoder.supports(loaded.model)
     assert TransformersLM(loaded, generation_dtype=bf16).decoder == "transformers"
@@ -87,9 +86,10 @@ def smollm2_loaded():
     return load_model("smollm2")
 
 
-@pytest.fixture(scope="module")
-def smollm2_lm(smollm2_loaded) -> TransformersLM:
-    return TransformersLM(smollm2_loaded, generation_dtype=torch.bfloat16)  # the service's default
+@pytest.fixture(scope="module", params=[torch.float32, torch.bfloat16], ids=["float32", "bfloat16"])
+def smollm2_lm(smollm2_loaded, request) -> TransformersLM:
+    """The service's two defaults: float32 on a CPU without bfloat16 instructions, bfloat16 on one with them."""
+    return TransformersLM(smollm2_loaded, generation_dtype=request.param)
 
 
 @pytest.mark.parametrize("wide_rows", [16, 2], ids=["written-at-once", "both-ways"])
@@ -101,7 +101,8 @@ def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch
     from inclet.encoder.core import prompts
 
     monkeypatch.setattr(hf, "WIDE_WRITE_ROWS", wide_rows)  # 2: rows go from a token a step to written at once
-    assert smollm2_lm._merges  # this machine's bfloat16 kernels: a row has the same bits in any block of <= 32
+    # this machine's kernels: a row has the same bits in any block of 4 (bfloat16: 1) to 32 rows
+    assert smollm2_lm._merges
 
     def generate(instructions: list[str], per: int = 4) -> list:
         return smollm2_lm.generate(
@@ -136,3 +137,15 @@ def test_where_kernels_round_by_block_size_batches_run_apart(monkeypatch):
     monkeypatch.setattr(torch.nn.functional, "linear", lambda x, weight: linear(x, weight) * (1 + len(x) * 1e-2))
     lm = TransformersLM(load_model("tiny-random"), generation_dtype=torch.bfloat16)
     assert lm.decoder == "llama" and not lm._merges
+
+
+def test_sampling_runs_in_bfloat16_only_where_the_hardware_multiplies_in_it(monkeypatch):
+    """Emulated bfloat16 products decode a wide batch 3-4x slower than float32: `auto` takes float32 there."""
+    from inclet.encoder.backends import registry
+
+    monkeypatch.setattr(registry, "_cpu_has_bfloat16", lambda: False)
+    assert registry.generation_dtype("auto", "cpu") == torch.float32
+    assert registry.generation_dtype("auto", "cuda") == torch.bfloat16
+    assert registry.generation_dtype("bfloat16", "cpu") == torch.bfloat16
+    monkeypatch.setattr(registry, "_cpu_has_bfloat16", lambda: True)
+    assert registry.generation_dtype("auto", "cpu") == torch.bfloat16

@@ -2,7 +2,6 @@
 
 import argparse
 import logging
-import os
 
 from inclet.encoder.settings import EncoderSettings
 from inclet.shared.http import serve
@@ -19,9 +18,6 @@ def main(argv: list[str] | None = None) -> None:
 
     settings = load_settings(EncoderSettings)
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    # MKL's strict reproducible mode, read when torch loads it: a GEMM's bits then do not depend on its thread
-    # count, so replicas of any size (and adaptive threads) give the same vectors.
-    os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
     from inclet.encoder.main import create_app  # after settings: a bad variable fails before torch loads
 
     serve(create_app(settings), settings, host=args.host or settings.host, port=args.port or settings.port)

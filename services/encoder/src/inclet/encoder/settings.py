@@ -59,16 +59,19 @@ class EncoderSettings(ServiceSettings):
     dtype: Literal["float32", "bfloat16", "float16"] = Field(
         "float32", description="Dtype of the model that computes the hidden states (the vectors)."
     )
-    generation_dtype: Literal["float32", "bfloat16", "float16"] = Field(
-        "bfloat16", description="Dtype of the copy that samples demonstrations (decoding is memory-bound)."
+    generation_dtype: Literal["auto", "float32", "bfloat16", "float16"] = Field(
+        "auto",
+        description="Dtype of the weights that sample demonstrations. `auto`: bfloat16 where the hardware multiplies "
+        "in it (a GPU, a CPU with AVX512-BF16 or AMX), as decoding one row is memory-bound; float32 elsewhere, "
+        "where bfloat16 products are emulated and a wide batch decodes 3-4x slower than in float32.",
     )
     decoder: Literal["auto", "llama", "llamacpp", "transformers"] = Field(
         "auto",
         description="Forward that samples the demonstrations in process: `llama` (the project's lean decoder for "
         "Llama-architecture models such as SmolLM2: ~35% less per decode step), `llamacpp` (llama.cpp over the "
         "model's GGUF file, any architecture it knows: fastest for one or a few rows, slowest for wide batches; "
-        "needs the `llamacpp` extra), `transformers` (any model), `auto` (`llama` where it applies and sampling has "
-        "a copy of its own, i.e. `generation_dtype` differs from `dtype`, as by default).",
+        "needs the `llamacpp` extra), `transformers` (any model), `auto` (`llama` where it applies, on a CPU or "
+        "where sampling has a copy of its own, i.e. `generation_dtype` differs from `dtype`).",
     )
     torch_threads: int = Field(
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."

@@ -36,6 +36,10 @@ Decoding = Generator[ForwardRequest, object, list[Generation]]
 
 # Most rows in a batch for which written text goes in with one forward (see `_generate_rows`).
 WIDE_WRITE_ROWS = 16
+# Likeliest tokens sorted to find a top-p nucleus (a wider one is sorted in full).
+NUCLEUS_CANDIDATES = 256
+# Prompt heads whose KV caches are kept (one per generation prompt in use: the methods have two).
+PROMPT_HEADS_KEPT = 4
 
 
 class TransformersLM:
@@ -59,9 +63,10 @@ class TransformersLM:
         # Decoding is memory-bound, so sampling can run on a lower-precision copy; hidden states for the
         # vectors always come from the model as loaded.
         dtype = generation_dtype or self.model.dtype
-        # `auto` takes the llama decoder where a sampling copy is made anyway (another dtype): with one dtype for
-        # both roles (a large model on a GPU) its fused matrices would cost memory the transformers forward does not.
-        lean = dtype != self.model.dtype and llama_decoder.supports(self.model)
+        # `auto` takes the llama decoder on a CPU, or where a sampling copy is made anyway (another dtype): with one
+        # dtype for both roles on a GPU its fused matrices would cost memory the transformers forward does not.
+        copied = dtype != self.model.dtype or self.device.type == "cpu"
+        lean = copied and llama_decoder.supports(self.model)
         precision = str(dtype).removeprefix("torch.")
         self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder | LlamaCppDecoder
         if decoder == "llamacpp":
@@ -95,7 +100,7 @@ class TransformersLM:
         if self._pad_id is None:
             self._pad_id = self.tokenizer.eos_token_id or 0
         self._eos_ids = _eos_ids(self.model, self.tokenizer)
-        self._prefix: tuple[tuple[int, ...], DynamicCache] | None = None
+        self._prefixes: dict[tuple[int, ...], DynamicCache] = {}  # by head, the most recently used last
 
     def status(self) -> str | None:
         return None  # in process: ready once loaded
@@ -202,11 +207,15 @@ class TransformersLM:
         return results
 
     def _prefix_cache(self, prefix: tuple[int, ...]) -> DynamicCache:
-        """KV cache of the prompts' common head, computed once and copied per use."""
-        if self._prefix is None or self._prefix[0] != prefix:
-            out = self.sampler(input_ids=self._tensor([prefix]), use_cache=True, logits_to_keep=1)
-            self._prefix = (prefix, out.cache)
-        return copy.deepcopy(self._prefix[1])
+        """KV cache of the prompts' common head, computed once per head (each method's prompt has its own) and
+        copied per use."""
+        cache = self._prefixes.pop(prefix, None)
+        if cache is None:
+            cache = self.sampler(input_ids=self._tensor([prefix]), use_cache=True, logits_to_keep=1).cache
+            if len(self._prefixes) >= PROMPT_HEADS_KEPT:
+                del self._prefixes[next(iter(self._prefixes))]
+        self._prefixes[prefix] = cache
+        return copy.deepcopy(cache)
 
     def _generate_rows(
         self,
@@ -356,13 +365,26 @@ def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampl
     if sampling.top_p >= 1.0 and sampling.min_p <= 0.0:
         return probs
     if sampling.top_p < 1.0:
-        sorted_probs, order = torch.sort(probs, dim=-1, descending=True)
-        # Keep the smallest set whose mass reaches top_p: a token goes when the mass before it already does.
-        drop = (sorted_probs.cumsum(-1) - sorted_probs) >= sampling.top_p
-        probs = probs.scatter(-1, order, sorted_probs.masked_fill(drop, 0.0))
+        probs = nucleus(probs, sampling.top_p)
     if sampling.min_p > 0.0:
         probs = probs.masked_fill(probs < sampling.min_p * probs.max(dim=-1, keepdim=True).values, 0.0)
     return probs / probs.sum(dim=-1, keepdim=True)
+
+
+def nucleus(probs: torch.Tensor, top_p: float, candidates: int = NUCLEUS_CANDIDATES) -> torch.Tensor:
+    """`probs` with all but each row's nucleus zeroed: the smallest set of likeliest tokens whose mass reaches
+    `top_p` (a token goes when the mass before it already does). Only the likeliest `candidates` are sorted, as a
+    full sort of a 49k vocabulary costs ~3 ms a row; a row whose nucleus may reach past them is sorted in full."""
+    if candidates < probs.shape[-1]:
+        top, order = torch.topk(probs, candidates, dim=-1)  # sorted, likeliest first
+    else:
+        top, order = torch.sort(probs, dim=-1, descending=True)
+    drop = (top.cumsum(-1) - top) >= top_p
+    kept = torch.zeros_like(probs).scatter(-1, order, top.masked_fill(drop, 0.0))
+    wide = (~drop[:, -1]).nonzero().squeeze(1)  # the last candidate is still in: the nucleus may be wider
+    if len(wide) and candidates < probs.shape[-1]:
+        kept[wide] = nucleus(probs[wide], top_p, probs.shape[-1])
+    return kept
 
 
 def draw_tokens(probs: torch.Tensor, generators: Sequence[torch.Generator | None]) -> list[int]:

@@ -19,14 +19,17 @@ import torch.nn.functional as F
 from transformers import PreTrainedModel
 from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
 
-VERSION = "llama-decoder-v1"  # names its rounding in the demos' cache key; bump when that changes
+VERSION = "llama-decoder-v2"  # names its rounding in the demos' cache key; bump when that changes
 
 # Rows per matrix product: up to 32, oneDNN's bfloat16 kernels give each row the bits it gets alone (above,
 # another kernel rounds differently), so batches can share products without changing each other's results.
 ROW_BLOCK = 32
+# Fewest rows per matrix product: MKL's float32 GEMM (in its strict mode) gives a row the same bits in any block
+# of 4 rows or more, but takes other kernels for 1-3 rows; a smaller product is padded to this many.
+MIN_ROWS = 4
 
 # Extra positions allocated whenever the cache must grow, so that it grows rarely.
-_GROWTH = 64
+_GROWTH = 128
 
 
 def supports(model: PreTrainedModel) -> bool:
@@ -222,31 +225,36 @@ class LlamaDecoder:
         return attended if step.real is None else attended[step.real]
 
     def _linear(self, rows: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """`rows @ weight.T` in blocks of `ROW_BLOCK` rows."""
+        """`rows @ weight.T` in blocks of `MIN_ROWS` to `ROW_BLOCK` rows (a short one padded with zero rows)."""
+        if len(rows) < MIN_ROWS:
+            return F.linear(torch.cat([rows, rows.new_zeros(MIN_ROWS - len(rows), rows.shape[1])]), weight)[: len(rows)]
         if len(rows) <= ROW_BLOCK:
             return F.linear(rows, weight)
-        return torch.cat([F.linear(rows[i : i + ROW_BLOCK], weight) for i in range(0, len(rows), ROW_BLOCK)])
+        blocks = list(rows.split(ROW_BLOCK))
+        if len(blocks[-1]) < MIN_ROWS:  # the last block takes rows from the one before: every block >= MIN_ROWS
+            blocks[-2:] = list(torch.cat(blocks[-2:]).split([ROW_BLOCK - MIN_ROWS, len(blocks[-1]) + MIN_ROWS]))
+        return torch.cat([F.linear(block, weight) for block in blocks])
 
     @functools.cached_property
     def rows_independent(self) -> bool:
         """Whether every step but attention gives a row the same bits in any block of up to `ROW_BLOCK` rows as
-        alone: the products with each weight matrix, the norm and the activation. True of oneDNN's bfloat16 and
-        MKL's strict-mode float32 kernels where measured, but a property of the machine's kernels, so checked
-        here on random rows."""
+        alone: the products with each weight matrix (padded to `MIN_ROWS`), the norm and the activation. True of
+        oneDNN's bfloat16 and MKL's strict-mode float32 kernels where measured, but a property of the machine's
+        kernels, so checked here on random rows."""
         generator = torch.Generator().manual_seed(0)
         layer = self.layers[0]
-        steps = [functools.partial(F.linear, weight=w) for w in (layer.qkv, layer.out, layer.gate_up, layer.down)]
+        weights = (layer.qkv, layer.out, layer.gate_up, layer.down, self.lm_head)
+        steps = [functools.partial(self._linear, weight=w) for w in weights]
         steps += [
-            functools.partial(F.linear, weight=self.lm_head),
             functools.partial(self._rms_norm, weight=layer.input_norm),
             lambda x: F.silu(x.chunk(2, -1)[0]) * x.chunk(2, -1)[1],
         ]
         widths = [layer.qkv.shape[1], layer.out.shape[1], layer.gate_up.shape[1], layer.down.shape[1]]
         widths += [self.lm_head.shape[1], layer.input_norm.shape[0], layer.gate_up.shape[0]]
         for step, width in zip(steps, widths, strict=True):
-            rows = (3 * torch.randn(ROW_BLOCK, width, generator=generator)).to(self.dtype)
+            rows = (3 * torch.randn(ROW_BLOCK + 2, width, generator=generator)).to(self.dtype)
             alone = torch.cat([step(rows[i : i + 1]) for i in range(8)])  # the first 8 rows, each on its own
-            if not all(torch.equal(step(rows[:m])[:8], alone[:m]) for m in (2, 5, ROW_BLOCK)):
+            if not all(torch.equal(step(rows[:m])[:8], alone[: min(m, 8)]) for m in (2, 5, ROW_BLOCK, ROW_BLOCK + 2)):
                 return False
         return True
 

@@ -28,13 +28,30 @@ def load_language_model(
         return TransformersLM(
             loaded,
             max_batch_rows=settings.batch_rows,
-            generation_dtype=getattr(torch, settings.generation_dtype),
+            generation_dtype=generation_dtype(settings.generation_dtype, settings.device),
             decoder=settings.decoder,
             share_batches=settings.share_batches,
             before_step=before_step,
             max_new_tokens=settings.max_new_tokens,  # sizes llama.cpp's KV streams
         )
     raise ValueError(f"unknown backend {settings.backend!r}")
+
+
+def generation_dtype(setting: str, device: str) -> torch.dtype:
+    """The sampling dtype a setting names; `auto`: bfloat16 where the device multiplies in it natively."""
+    if setting != "auto":
+        return getattr(torch, setting)
+    return torch.bfloat16 if device != "cpu" or _cpu_has_bfloat16() else torch.float32
+
+
+def _cpu_has_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 matrix instructions (Linux's /proc/cpuinfo flags; elsewhere assumed not)."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def thread_count_setter(threads: Callable[[], int]) -> Callable[[], None]:

@@ -132,12 +132,13 @@ class EncodingPipeline:
         self._embedder: TextEmbedder | None = None
 
     def warm_up(self) -> None:
-        """Run both stages once (nothing cached): the prompt head's KV cache and the kernels' first-call set-up
-        are then paid at start-up rather than by the first request. A generator server that does not answer
-        yet is logged, not fatal: requests that need it get 503 until it does."""
+        """Run both stages once (nothing cached): each method's prompt head KV cache and the kernels' first-call
+        set-up are then paid at start-up rather than by the first request. A generator server that does not
+        answer yet is logged, not fatal: requests that need it get 503 until it does."""
         text = "Turn on the lights"
         try:
-            self._sample([text], [0], PAPER, max_new_tokens=2)
+            for imagination in dict.fromkeys(spec.imagination for spec in METHODS.values() if spec.imagination):
+                self._sample([text], [0], imagination, max_new_tokens=2)
         except GeneratorUnavailable as exc:
             log.warning("warm-up without the generator: %s", exc)
         extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
