@@ -2,8 +2,8 @@
 beside plain transformers `generate` of 5 x 64 tokens on the same model in the same run (the reference).
 
 Starts its own `inclet-encoder serve` (in-process cache, so every figure is this machine alone) and prints:
-    python bench/encoder_latency.py [--model smollm2] [--hits 2000] [--cold 5] [--skip-all] [--share-batches]
-        [--set INCLET_ENCODER_X=value ...] [--out FILE]
+    python bench/encoder_latency.py [--model smollm2] [--method inclet] [--n N] [--hits 2000] [--cold 5]
+        [--skip-all] [--share-batches] [--set INCLET_ENCODER_X=value ...] [--out FILE]
 """
 
 import argparse
@@ -17,6 +17,7 @@ import httpx
 
 from inclet.envs.instructions import instruction_texts
 from inclet.shared.process import Service, start_service
+from inclet.shared.schemas import DEFAULT_N, DEFAULT_N_OF_METHOD, ENCODER_METHODS
 
 
 def plain_generate_s(model: str, repeats: int = 3) -> float:
@@ -73,6 +74,8 @@ def timed_post(client: httpx.Client, body: dict) -> tuple[float, dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="smollm2")
+    parser.add_argument("--method", default="inclet", choices=ENCODER_METHODS)
+    parser.add_argument("--n", type=int, help="demos per instruction (default: the method's, 5 for `inclet`)")
     parser.add_argument("--hits", type=int, default=2000, help="cache-hit requests to time")
     parser.add_argument("--cold", type=int, default=5, help="cold single-instruction encodes to time")
     parser.add_argument("--skip-all", action="store_true", help="skip the 144-instruction run")
@@ -89,7 +92,9 @@ def main() -> None:
 
     extra = dict(item.split("=", 1) for item in args.set)
     extra["INCLET_ENCODER_SHARE_BATCHES"] = str(args.share_batches).lower()
-    report(f"# {args.model}, {' '.join(args.set) or 'defaults'}, encoder code at commit {code_commit()}")
+    n = args.n or DEFAULT_N_OF_METHOD.get(args.method, DEFAULT_N)
+    request = {"method": args.method, "n": n}
+    report(f"# {args.model}, {args.method} n={n}, {' '.join(args.set) or 'defaults'}, code at commit {code_commit()}")
     reference = None if args.skip_reference else plain_generate_s(args.model)
     if reference is not None:
         report(f"plain transformers generate, 5 x 64 tokens: {reference:.2f} s")
@@ -100,19 +105,19 @@ def main() -> None:
     with encoder, httpx.Client(base_url=encoder.url, timeout=1200) as client:
         colds = []
         for text in texts[: args.cold]:
-            elapsed, body = timed_post(client, {"instruction": text, "n": 5})
+            elapsed, body = timed_post(client, {"instruction": text, **request})
             result, timings = body["results"][0], body["timings"]
             colds.append(elapsed)
             report(
-                f"cold encode n=5: {elapsed:.2f} s (generate {timings['generate_ms'] / 1e3:.2f} s, "
-                f"extract {timings['extract_ms'] / 1e3:.2f} s; parsed {result['demos_parsed']}/5, "
+                f"cold encode: {elapsed:.2f} s (generate {timings['generate_ms'] / 1e3:.2f} s, "
+                f"extract {timings['extract_ms'] / 1e3:.2f} s; parsed {result['demos_parsed']}/{n}, "
                 f"resampled {result['demos_resampled']}, fallback {result['demos_fallback']})"
             )
         cold = statistics.median(colds)
         ratio = f", {cold / reference:.2f} x plain generate" if reference else ""
-        report(f"cold encode n=5, median of {len(colds)}: {cold:.2f} s{ratio}")
+        report(f"cold encode, median of {len(colds)}: {cold:.2f} s{ratio}")
 
-        hit_body = {"instruction": texts[0], "n": 5}
+        hit_body = {"instruction": texts[0], **request}
         latencies = sorted(timed_post(client, hit_body)[0] for _ in range(args.hits))
         p50 = latencies[len(latencies) // 2] * 1e3
         p99 = latencies[int(len(latencies) * 0.99)] * 1e3
@@ -122,9 +127,9 @@ def main() -> None:
             start = time.perf_counter()
             parsed = total = 0
             for offset in range(0, len(texts), 64):
-                _, body = timed_post(client, {"instructions": texts[offset : offset + 64], "n": 5, "seed": 1})
+                _, body = timed_post(client, {"instructions": texts[offset : offset + 64], **request, "seed": 1})
                 parsed += sum(r["demos_parsed"] for r in body["results"])
-                total += 5 * len(body["results"])
+                total += n * len(body["results"])
             report(
                 f"all {len(texts)} CLEVR-Robot instructions in batches of 64: "
                 f"{time.perf_counter() - start:.1f} s ({parsed}/{total} demos parsed, {parsed / total:.1%})"

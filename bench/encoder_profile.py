@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from encoder_latency import code_commit  # this folder's: the commit of the encoder code imported
 
 from inclet.encoder.backends.registry import load_models, load_sentence_embedder
 from inclet.encoder.core import prompts
@@ -147,7 +148,8 @@ def main() -> None:
     sampler_id = getattr(pipeline.generator, "sampler_id", "?")
     report(
         f"# {args.method} n={n}, {' '.join(args.set) or 'defaults'}; sampler {sampler_id}, "
-        f"{torch.get_num_threads()} threads; loaded in {time.perf_counter() - start:.1f} s"
+        f"{torch.get_num_threads()} threads; code at commit {code_commit()}; "
+        f"loaded in {time.perf_counter() - start:.1f} s"
     )
     tally = [Tally()]
     instrument(pipeline, tally)
