@@ -54,10 +54,14 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
     parser.add_argument("--runs-dir", type=Path, help="Folder of run folders (default: INCLET_TRAINER_RUNS_DIR).")
     parser.add_argument("--seed", type=int, default=0)
+    _add_set_option(parser, "Override a run-config field, e.g. --set n_envs=8 --set ppo.ent_coef=0.05 (JSON values).")
+
+
+def _add_set_option(parser: argparse.ArgumentParser, help: str) -> None:
+    """`--set KEY=VALUE`, repeatable, parsed into `args.overrides`."""
     parser.add_argument(
-        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE",
-        help="Override a run-config field, e.g. --set n_envs=8 --set ppo.ent_coef=0.05 (JSON values).",
-    )  # fmt: skip
+        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE", help=help
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,10 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--steps", type=int, help="Steps per run (default: the paper's for the env).")
     experiment.add_argument("--preset", choices=sorted(PRESETS), help="Named run defaults (e.g. paper-table2).")
     experiment.add_argument("--encoder-url", help="Encoder base URL (default: start one when a method needs it).")
-    experiment.add_argument(
-        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE",
-        help="Override a run-config field of every run (JSON values).",
-    )  # fmt: skip
+    _add_set_option(experiment, "Override a run-config field of every run (JSON values).")
 
     vectors = commands.add_parser(
         "evaluate-vectors", help="Offline quality of an encoder's task vectors: 1-NN, centroid, silhouette, PCA."
@@ -99,10 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     vectors.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
     vectors.add_argument("--envs", type=_csv(str), default=["clevr_robot", "franka_kitchen"], help="Comma-separated.")
     vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: sentence,llm,llm-rp,inclet).")
-    vectors.add_argument(
-        "--set", dest="overrides", type=_parse_override, action="append", default=[], metavar="KEY=VALUE",
-        help="An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).",
-    )  # fmt: skip
+    _add_set_option(vectors, "An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).")
 
     main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (7-12 min).")
     main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")

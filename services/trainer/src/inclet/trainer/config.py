@@ -42,6 +42,12 @@ GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
 
+
+def paper_steps(env: str | None) -> int:
+    """The paper's step budget for `env` (CLEVR-Robot's for an env it did not train on, or none given)."""
+    return PAPER_STEPS.get(env or "clevr_robot", PAPER_STEPS["clevr_robot"])
+
+
 assert set(ENCODER_METHODS) | LOCAL_METHODS == set(METHODS), "method list out of step with the encoder's"
 
 

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from inclet.shared.client import EncoderError
 from inclet.shared.process import start_service
-from inclet.trainer.config import LOCAL_METHODS, PAPER_STEPS, RunConfig, merge_overrides
+from inclet.trainer.config import LOCAL_METHODS, RunConfig, merge_overrides, paper_steps
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.report import Reference, write_report
 from inclet.trainer.run_folder import RunPaths, read_json
@@ -130,7 +130,7 @@ def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides
         base = {
             "env": args.env,
             "method": args.method,
-            "total_steps": args.steps or PAPER_STEPS.get(args.env, PAPER_STEPS["clevr_robot"]),
+            "total_steps": args.steps or paper_steps(args.env),
             "seed": args.seed,
         }
         if args.preset:
@@ -191,7 +191,7 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     try:
         resuming = (args.out / "experiment.json").exists() and not grid
         if not resuming:
-            grid.setdefault("total_steps", PAPER_STEPS.get(grid.get("env", "clevr_robot"), PAPER_STEPS["clevr_robot"]))
+            grid.setdefault("total_steps", paper_steps(grid.get("env")))
         experiment = Experiment(args.out, None if resuming else ExperimentSpec.model_validate(grid))
     except (ValueError, ExperimentMismatch) as exc:
         print(f"experiment: {exc}", file=sys.stderr)
