@@ -267,3 +267,11 @@ def test_a_generator_imagines_and_the_extractor_reads(tiny_lm, other_tiny_dir):
     assert not np.allclose(mine.vector, theirs.vector)
     assert split.info.generator == "tiny-other" and split.info.name == tiny_lm.name
     assert split.key(text[0], INCLET) != make_encoder(tiny_lm).key(text[0], INCLET), "the key names the generator"
+
+
+def test_warm_up_caches_the_prompt_head_of_every_method():
+    """No first request pays for its method's prompt head: start-up computes each generation prompt's once."""
+    lm = TransformersLM(load_model("tiny-random"))
+    EncodingPipeline(lm, embedder_factory=lambda: None).warm_up()
+    styles = {spec.imagination.prompt for spec in METHODS.values() if spec.imagination}
+    assert len(styles) == 2 and len(lm._prefixes) == len(styles)
