@@ -22,7 +22,8 @@ from encoder_latency import code_commit  # this folder's: the commit of the enco
 from inclet.encoder.backends.registry import load_models, load_sentence_embedder
 from inclet.encoder.core import prompts
 from inclet.encoder.core.methods import METHODS
-from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, GenerationConfig, Timings
+from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, Timings
+from inclet.encoder.main import generation_config
 from inclet.encoder.settings import EncoderSettings
 from inclet.envs.instructions import instruction_texts
 from inclet.shared.schemas import DEFAULT_N_OF_METHOD
@@ -136,13 +137,7 @@ def main() -> None:
 
     start = time.perf_counter()
     extractor, generator = load_models(settings)
-    generation = GenerationConfig(
-        max_new_tokens=settings.max_new_tokens,
-        max_state_tokens=settings.max_state_tokens,
-        sampling_overrides=settings.sampling_overrides(),
-        samples_per_demo=settings.samples_per_demo,
-        oversample=settings.oversample,
-    )
+    generation = generation_config(settings)
     pipeline = EncodingPipeline(extractor, generator, embedder_factory=load_sentence_embedder, generation=generation)
     pipeline.warm_up()
     sampler_id = getattr(pipeline.generator, "sampler_id", "?")

@@ -34,6 +34,17 @@ def build_cache(settings: EncoderSettings) -> TieredCache:
     return TieredCache(MemoryCache(settings.memory_cache_items), remote)
 
 
+def generation_config(settings: EncoderSettings) -> GenerationConfig:
+    """The sampling settings that shape the demonstrations."""
+    return GenerationConfig(
+        max_new_tokens=settings.max_new_tokens,
+        max_state_tokens=settings.max_state_tokens,
+        sampling_overrides=settings.sampling_overrides(),
+        samples_per_demo=settings.samples_per_demo,
+        oversample=settings.oversample,
+    )
+
+
 def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) -> FastAPI:
     """The app; the models are loaded at start-up (once per process) unless one is given (it then does both)."""
 
@@ -54,15 +65,8 @@ def create_app(settings: EncoderSettings, *, lm: LanguageModel | None = None) ->
             log.info(
                 "generator %s (%s) loaded: it imagines, %s reads", generator.name, generator.revision, extractor.name
             )
-        generation = GenerationConfig(
-            max_new_tokens=settings.max_new_tokens,
-            max_state_tokens=settings.max_state_tokens,
-            sampling_overrides=settings.sampling_overrides(),
-            samples_per_demo=settings.samples_per_demo,
-            oversample=settings.oversample,
-        )
         pipeline = EncodingPipeline(
-            extractor, generator, embedder_factory=load_sentence_embedder, generation=generation
+            extractor, generator, embedder_factory=load_sentence_embedder, generation=generation_config(settings)
         )
         app.state.encoder = InstructionEncoder(
             pipeline,

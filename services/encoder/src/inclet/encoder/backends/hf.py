@@ -375,14 +375,15 @@ def nucleus(probs: torch.Tensor, top_p: float, candidates: int = NUCLEUS_CANDIDA
     """`probs` with all but each row's nucleus zeroed: the smallest set of likeliest tokens whose mass reaches
     `top_p` (a token goes when the mass before it already does). Only the likeliest `candidates` are sorted, as a
     full sort of a 49k vocabulary costs ~3 ms a row; a row whose nucleus may reach past them is sorted in full."""
-    if candidates < probs.shape[-1]:
-        top, order = torch.topk(probs, candidates, dim=-1)  # sorted, likeliest first
-    else:
+    full = candidates >= probs.shape[-1]
+    if full:
         top, order = torch.sort(probs, dim=-1, descending=True)
+    else:
+        top, order = torch.topk(probs, candidates, dim=-1)  # sorted, likeliest first
     drop = (top.cumsum(-1) - top) >= top_p
     kept = torch.zeros_like(probs).scatter(-1, order, top.masked_fill(drop, 0.0))
     wide = (~drop[:, -1]).nonzero().squeeze(1)  # the last candidate is still in: the nucleus may be wider
-    if len(wide) and candidates < probs.shape[-1]:
+    if not full and len(wide):
         kept[wide] = nucleus(probs[wide], top_p, probs.shape[-1])
     return kept
 
