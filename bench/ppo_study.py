@@ -104,7 +104,7 @@ def train_variant(
     env.seed(seed)
     if p.normalize_reward:
         env = VecNormalize(env, norm_obs=harness.get("norm_obs", False), norm_reward=True, gamma=p.gamma)
-    model = build_ppo(config, env, vectors, state_dim=10, tb_dir=out.parent / "tb")
+    model = build_ppo(config, env, state_dim=10, tb_dir=out.parent / "tb")
     task_ids = [t.id for t in ins.tasks("clevr_robot")]
     records: list[dict[str, Any]] = []
     start = time.perf_counter()

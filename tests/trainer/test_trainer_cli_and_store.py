@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from inclet.trainer.config import RunConfig
+from inclet.trainer.jobs import main_references
 from inclet.trainer.report import Reference, write_report
 from inclet.trainer.runs import RunStore
 from inclet.trainer.scheduler import RayRuns
@@ -42,12 +43,15 @@ def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
 
     ceiling = Reference("oracle (same defaults)", "inclet-trainer experiment ...", "2026-12-13", 2,
                         {1_000: (0.5, 0.25), 300_000: (0.9, 0.95)})  # fmt: skip
-    report = write_report(run_dir, extra={"note": "test"}, reference=ceiling).read_text()
+    committed = main_references("inclet-grounded-norp")  # the main job's, from committed results
+    assert [r.label.split()[0] for r in committed] == ["oracle", "inclet"]
+    report = write_report(run_dir, extra={"note": "test"}, references=[ceiling, *committed]).read_text()
     assert "| train instructions (seen) |" in report and "| test instructions (unseen) |" in report
     assert "| 2048 |" in report and "- note: test" in report
     final = json.loads((run_dir / "final_evaluation.json").read_text())
     this_run = f"| oracle (this run) | 2,048 | {100 * final['train']['success_rate']:.1f}% |"
     assert this_run in report and "| oracle (same defaults) | 1,000 | 50.0% | 25.0% |" in report  # nearest step
+    assert f"| {committed[1].label} | 0 | 16.2% | 18.8% |" in report  # the committed curve's first evaluation
     assert "mean of 2 seeds, measured 2026-12-13 with `inclet-trainer experiment ...`" in report
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

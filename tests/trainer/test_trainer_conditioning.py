@@ -91,8 +91,13 @@ def test_encoder_down_raises_after_the_deadline_never_a_placeholder() -> None:
         InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), provider)
 
 
-def test_raw_methods_are_flagged_for_the_linear_layer() -> None:
-    for method in ("llm", "sentence", "inclet-norp"):
-        config = RunConfig(env="clevr_robot", method=method, total_steps=1, encoder_url="http://x")
-        assert EncoderVectors(link("http://x"), config.encoder_request_options()).raw
-    assert not EncoderVectors(link("http://x"), OPTIONS).raw
+def test_hidden_size_embeddings_get_the_linear_layer_unless_the_run_says_otherwise() -> None:
+    def linear_dim(method: str, **fields: object) -> int | None:
+        return RunConfig(env="clevr_robot", method=method, total_steps=1, **fields).vector_linear_dim
+
+    for method in ("llm", "sentence", "inclet-norp", "inclet-grounded-norp"):
+        assert linear_dim(method) == 16
+        assert linear_dim(method, vector_input="direct") is None
+    for method in ("inclet", "inclet-grounded", "llm-rp", "onehot", "oracle"):
+        assert linear_dim(method) is None
+        assert linear_dim(method, vector_input="linear", linear_dim=8) == 8

@@ -85,6 +85,15 @@ def test_onehot_indexes_every_distinct_instruction_and_oracle_the_task(env: str)
         assert oracle.vector(sentence.text, sentence.task_index).argmax() == sentence.task_index
 
 
+def test_a_train_only_onehot_codes_an_unseen_instruction_as_zeros() -> None:
+    onehot = OneHotVectors("clevr_robot", columns="train")
+    train = [s.text for s in ins.instructions("clevr_robot", "train")]
+    assert onehot.dim == len(set(train)) == 72
+    assert {tuple(onehot.vector(t, 0)) for t in train} == {tuple(row) for row in np.eye(72)}
+    for sentence in ins.instructions("clevr_robot", "test"):
+        assert not onehot.vector(sentence.text, sentence.task_index).any()
+
+
 def test_split_texts_follow_the_task_subset() -> None:
     config = RunConfig(env="clevr_robot", total_steps=10, tasks=["red_behind_blue"])
     assert len(split_texts(config, "train")) == 9 and len(split_texts(config, "test")) == 9

@@ -9,11 +9,10 @@ from pathlib import Path
 from typing import Any
 
 from inclet.shared.settings import load_settings
-from inclet.trainer.config import PRESETS
+from inclet.trainer.config import CHOSEN_METHOD, PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget: well inside 15 minutes on 2 cores, SmolLM2 encoding included (its timings: README, quick
-# start). 7 evaluations' worth; batched envs train it in about the time 307,200 steps took on forked env processes.
+# The main job's budget, 7 evaluations' worth: a job of minutes on 2 cores, encoding included (README, quick start).
 MAIN_STEPS = 430_080
 MAIN_EVAL_EVERY = 61_440
 
@@ -102,10 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: sentence,llm,llm-rp,inclet).")
     _add_set_option(vectors, "An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).")
 
-    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report (7-12 min).")
+    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report.")
     main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
     main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
-    main.add_argument("--method", default="inclet")
+    main.add_argument("--method", default=CHOSEN_METHOD, help=f"Task representation (default {CHOSEN_METHOD}).")
     _add_run_arguments(main)
     return parser
 

@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from inclet.envs import instructions as ins
 from inclet.shared.client import EncoderClient
-from inclet.trainer.config import RAW_METHODS, RunConfig
+from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
 
 log = logging.getLogger("inclet.trainer")
@@ -30,7 +30,6 @@ class VectorProvider(Protocol):
     """Maps an episode's instruction to its task vector."""
 
     dim: int
-    raw: bool  # a raw high-dimensional embedding: the policy puts a trainable linear layer on it
 
     def prefetch(self, texts: Sequence[str]) -> None: ...
 
@@ -39,8 +38,6 @@ class VectorProvider(Protocol):
 
 class OracleVectors:
     """One-hot of the ground-truth goal (the task index): the upper bound, no language involved."""
-
-    raw = False
 
     def __init__(self, env: str) -> None:
         self.dim = len(ins.tasks(env))
@@ -53,19 +50,22 @@ class OracleVectors:
 
 
 class OneHotVectors:
-    """One-hot of the instruction among every distinct instruction string of the env (train and test)."""
+    """One-hot of the instruction among the env's distinct instruction strings: every train and test string
+    (`columns="all"`), or the train strings only, an instruction outside them coded as zeros (`"train"`)."""
 
-    raw = False
-
-    def __init__(self, env: str) -> None:
-        self._index = {text: i for i, text in enumerate(ins.instruction_texts(env))}
+    def __init__(self, env: str, columns: str = "all") -> None:
+        texts = ins.instruction_texts(env) if columns == "all" else [s.text for s in ins.instructions(env, "train")]
+        self._index = {text: i for i, text in enumerate(dict.fromkeys(texts))}
         self.dim = len(self._index)
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
-        return np.eye(self.dim, dtype=np.float32)[self._index[text]]
+        code = np.zeros(self.dim, dtype=np.float32)
+        if text in self._index:
+            code[self._index[text]] = 1.0
+        return code
 
 
 class EncoderVectors:
@@ -74,7 +74,6 @@ class EncoderVectors:
     def __init__(self, connection: EncoderConnection, options: dict[str, Any]) -> None:
         self.connection = connection
         self.options = options
-        self.raw = options["method"] in RAW_METHODS
         self.dim = 0  # known after the first fetch
         self._table: dict[str, np.ndarray] = {}
         self._shift: np.ndarray | None = None
@@ -148,7 +147,7 @@ def build_provider(config: RunConfig, connection: EncoderConnection) -> VectorPr
     if config.method == "oracle":
         return OracleVectors(config.env)
     if config.method == "onehot":
-        return OneHotVectors(config.env)
+        return OneHotVectors(config.env, config.onehot_columns)
     return EncoderVectors(connection.for_run(config), config.encoder_request_options())
 
 

@@ -34,10 +34,14 @@ MethodName = Literal[
     "oracle",
 ]
 METHODS: tuple[str, ...] = MethodName.__args__  # type: ignore[attr-defined]
+# The InCLET configuration this project recommends (chosen in bench/representation_levers.md): the main job's
+# method and part of every default grid.
+CHOSEN_METHOD: MethodName = "inclet-grounded-norp"
 # Methods that need no LLM: their vectors come from the env's instruction catalogue.
 LOCAL_METHODS = frozenset({"onehot", "oracle"})
-# Methods whose vectors are raw hidden-size embeddings: the policy maps them with a trainable linear layer.
-RAW_METHODS = frozenset({"inclet-norp", "inclet-grounded-norp", "llm", "sentence"})
+# Methods whose vectors are hidden-size embeddings (384-576 dims): by default the policy reads them through a
+# trainable linear layer (paper §5.1), the others enter its first layer as they are.
+EMBEDDING_METHODS = frozenset({"inclet-norp", "inclet-grounded-norp", "llm", "sentence"})
 GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
@@ -154,7 +158,19 @@ class RunConfig(BaseModel):
         description="Encoder vectors: standardise each dimension with train-instruction statistics; `unit`: "
         "then divide by sqrt(dim), so every method's vector has norm about 1 like the oracle's one-hot; or as is.",
     )
-    linear_dim: int = Field(16, ge=1, description="Output size of the trainable linear layer for raw embeddings.")
+    vector_input: Literal["auto", "linear", "direct"] = Field(
+        "auto",
+        description="How the policy reads the task vector: `linear`: through a trainable linear layer to "
+        "`linear_dim` outputs; `direct`: as it is, into the first layer of the nets; `auto`: `linear` for the "
+        "hidden-size embeddings (`EMBEDDING_METHODS`), `direct` for the others.",
+    )
+    linear_dim: int = Field(16, ge=1, description="Outputs of the task vector's linear layer (`vector_input`).")
+    onehot_columns: Literal["all", "train"] = Field(
+        "all",
+        description="`onehot`: one column per distinct train and test string, as the paper codes it (a test "
+        "string's column is never trained); `train`: one per train string, and an instruction outside them is "
+        "the zero vector.",
+    )
     vector_layers: list[int] = Field(
         [], description="Tanh layers on the task vector (after the linear layer of raw embeddings), before the nets."
     )
@@ -203,6 +219,12 @@ class RunConfig(BaseModel):
     def n_steps(self) -> int:
         """Steps per env per rollout."""
         return self.ppo.rollout_size // self.n_envs
+
+    @property
+    def vector_linear_dim(self) -> int | None:
+        """Outputs of the linear layer the policy puts on the task vector, or None when it reads it directly."""
+        linear = self.vector_input == "linear" or (self.vector_input == "auto" and self.method in EMBEDDING_METHODS)
+        return self.linear_dim if linear else None
 
     def encoder_request_options(self) -> dict[str, Any]:
         return {"method": self.method, **self.encoder.model_dump()}

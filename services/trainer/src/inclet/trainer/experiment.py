@@ -17,12 +17,31 @@ import ray
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from tqdm import tqdm
 
-from inclet.trainer.config import LOCAL_METHODS, EnvName, MethodName, RunConfig, merge_overrides, refuse_owned_fields
+from inclet.trainer.config import (
+    CHOSEN_METHOD,
+    LOCAL_METHODS,
+    EnvName,
+    MethodName,
+    RunConfig,
+    merge_overrides,
+    refuse_owned_fields,
+)
 from inclet.trainer.run_folder import RunPaths, read_json, write_json
 from inclet.trainer.runs import RunState, RunStore
 from inclet.trainer.scheduler import FINISHED, RayRuns
 
-DEFAULT_METHODS: list[MethodName] = ["oracle", "onehot", "inclet", "llm-rp", "sentence"]
+# The paper's Figure 3 (the oracle, one-hot, BERT's stand-in, the LLM embedding with and without projection, the
+# paper's InCLET) and this project's grounded InCLET, projected to 16 dims and as it is.
+DEFAULT_METHODS: list[MethodName] = [
+    "oracle",
+    "onehot",
+    "sentence",
+    "llm",
+    "llm-rp",
+    "inclet",
+    "inclet-grounded",
+    CHOSEN_METHOD,
+]
 DEFAULT_SEEDS = [0, 1, 2]
 SPLITS = ("train", "test")
 # Two-sided 97.5% quantiles of Student's t by degrees of freedom (a 95% interval of a mean over seeds).

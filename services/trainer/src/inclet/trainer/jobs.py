@@ -22,12 +22,10 @@ from inclet.trainer.runs import RunBusy, RunStore, execute_run, request_stop, ru
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import Hooks
 
-# The embedded encoder of the main job and of experiments: SmolLM2 decodes ~100 tokens/s in total on 2 cores, so
-# imagining 5 demos for each of the 144 instructions is most of the budget (measured 2026-12-13: 620 s of a
-# 1,092 s main job without shared batches, 175 s of 550 s with them). Shorter demos, no re-sampling of a demo
-# that does not parse (its raw text is used, as the encoder allows) and decoding a request's instructions in
-# shared batches (a vector may then depend slightly on its batch-mates) keep it to minutes; set these variables
-# to change them.
+# The main job's embedded encoder: imagining demos is most of the job's time on a CPU (bench/encoder_profile.md),
+# so its demos are shorter and a demo that does not parse or stays off topic is used as it is, not drawn again.
+# An experiment's embedded encoder keeps the encoder's own defaults, the vectors its methods define. The caller's
+# INCLET_ENCODER_* variables win over both.
 MAIN_ENCODER_DEFAULTS = {
     "INCLET_ENCODER_MAX_NEW_TOKENS": "48",
     "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
@@ -36,22 +34,36 @@ MAIN_ENCODER_DEFAULTS = {
 }
 
 
-# What the oracle (the ground-truth one-hot goal as task vector) reaches with the same defaults: the ceiling the
-# main job's policy is shown beside. Mean over seeds at each evaluation step; the report takes the nearest
-# (bench/results/clevr_oracle_batched_500k/).
-ORACLE_REFERENCE = Reference(
-    label="oracle (same defaults)",
-    command="inclet-trainer experiment --methods oracle --seeds 0,1 --steps 500000",
-    date="2026-12-16",
-    seeds=2,
-    success={
-        100_352: (0.5875, 0.55),
-        200_704: (0.8375, 0.8),
-        301_056: (0.925, 0.9),
-        401_408: (0.9875, 0.9875),
-        501_760: (1.0, 0.975),
-    },
+# Committed results the main job's report cites: a checkout's bench/results (an installed package has none, and
+# its report then stands alone).
+RESULTS_DIR = Path(__file__).resolve().parents[5] / "bench" / "results"
+# label, experiment folder, method, command, date: the policies shown beside the main job's, at the nearest budget.
+MAIN_REFERENCES = (
+    (
+        "oracle (ground-truth goal, same defaults)",
+        "clevr_oracle_batched_500k",
+        "oracle",
+        "inclet-trainer experiment --methods oracle --seeds 0,1 --steps 500000",
+        "2026-12-16",
+    ),
+    (
+        "inclet (the paper's definition, same defaults)",
+        "clevr_inclet_1m_unit",
+        "inclet",
+        "inclet-trainer experiment --methods inclet-grounded-norp,inclet --seeds 0,1 --steps 1000000",
+        "2026-12-15",
+    ),
 )
+
+
+def main_references(method: str) -> list[Reference]:
+    """The committed references beside a main job on `method` (its own method left out), those found."""
+    found = []
+    for label, folder, ref_method, command, date in MAIN_REFERENCES:
+        path = RESULTS_DIR / folder / "results.json"
+        if ref_method != method and path.exists():
+            found.append(Reference.from_experiment(path, ref_method, label, command, date))
+    return found
 
 
 class ProgressBar(Hooks):
@@ -199,7 +211,7 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     spec = experiment.spec
     print(f"experiment {args.out}: {spec.env}, {spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each")
     needs_encoder = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
-    with _maybe_encoder(args.encoder_url, args.out / "encoder.log", needs_encoder) as started:
+    with _maybe_encoder(args.encoder_url, args.out / "encoder.log", needs_encoder, {}) as started:
         connection = settings.encoder(started or args.encoder_url)
         try:
             experiment.fetch_vectors(lambda config: fetch_vectors(config, connection))
@@ -260,7 +272,8 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     }
     config = RunConfig.model_validate(merge_overrides(base, overrides))
     print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
-    with _maybe_encoder(args.encoder_url, store.root / "encoder.log", config.method not in LOCAL_METHODS) as url:
+    needed = config.method not in LOCAL_METHODS
+    with _maybe_encoder(args.encoder_url, store.root / "encoder.log", needed, MAIN_ENCODER_DEFAULTS) as url:
         connection = settings.encoder(url)
         config = connection.resolve(config)
         encode_s = 0.0
@@ -291,17 +304,17 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
             "time training and evaluating": f"{train_s:.0f} s",
             "total time": f"{time.perf_counter() - started:.0f} s",
         },
-        reference=ORACLE_REFERENCE,
+        references=main_references(config.method),
     )
     print(f"report: {report.resolve()}")
     return 0
 
 
 @contextmanager
-def _maybe_encoder(url: str | None, log_path: Path, needed: bool) -> Iterator[str | None]:
+def _maybe_encoder(url: str | None, log_path: Path, needed: bool, defaults: dict[str, str]) -> Iterator[str | None]:
     """`url` when given or when no encoder is `needed`; otherwise an embedded encoder's URL while it runs."""
     if url or not needed:
         yield url
         return
-    with encoder_process(log_path, MAIN_ENCODER_DEFAULTS) as started:
+    with encoder_process(log_path, defaults) as started:
         yield started

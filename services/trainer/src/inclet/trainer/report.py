@@ -1,5 +1,6 @@
 """The run report: a markdown summary of the final evaluation and a learning-curve PNG (success vs steps)."""
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,13 @@ class Reference:
     date: str
     seeds: int
     success: dict[int, tuple[float, float]]  # evaluation step -> (train, test) mean success over seeds
+
+    @classmethod
+    def from_experiment(cls, results: Path, method: str, label: str, command: str, date: str) -> "Reference":
+        """`method`'s mean curve in an experiment's `results.json` (KeyError when the experiment lacks it)."""
+        entry = read_json(results)["methods"][method]
+        success = {c["steps"]: (c["train"]["mean"], c["test"]["mean"]) for c in entry["curve"]}
+        return cls(label=label, command=command, date=date, seeds=len(entry["seeds"]), success=success)
 
     def nearest(self, steps: int) -> tuple[int, tuple[float, float]]:
         step = min(self.success, key=lambda s: abs(s - steps))
@@ -58,10 +66,10 @@ def _pct(result: dict[str, Any]) -> str:
     return f"{100 * result['success_rate']:.1f}% [{100 * result['ci_low']:.1f}, {100 * result['ci_high']:.1f}]"
 
 
-def write_report(run_dir: Path, extra: dict[str, str] | None = None, reference: Reference | None = None) -> Path:
+def write_report(run_dir: Path, extra: dict[str, str] | None = None, references: Sequence[Reference] = ()) -> Path:
     """`report.md` and `learning_curve.png` in `run_dir`, from its config and evaluations.
 
-    With `reference`, a table puts the run's final success beside the reference's at the nearest budget.
+    With `references`, a table puts the run's final success beside each reference's at the nearest budget.
     """
     paths = RunPaths(run_dir)
     config = read_json(paths.config)
@@ -92,21 +100,25 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, reference: 
             "|---|---|---|",
         ]
         lines += [f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in ("train", "test")]
-        if reference is not None:
-            step, (train, test) = reference.nearest(final["steps"])
+        if references:
             lines += [
                 "",
-                "### Beside the ceiling",
+                "### Beside other policies at the same budget",
                 "",
                 "| policy | steps | train success | test success |",
                 "|---|---|---|---|",
                 f"| {config['method']} (this run) | {final['steps']:,} | {100 * final['train']['success_rate']:.1f}% "
                 f"| {100 * final['test']['success_rate']:.1f}% |",
-                f"| {reference.label} | {step:,} | {100 * train:.1f}% | {100 * test:.1f}% |",
-                "",
-                f"The {reference.label} row is the mean of {reference.seeds} seeds, measured {reference.date} with "
-                f"`{reference.command}`.",
             ]
+            notes = []
+            for reference in references:
+                step, (train, test) = reference.nearest(final["steps"])
+                lines.append(f"| {reference.label} | {step:,} | {100 * train:.1f}% | {100 * test:.1f}% |")
+                notes.append(
+                    f"- {reference.label}: mean of {reference.seeds} seeds, measured {reference.date} with "
+                    f"`{reference.command}`."
+                )
+            lines += ["", *notes]
         lines += ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
         for task_id, result in final["train"]["per_task"].items():
             test = final["test"]["per_task"].get(task_id)

@@ -18,11 +18,12 @@ import numpy as np
 from inclet.envs import instructions as ins
 from inclet.shared.client import EncoderClient
 from inclet.shared.schemas import DEMO_METHODS, MAX_BATCH
+from inclet.trainer.config import CHOSEN_METHOD
 from inclet.trainer.training import write_json
 
 SETS = ("train", "test", "novel")
 EVAL_SETS = ("test", "novel")
-DEFAULT_METHODS = ["sentence", "llm", "llm-rp", "inclet"]
+DEFAULT_METHODS = ["sentence", "llm", "llm-rp", "inclet", CHOSEN_METHOD]
 _MARKERS = {"train": "o", "test": "^", "novel": "s"}
 
 

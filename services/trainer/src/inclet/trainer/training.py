@@ -98,13 +98,13 @@ def make_train_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
     return env
 
 
-def build_ppo(config: RunConfig, env: VecEnv, provider: VectorProvider, state_dim: int, tb_dir: Path) -> PPO:
+def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> PPO:
     p = config.ppo
     policy_kwargs = {
         "features_extractor_class": InstructionFeatures,
         "features_extractor_kwargs": {
             "state_dim": state_dim,
-            "linear_dim": config.linear_dim if provider.raw else None,
+            "linear_dim": config.vector_linear_dim,
             "vector_layers": list(config.vector_layers),
         },
         "share_features_extractor": False,  # policy and value nets fully separate (Table 2)
@@ -332,7 +332,7 @@ def train(
     try:
         checkpoint = paths.latest_checkpoint()
         if checkpoint is None:
-            model = build_ppo(config, env, provider, state_dim, paths.tensorboard)
+            model = build_ppo(config, env, state_dim, paths.tensorboard)
             evaluator.truncate(0)
             resumed = False
         else:
