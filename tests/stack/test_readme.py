@@ -1,6 +1,33 @@
-"""The README's configuration table lists every setting of both services, with its real default."""
+"""The README against the code and the committed results.
 
+- The configuration table lists every setting of both services, with its real default.
+- The quick start names its commands, and the API section every route.
+- The results tables quote only what the committed result files hold: each row names its result folder, and every
+  figure of the row is checked against that folder's `results.json`.
+- The quick start's main-job figures come from `bench/results/main_job/`; every `bench/` path the README names
+  exists; the table of contents links to real headings.
+
+Adding a row to the policy results table (header `| result | env | method | steps | seeds | train | test | ...`):
+
+1. Run the experiment into the repository, e.g. `inclet-trainer experiment --out bench/results/<folder> ...`, and
+   commit the folder (at least its `results.json`; `results.md` and `figure3.png` are for readers).
+2. Add one row per method you quote: `result` is the folder name in backticks; `env` is the experiment's env as
+   `results.json` names it (`clevr_robot`, `franka_kitchen`); `method` starts with the method in backticks, and
+   may go on with a note (`` `onehot` (train columns) ``); `steps` is the final evaluation's step count, with or
+   without thousands separators; `seeds` is how many seeds finished; `train` and `test` are the final mean success
+   rates rounded to two decimals. Other columns (the paper's figure) are free text and are not checked.
+3. Run `pytest tests/stack/test_readme.py`.
+
+Columns are found by their header names, so a column may be added anywhere. The vector-quality table (header
+`| result | env | method | dim | 1-NN test | 1-NN novel |`) works the same way, its folders under
+`bench/results/representation_quality/` (an `inclet-trainer evaluate-vectors --out` folder), each 1-NN cell
+`raw / standardised`.
+"""
+
+import json
 import re
+from pathlib import Path
+from typing import Any
 
 import pytest
 from pydantic.fields import FieldInfo
@@ -11,6 +38,12 @@ from tests.stack._static import ROOT
 
 SETTINGS = [(EncoderSettings, "INCLET_ENCODER_"), (TrainerSettings, "INCLET_TRAINER_")]
 README = (ROOT / "README.md").read_text()
+RESULTS = ROOT / "bench" / "results"
+# A table is known by the first cells of its header row.
+POLICY_HEADER = ("result", "env", "method", "steps", "seeds", "train", "test")
+QUALITY_HEADER = ("result", "env", "method", "dim", "1-NN test", "1-NN novel")
+# The README states rates to two decimals: a cell may differ from the file's value by half a unit of the last digit.
+ROUNDING = 0.005 + 1e-9
 
 
 def table_rows() -> dict[str, tuple[str, str]]:
@@ -47,3 +80,156 @@ def test_quick_start_commands() -> None:
     assert "docker compose up" in README
     for route in ("/encode", "/healthz", "/readyz", "/info", "/metrics", "/runs", "/stop", "/logs"):
         assert route in README, route
+
+
+# --- the results tables ------------------------------------------------------------------------------------
+
+
+def cells(line: str) -> list[str]:
+    return [cell.strip() for cell in line.strip().strip("|").split("|")]
+
+
+def tables(text: str) -> list[tuple[list[str], list[list[str]]]]:
+    """Every markdown table of `text`: (header cells, body rows), the separator row left out."""
+    found: list[tuple[list[str], list[list[str]]]] = []
+    block: list[str] = []
+    for line in [*text.splitlines(), ""]:
+        if line.lstrip().startswith("|"):
+            block.append(line)
+            continue
+        if len(block) >= 2 and re.fullmatch(r"[\s|:-]+", block[1]):
+            found.append((cells(block[0]), [cells(row) for row in block[2:]]))
+        block = []
+    return found
+
+
+def table(header: tuple[str, ...]) -> list[dict[str, str]]:
+    """The rows of the one README table whose header starts with `header`, as {column name: cell}."""
+    matches = [(names, rows) for names, rows in tables(README) if tuple(names[: len(header)]) == header]
+    assert len(matches) == 1, f"expected one README table with header {header}, found {len(matches)}"
+    names, rows = matches[0]
+    assert rows, f"the table {header} has no rows"
+    for row in rows:
+        assert len(row) == len(names), f"row {row} has {len(row)} cells, the header {len(names)}"
+    return [dict(zip(names, row, strict=True)) for row in rows]
+
+
+def code(cell: str) -> str:
+    """The first `backticked` name of a cell (a folder, a method)."""
+    match = re.search(r"`([^`]+)`", cell)
+    assert match, f"no `name` in cell {cell!r}"
+    return match[1]
+
+
+def rate(cell: str) -> float:
+    assert re.fullmatch(r"\d?\.\d\d", cell), f"a rate is written with two decimals: {cell!r}"
+    return float(cell)
+
+
+def read(path: Path) -> dict[str, Any]:
+    assert path.is_file(), f"{path.relative_to(ROOT)} is not committed"
+    return json.loads(path.read_text())
+
+
+def policy_rows() -> list[dict[str, str]]:
+    return table(POLICY_HEADER)
+
+
+def row_id(row: dict[str, str]) -> str:
+    return f"{code(row['result'])}:{code(row['method'])}"
+
+
+@pytest.mark.parametrize("row", policy_rows(), ids=row_id)
+def test_results_table_matches_committed_results(row: dict[str, str]) -> None:
+    folder, method = code(row["result"]), code(row["method"])
+    results = read(RESULTS / folder / "results.json")
+    assert row["env"] == results["experiment"]["env"], (folder, row["env"])
+    assert method in results["methods"], f"{folder} has no {method!r}; it has {sorted(results['methods'])}"
+    final = results["methods"][method]["final"]
+    assert int(row["steps"].replace(",", "")) == final["steps"], (folder, method, row["steps"], final["steps"])
+    assert int(row["seeds"]) == final["train"]["n"] == final["test"]["n"], (folder, method, row["seeds"])
+    for split in ("train", "test"):
+        mean = final[split]["mean"]
+        assert abs(rate(row[split]) - mean) <= ROUNDING, f"{folder} {method} {split}: README {row[split]}, file {mean}"
+
+
+def test_results_table_rows_are_distinct() -> None:
+    keys = [(code(row["result"]), code(row["method"]), row["method"]) for row in policy_rows()]
+    assert len(keys) == len(set(keys)), "a result is quoted twice"
+
+
+def quality_rows() -> list[dict[str, str]]:
+    return table(QUALITY_HEADER)
+
+
+def pair(cell: str) -> tuple[float, float]:
+    raw, standardised = (part.strip() for part in cell.split("/"))
+    return rate(raw), rate(standardised)
+
+
+def quality_id(row: dict[str, str]) -> str:
+    return f"{code(row['result'])}:{row['env']}:{code(row['method'])}"
+
+
+@pytest.mark.parametrize("row", quality_rows(), ids=quality_id)
+def test_quality_table_matches_committed_results(row: dict[str, str]) -> None:
+    folder, method = code(row["result"]), code(row["method"])
+    results = read(RESULTS / "representation_quality" / folder / "results.json")
+    assert row["env"] in results["envs"], f"{folder} did not score {row['env']}"
+    entry = results["envs"][row["env"]]["methods"].get(method)
+    assert entry is not None, f"{folder} has no {method!r} on {row['env']}"
+    assert int(row["dim"]) == entry["dim"], (folder, method, row["dim"], entry["dim"])
+    for column, key in (("1-NN test", "1nn_test"), ("1-NN novel", "1nn_novel")):
+        for shown, scaling in zip(pair(row[column]), ("raw", "standardised"), strict=True):
+            value = entry[scaling][key]
+            assert abs(shown - value) <= ROUNDING, f"{folder} {method} {column} {scaling}: README {shown}, file {value}"
+
+
+# --- figures and pointers elsewhere --------------------------------------------------------------------------
+
+
+def section(title: str) -> str:
+    """The README's text from the heading `## title` to the next `## ` heading."""
+    match = re.search(rf"(?ms)^## {re.escape(title)}\n(.*?)(?=^## |\Z)", README)
+    assert match, f"no section {title!r}"
+    return match[1]
+
+
+def test_quick_start_figures_come_from_the_main_job_files() -> None:
+    record = "\n".join(path.read_text() for path in sorted((RESULTS / "main_job").glob("*.txt")))
+    assert record, "no main job record in bench/results/main_job/"
+    text = section("Quick start")
+    # success rates as the report prints them (57.5%) and timings in seconds (694 s)
+    figures = re.findall(r"\d+\.\d%", text) + re.findall(r"\b\d+ s\b", text)
+    assert figures, "the quick start states no timing or success figure"
+    for figure in figures:
+        assert figure in record, f"the quick start's {figure!r} is in no file of bench/results/main_job/"
+
+
+def test_bench_paths_exist() -> None:
+    named = {path.rstrip(".,;:)") for path in re.findall(r"bench/[\w./<>-]*", README)}
+    for path in sorted(named):
+        if "<" in path:  # a pattern such as bench/<script>
+            continue
+        assert (ROOT / path).exists(), f"the README names {path}, which does not exist"
+    for row in table(("`bench/` script", "latest headline", "history")):
+        for script in re.findall(r"`([\w.]+\.py)`", row["`bench/` script"]):
+            assert (ROOT / "bench" / script).is_file(), script
+        assert (ROOT / "bench" / code(row["history"])).is_file(), row["history"]
+
+
+def slug(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped but hyphens, spaces as hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_table_of_contents_links_to_headings() -> None:
+    anchors = {slug(line.lstrip("#")) for line in README.splitlines() if re.match(r"^#{1,6} ", line)}
+    links = re.findall(r"\]\(#([^)]+)\)", README)
+    assert links, "no table of contents"
+    for link in links:
+        assert link in anchors, f"#{link} is no heading's anchor"
+    contents = section("Contents")
+    for line in README.splitlines():
+        if line.startswith("## ") and line[3:] != "Contents":
+            assert f"(#{slug(line[3:])})" in contents, f"the contents leave out {line!r}"

@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--out", type=Path, required=True, help="Experiment folder (resumes when it exists).")
     experiment.add_argument("--env", help="clevr_robot (default) or franka_kitchen.")
     experiment.add_argument(
-        "--methods", type=_csv(str), help="Comma-separated (default: oracle,onehot,inclet,llm-rp,sentence)."
+        "--methods", type=_csv(str), help="Comma-separated (default: the paper's Figure 3 and the grounded InCLET)."
     )
     experiment.add_argument("--seeds", type=_csv(int), help="Comma-separated seeds (default: 0,1,2).")
     experiment.add_argument("--steps", type=int, help="Steps per run (default: the paper's for the env).")
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     vectors.add_argument("--out", type=Path, required=True, help="Folder for results.{json,md}, PCA figures, demos.")
     vectors.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
     vectors.add_argument("--envs", type=_csv(str), default=["clevr_robot", "franka_kitchen"], help="Comma-separated.")
-    vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: sentence,llm,llm-rp,inclet).")
+    vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: the baselines and both InCLETs).")
     _add_set_option(vectors, "An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).")
 
     main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report.")
