@@ -3,7 +3,7 @@
 Generation levers (sampling, prompt, on-topic re-sampling, generator model) each imagine demonstrations through
 the encoder's own core (`EncodingPipeline.imagine`); extraction levers (layer, arrow token vs the terminal
 state's tokens, the paper's "four examples" wording, fusion, projection) are then read from the same demos, so
-they cost one forward pass each. Scores are `inclet.trainer.representations.scores` (the `evaluate-vectors`
+they cost one forward pass each. Scores are `inclet.trainer.vector_quality.scores.scores` (the `evaluate-vectors`
 command's) plus leave-one-out 1-NN on the train split, the figure to choose a configuration on.
 
     python bench/representation_levers.py --env franka_kitchen --generation paper focused --seeds 0 1
@@ -29,7 +29,8 @@ from inclet.encoder.core import prompts
 from inclet.encoder.core.methods import GROUNDED, Imagination
 from inclet.encoder.core.pipeline import EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
-from inclet.trainer.representations import SETS, instruction_sets, scores
+from inclet.trainer.vector_quality.scores import scores
+from inclet.trainer.vector_quality.sets import SETS, instruction_sets
 
 OUT = Path(__file__).parent / "results" / "representation_levers"
 N = 5

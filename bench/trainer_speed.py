@@ -34,9 +34,9 @@ from inclet.envs import instructions as ins
 from inclet.envs.vector import InProcessVecEnv
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import reserved_cpus
+from inclet.trainer.evaluator import Evaluator
 from inclet.trainer.runs import RunState, RunStore, execute_run
 from inclet.trainer.settings import TrainerSettings
-from inclet.trainer.training import Evaluator
 
 
 def bare_loop(env_id: str, steps: int) -> float:

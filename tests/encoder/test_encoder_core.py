@@ -14,7 +14,7 @@ from inclet.encoder.core.encoder import InstructionEncoder, UnparsableDemos
 from inclet.encoder.core.methods import METHODS, PAPER, layer_index
 from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
-from inclet.shared.schemas import DEMO_METHODS, ENCODER_METHODS, PROJECTED_METHODS
+from inclet.shared.methods import DEMO_METHODS, ENCODER_METHODS, LLM_METHODS, PROJECTED_METHODS
 
 INSTRUCTIONS = [
     "Push the red ball behind the blue ball",
@@ -175,21 +175,21 @@ def test_stopping_rows_early_never_changes_the_demos(tiny_lm):
 
 
 def test_rows_after_the_nth_counted_sample_are_settled():
-    from inclet.encoder.core.pipeline import _Settled
+    from inclet.encoder.core.pipeline import _RowsToAbandon
 
     good, bad = "Initial state: off\nTerminal state: on\n", "no format"
     rows = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 0), (1, 1)]
     # Text 0 needs 2: samples 0 and 1 parsed -> 2 and 3 settled. Text 1 needs 2 but sample 1 still runs.
-    assert _Settled(rows, [[], []], 2)([good, good, None, None, good, None]) == {2, 3}
+    assert _RowsToAbandon(rows, [[], []], 2)([good, good, None, None, good, None]) == {2, 3}
     # Whichever finish first count, whatever their sample index.
-    assert _Settled(rows, [[], []], 2)([None, good, good, None, good, None]) == {0, 3}
+    assert _RowsToAbandon(rows, [[], []], 2)([None, good, good, None, good, None]) == {0, 3}
     # Parsed demos from an earlier round count; unparsed samples do not.
-    assert _Settled(rows, [[(9, None)], []], 2)([bad, good, None, None, None, None]) == {2, 3}
-    assert _Settled(rows, [[(9, None)], []], 2)([bad, None, None, None, None, None]) == set()
+    assert _RowsToAbandon(rows, [[(9, None)], []], 2)([bad, good, None, None, None, None]) == {2, 3}
+    assert _RowsToAbandon(rows, [[(9, None)], []], 2)([bad, None, None, None, None, None]) == set()
 
 
 def test_settled_rows_judge_each_finished_row_once_as_rows_finish():
-    from inclet.encoder.core.pipeline import _Settled
+    from inclet.encoder.core.pipeline import _RowsToAbandon
 
     good, bad = "Initial state: off\nTerminal state: on\n", "no format"
     judged = []
@@ -199,7 +199,7 @@ def test_settled_rows_judge_each_finished_row_once_as_rows_finish():
         return completion == good
 
     rows = [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1)]
-    settled = _Settled(rows, [[], []], 2, counts)
+    settled = _RowsToAbandon(rows, [[], []], 2, counts)
     finished: list[str | None] = [None] * 5
     for k, text, expected in [(0, good, set()), (3, bad, set()), (2, good, {1}), (4, good, {1})]:
         finished[k] = text
@@ -244,8 +244,8 @@ def test_grounded_demos_name_the_task_and_are_read_over_the_terminal_state(tiny_
     assert encoder.key(INSTRUCTIONS[2], grounded) != encoder.key(INSTRUCTIONS[2], INCLET)
 
 
-def test_every_method_has_a_spec_and_a_wire_name():
-    assert set(METHODS) | {"sentence"} == set(ENCODER_METHODS)
+def test_the_encoder_defines_the_registrys_llm_methods_as_the_registry_says():
+    assert set(METHODS) == LLM_METHODS and LLM_METHODS | {"sentence"} == set(ENCODER_METHODS)
     assert {m for m, s in METHODS.items() if s.imagination} == DEMO_METHODS
     assert {m for m, s in METHODS.items() if s.projection} == PROJECTED_METHODS
     assert layer_index(METHODS["inclet"], 30) == 30

@@ -102,7 +102,7 @@ def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch
 
     monkeypatch.setattr(hf, "WIDE_WRITE_ROWS", wide_rows)  # 2: rows go from a token a step to written at once
     # this machine's kernels: a row has the same bits in any block of 4 (bfloat16: 1) to 32 rows
-    assert smollm2_lm._merges
+    assert smollm2_lm._merge_forwards
 
     def generate(instructions: list[str], per: int = 4) -> list:
         return smollm2_lm.generate(
@@ -128,7 +128,7 @@ def test_batches_are_merged_only_where_the_result_cannot_change(smollm2_loaded):
     shared = TransformersLM(smollm2_loaded, decoder="transformers", share_batches=True)
     assert shared._groups(prompts) == [[0, 1, 2]] and shared.sampler_id.endswith("-shared")
     merging = TransformersLM(smollm2_loaded, share_batches=True, generation_dtype=torch.bfloat16)  # shares anyway
-    assert merging._merges and not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]
+    assert merging._merge_forwards and not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]
 
 
 def test_where_kernels_round_by_block_size_batches_run_apart(monkeypatch):
@@ -136,7 +136,7 @@ def test_where_kernels_round_by_block_size_batches_run_apart(monkeypatch):
     linear = torch.nn.functional.linear
     monkeypatch.setattr(torch.nn.functional, "linear", lambda x, weight: linear(x, weight) * (1 + len(x) * 1e-2))
     lm = TransformersLM(load_model("tiny-random"), generation_dtype=torch.bfloat16)
-    assert lm.decoder == "llama" and not lm._merges
+    assert lm.decoder == "llama" and not lm._merge_forwards
 
 
 def test_sampling_runs_in_bfloat16_only_where_the_hardware_multiplies_in_it(monkeypatch):

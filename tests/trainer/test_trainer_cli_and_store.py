@@ -6,8 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from inclet.trainer.commands.main_references import main_references
 from inclet.trainer.config import RunConfig
-from inclet.trainer.jobs import main_references
 from inclet.trainer.report import Reference, write_report
 from inclet.trainer.runs import RunStore
 from inclet.trainer.scheduler import RayRuns

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import inclet.envs  # noqa: F401
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import instructions
 from inclet.shared.client import EncoderClient, EncoderUnavailable
 from inclet.trainer.conditioning import EncoderVectors, InstructionConditioned
 from inclet.trainer.config import RunConfig
@@ -36,7 +36,7 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
     provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
     client = CountingClient(tiny_encoder_url)
     provider._client, provider._client_pid = client, os.getpid()
-    train = [s.text for s in ins.instructions("clevr_robot", "train")]
+    train = [s.text for s in instructions("clevr_robot", "train")]
     provider.prefetch(train)
     assert client.calls == [72] and provider.dim == 16
     provider.prefetch(train)  # nothing new: no request
@@ -50,7 +50,7 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
         np.testing.assert_allclose(provider.vector(text, 0), vector, rtol=1e-6)
         assert np.any(vector != 0)
 
-    test_text = ins.instructions("clevr_robot", "test")[0].text
+    test_text = instructions("clevr_robot", "test")[0].text
     provider.vector(test_text, 0)  # outside the table: fetched once, then served from it
     provider.vector(test_text, 0)
     assert client.calls == [72, 1]
@@ -58,7 +58,7 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
 
 def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) -> None:
     provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
-    texts = [s.text for s in ins.instructions("clevr_robot", "train")]
+    texts = [s.text for s in instructions("clevr_robot", "train")]
     provider.prefetch(texts)
     stats = provider.standardize(texts)
     copy = pickle.loads(pickle.dumps(provider))
@@ -70,11 +70,11 @@ def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) 
     assert len(stats["mean"]) == 16
 
 
-def test_unit_scaling_gives_vectors_the_norm_of_a_one_hot(tiny_encoder_url: str) -> None:
+def test_unit_norm_scaling_gives_vectors_the_norm_of_a_one_hot(tiny_encoder_url: str) -> None:
     provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
-    texts = [s.text for s in ins.instructions("clevr_robot", "train")]
+    texts = [s.text for s in instructions("clevr_robot", "train")]
     provider.prefetch(texts)
-    provider.standardize(texts, unit=True)
+    provider.standardize(texts, unit_norm=True)
     stacked = np.stack([provider.vector(t, 0) for t in texts])
     np.testing.assert_allclose(stacked.mean(axis=0), 0, atol=1e-5)
     np.testing.assert_allclose(stacked.std(axis=0), 1 / np.sqrt(16), atol=1e-4)

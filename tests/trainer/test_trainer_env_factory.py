@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import tasks
 from inclet.trainer.conditioning import OneHotVectors, OracleVectors, VecInstructionConditioned
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import env_threads, make_vec_env, reserved_cpus
@@ -55,7 +55,7 @@ def test_each_env_observes_the_vector_of_its_own_episode(vec_env: str) -> None:
 
 def test_side_by_side_evaluation_scores_the_same_episodes_as_one_by_one() -> None:
     """A run-once batched VecEnv and an auto-resetting one (first episodes counted) agree episode for episode."""
-    task_ids = [t.id for t in ins.tasks("clevr_robot")]
+    task_ids = [t.id for t in tasks("clevr_robot")]
     results = {}
     for vec_env in ("batched", "dummy"):
         config = RunConfig(env="clevr_robot", method="oracle", total_steps=1024, vec_env=vec_env)

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import instruction_texts
 from inclet.trainer.experiment import Experiment, plot_figure3
 
 BIN = Path(sys.executable).parent
@@ -41,7 +41,7 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
 
     # The inclet vectors were fetched once, for both seeds: every CLEVR instruction, k=16 each.
     table = json.loads((out / "vectors" / "inclet.json").read_text())
-    assert set(table) == set(ins.instruction_texts("clevr_robot")) and {len(v) for v in table.values()} == {16}
+    assert set(table) == set(instruction_texts("clevr_robot")) and {len(v) for v in table.values()} == {16}
     for run in ("inclet-s0", "inclet-s1"):
         config = json.loads((out / "runs" / run / "config.json").read_text())
         assert Path(config["vector_table"]) == (out / "vectors" / "inclet.json").resolve()

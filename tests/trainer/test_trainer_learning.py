@@ -7,12 +7,12 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import instruction_texts
 from inclet.trainer.conditioning import OracleVectors
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import make_vec_env
-from inclet.trainer.evaluation import RandomPolicy, evaluate_split
-from inclet.trainer.training import EVAL_SEED_OFFSET, train
+from inclet.trainer.evaluation import EVAL_SEED_OFFSET, RandomPolicy, evaluate_split
+from inclet.trainer.training import train
 
 TASKS = ["red_behind_blue"]  # one goal: learnable in tens of thousands of steps (all eight need far more)
 EPISODES = 60
@@ -66,7 +66,7 @@ def test_the_policy_reads_the_task_vector(tmp_path: Path) -> None:
     assert train(tmp_path / "oracle", RunConfig(method="oracle", **common)) == "SUCCEEDED"
     # An encoder method whose every instruction has the same vector (shipped with the run: no encoder involved).
     constant = RunConfig(method="inclet", vector_scaling="none", **common)
-    vectors = {text: [0.25] * 16 for text in ins.instruction_texts("clevr_robot")}
+    vectors = {text: [0.25] * 16 for text in instruction_texts("clevr_robot")}
     assert train(tmp_path / "constant", constant, vectors=vectors) == "SUCCEEDED"
     scores = {
         name: json.loads((tmp_path / name / "final_evaluation.json").read_text())["train"]

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inclet.envs import instructions as ins
-from inclet.trainer.representations import centroid_accuracy, loo_accuracy, one_nn_accuracy, silhouette
+from inclet.envs.instructions import novel_phrasings
+from inclet.trainer.vector_quality.scores import centroid_accuracy, loo_accuracy, one_nn_accuracy, silhouette
 
 BIN = Path(sys.executable).parent
 
@@ -44,7 +44,7 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
         assert (out / name).exists(), name
     results = json.loads((out / "results.json").read_text())
     kitchen = results["envs"]["franka_kitchen"]
-    assert kitchen["sizes"] == {"train": 40, "test": 20, "novel": len(ins.novel_phrasings("franka_kitchen"))}
+    assert kitchen["sizes"] == {"train": 40, "test": 20, "novel": len(novel_phrasings("franka_kitchen"))}
     assert kitchen["chance"] == 0.25 and results["options"] == {"n": 2}
     for method in ("llm-rp", "inclet"):
         row = kitchen["methods"][method]

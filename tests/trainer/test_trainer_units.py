@@ -7,13 +7,14 @@ import torch
 from pydantic import ValidationError
 
 import inclet.envs  # noqa: F401
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import instruction_texts, instructions, tasks
 from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
 from inclet.trainer.config import METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
 from inclet.trainer.experiment import ExperimentSpec
 from inclet.trainer.policy import InstructionFeatures
+from inclet.trainer.standardization import Standardization
 
 
 def test_config_defaults_are_the_measured_ones() -> None:
@@ -63,6 +64,24 @@ def test_config_rejects(bad: dict) -> None:
         RunConfig.model_validate(merge_overrides({"env": "clevr_robot", "total_steps": 100}, bad))
 
 
+def test_vector_scaling_unit_norm_is_the_default_and_its_former_name_unit_still_reads() -> None:
+    assert RunConfig(env="clevr_robot", total_steps=1000).vector_scaling == "unit-norm"
+    saved = RunConfig(env="clevr_robot", total_steps=1000, vector_scaling="unit")  # a config.json of before
+    assert saved.vector_scaling == "unit-norm" and saved.model_dump(mode="json")["vector_scaling"] == "unit-norm"
+    with pytest.raises(ValidationError):
+        RunConfig(env="clevr_robot", total_steps=1000, vector_scaling="units")
+
+
+def test_standardization_uses_float64_statistics_and_unit_norm_divides_by_sqrt_dim() -> None:
+    train = np.random.default_rng(0).normal(100.0, 0.5, (30, 8)).astype(np.float32)
+    fitted = Standardization.fit(train)
+    exact = train.astype(np.float64)
+    expected = (train - exact.mean(axis=0)) / np.maximum(exact.std(axis=0), 1e-6)
+    np.testing.assert_array_equal(fitted(train), expected)
+    np.testing.assert_allclose(Standardization.fit(train, unit_norm=True).scale, fitted.scale * np.sqrt(8))
+    assert fitted.to_json() == {"mean": fitted.mean.tolist(), "std": fitted.scale.tolist()}
+
+
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
     paper = {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
     assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp"}
@@ -76,21 +95,21 @@ def test_merge_overrides_is_deep() -> None:
 @pytest.mark.parametrize("env", ["clevr_robot", "franka_kitchen"])
 def test_onehot_indexes_every_distinct_instruction_and_oracle_the_task(env: str) -> None:
     onehot, oracle = OneHotVectors(env), OracleVectors(env)
-    texts = ins.instruction_texts(env)
+    texts = instruction_texts(env)
     assert onehot.dim == len(texts)
-    assert oracle.dim == len(ins.tasks(env))
+    assert oracle.dim == len(tasks(env))
     seen = {tuple(onehot.vector(t, 0)) for t in texts}
     assert len(seen) == len(texts)
-    for sentence in ins.instructions(env, "all"):
+    for sentence in instructions(env, "all"):
         assert oracle.vector(sentence.text, sentence.task_index).argmax() == sentence.task_index
 
 
 def test_a_train_only_onehot_codes_an_unseen_instruction_as_zeros() -> None:
     onehot = OneHotVectors("clevr_robot", columns="train")
-    train = [s.text for s in ins.instructions("clevr_robot", "train")]
+    train = [s.text for s in instructions("clevr_robot", "train")]
     assert onehot.dim == len(set(train)) == 72
     assert {tuple(onehot.vector(t, 0)) for t in train} == {tuple(row) for row in np.eye(72)}
-    for sentence in ins.instructions("clevr_robot", "test"):
+    for sentence in instructions("clevr_robot", "test"):
         assert not onehot.vector(sentence.text, sentence.task_index).any()
 
 
@@ -102,7 +121,7 @@ def test_split_texts_follow_the_task_subset() -> None:
 
 def test_wrapper_appends_the_episodes_instruction_vector() -> None:
     env = InstructionConditioned(gym.make("inclet/ClevrRobot-v0", split="test"), OneHotVectors("clevr_robot"))
-    index = {t: i for i, t in enumerate(ins.instruction_texts("clevr_robot"))}
+    index = {t: i for i, t in enumerate(instruction_texts("clevr_robot"))}
     assert env.observation_space.shape == (10 + 144,)
     for seed in range(5):
         obs, info = env.reset(seed=seed)

@@ -5,24 +5,18 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic.json_schema import SkipJsonSchema
 
+# From the registry (`inclet.shared.methods`). Clients import these from here too: `X as X` re-exports the two
+# this module does not use itself.
+from inclet.shared.methods import DEFAULT_N, DEFAULT_N_OF_METHOD, ENCODER_METHODS, default_n
+from inclet.shared.methods import DEMO_METHODS as DEMO_METHODS
+from inclet.shared.methods import PROJECTED_METHODS as PROJECTED_METHODS
 from inclet.shared.text import MAX_INSTRUCTION_CHARS, normalise_instruction
 
-Method = Literal[
-    "inclet", "inclet-last", "inclet-norp", "inclet-grounded", "inclet-grounded-norp", "llm", "llm-rp", "sentence"
-]
-ENCODER_METHODS: tuple[str, ...] = Method.__args__  # type: ignore[attr-defined]
-# Methods whose vectors come from imagined demonstrations (so n and seed matter).
-DEMO_METHODS = frozenset({"inclet", "inclet-last", "inclet-norp", "inclet-grounded", "inclet-grounded-norp"})
-# Methods that end with the random projection (so k and projection_seed matter).
-PROJECTED_METHODS = frozenset({"inclet", "inclet-last", "inclet-grounded", "llm-rp"})
+# The encoder's methods, as the registry (`inclet.shared.methods`) lists them.
+Method = Literal[ENCODER_METHODS]  # type: ignore[valid-type]
 
 MAX_BATCH = 64
 MAX_DEMOS = 16
-DEFAULT_N = 5  # the paper's n
-# Where the paper leaves n open (the methods that are not its own), the measured best: ten demos average out a
-# small model's noisy imaginings (kitchen 1-NN >= 0.9 on test and new phrasings on both seeds; `bench/
-# representation_levers.md`).
-DEFAULT_N_OF_METHOD = {"inclet-grounded": 10, "inclet-grounded-norp": 10}
 DEFAULT_K = 16
 DEFAULT_SEED = 0
 DEFAULT_PROJECTION_SEED = 0
@@ -107,11 +101,6 @@ class EncodeRequest(BaseModel):
         """The normalised instructions, in request order."""
         raw = [self.instruction] if self.instruction is not None else self.instructions
         return [normalise_instruction(t) for t in raw or []]
-
-
-def default_n(method: str) -> int:
-    """Demonstrations per instruction when a request gives none."""
-    return DEFAULT_N_OF_METHOD.get(method, DEFAULT_N)
 
 
 def _check_text(value: str) -> str:

@@ -50,7 +50,7 @@ class EncoderSettings(ServiceSettings):
     converted_model_dir: str = Field(
         "~/.cache/inclet/models",
         description="Where a GGUF model, once dequantised, is kept as a transformers directory (keyed by the "
-        "file's hash), so that later starts skip the ~20 s GGUF parse.",
+        "file's hash), so that later starts skip the slow GGUF parse (`bench/encoder_latency.md`).",
     )
     backend: Literal["transformers"] = Field("transformers", description="Backend that runs the LLM.")
     device: str = Field(
@@ -63,15 +63,17 @@ class EncoderSettings(ServiceSettings):
         "auto",
         description="Dtype of the weights that sample demonstrations. `auto`: bfloat16 where the hardware multiplies "
         "in it (a GPU, a CPU with AVX512-BF16 or AMX), as decoding one row is memory-bound; float32 elsewhere, "
-        "where bfloat16 products are emulated and a wide batch decodes 3-4x slower than in float32.",
+        "where bfloat16 products are emulated and a wide batch decodes several times slower than in float32 "
+        "(`bench/encoder_profile.md`).",
     )
     decoder: Literal["auto", "llama", "llamacpp", "transformers"] = Field(
         "auto",
         description="Forward that samples the demonstrations in process: `llama` (the project's lean decoder for "
-        "Llama-architecture models such as SmolLM2: ~35% less per decode step), `llamacpp` (llama.cpp over the "
+        "Llama-architecture models such as SmolLM2: faster per decode step), `llamacpp` (llama.cpp over the "
         "model's GGUF file, any architecture it knows: fastest for one or a few rows, slowest for wide batches; "
         "needs the `llamacpp` extra), `transformers` (any model), `auto` (`llama` where it applies, on a CPU or "
-        "where sampling has a copy of its own, i.e. `generation_dtype` differs from `dtype`).",
+        "where sampling has a copy of its own, i.e. `generation_dtype` differs from `dtype`). The decoders "
+        "compared: `bench/encoder_latency.md`.",
     )
     torch_threads: int = Field(
         default_factory=_available_cores, ge=1, description="Intra-op threads for torch (default: all cores)."
@@ -80,7 +82,8 @@ class EncoderSettings(ServiceSettings):
         True,
         description="Run each batch on the cores other processes leave free (measured every 0.5 s), at least 1 "
         "and at most TORCH_THREADS: on a host shared with busy PPO workers a full-width thread pool is many times "
-        "slower. The vectors keep their bits (MKL runs in its strict reproducible mode).",
+        "slower (`bench/encoder_busy_host.md`). The vectors keep their bits (MKL runs in its strict reproducible "
+        "mode).",
     )
     redis_url: str | None = Field(
         None, description="Redis URL for the shared cache, e.g. redis://localhost:6379/0; unset: in-process."
@@ -103,7 +106,8 @@ class EncoderSettings(ServiceSettings):
         1024,
         ge=1,
         description="Bound on admitted model work, in demonstration samples (instructions x n x samples_per_demo); "
-        "past it new misses get 429 with Retry-After. ~10 min of SmolLM2 decoding on 2 cores.",
+        "past it new misses get 429 with Retry-After, estimated from the decoding rate measured as the service "
+        "runs.",
     )
     request_deadline_s: float = Field(
         900.0, gt=0, le=86_400, description="Longest a request waits for its vectors before a 503."

@@ -1,4 +1,5 @@
-"""`inclet-trainer serve | train | main`: the run service, one run from the command line, and the main job."""
+"""`inclet-trainer serve | train | experiment | evaluate-vectors | main`: the run service, and the commands
+(`inclet.trainer.commands`, one module each)."""
 
 import argparse
 import json
@@ -12,7 +13,8 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.config import CHOSEN_METHOD, PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget, 7 evaluations' worth: a job of minutes on 2 cores, encoding included (README, quick start).
+# The main job's budget, 7 evaluations' worth: sized for a small CPU machine, encoding included (bench/main_job.md
+# says how long it takes).
 MAIN_STEPS = 430_080
 MAIN_EVAL_EVERY = 61_440
 
@@ -130,19 +132,19 @@ def _run(args: argparse.Namespace) -> None:
     if args.command == "serve":
         _serve(settings, args)
     elif args.command == "train":
-        from inclet.trainer.jobs import train_command
+        from inclet.trainer.commands.train import train_command
 
         sys.exit(train_command(settings, args, _overrides(args.overrides)))
     elif args.command == "evaluate-vectors":
-        from inclet.trainer.jobs import evaluate_vectors_command
+        from inclet.trainer.commands.evaluate_vectors import evaluate_vectors_command
 
         sys.exit(evaluate_vectors_command(settings, args, _overrides(args.overrides)))
     elif args.command == "experiment":
-        from inclet.trainer.jobs import experiment_command
+        from inclet.trainer.commands.experiment import experiment_command
 
         sys.exit(experiment_command(settings, args, _overrides(args.overrides)))
     else:
-        from inclet.trainer.jobs import main_job
+        from inclet.trainer.commands.main_job import main_job
 
         sys.exit(main_job(settings, args, _overrides(args.overrides)))
 

@@ -18,10 +18,11 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import Split, instruction_texts, instructions, select_tasks, tasks
 from inclet.shared.client import EncoderClient
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.standardization import Standardization
 
 log = logging.getLogger("inclet.trainer")
 
@@ -40,7 +41,7 @@ class OracleVectors:
     """One-hot of the ground-truth goal (the task index): the upper bound, no language involved."""
 
     def __init__(self, env: str) -> None:
-        self.dim = len(ins.tasks(env))
+        self.dim = len(tasks(env))
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
@@ -54,7 +55,7 @@ class OneHotVectors:
     (`columns="all"`), or the train strings only, an instruction outside them coded as zeros (`"train"`)."""
 
     def __init__(self, env: str, columns: str = "all") -> None:
-        texts = ins.instruction_texts(env) if columns == "all" else [s.text for s in ins.instructions(env, "train")]
+        texts = instruction_texts(env) if columns == "all" else [s.text for s in instructions(env, "train")]
         self._index = {text: i for i, text in enumerate(dict.fromkeys(texts))}
         self.dim = len(self._index)
 
@@ -76,8 +77,7 @@ class EncoderVectors:
         self.options = options
         self.dim = 0  # known after the first fetch
         self._table: dict[str, np.ndarray] = {}
-        self._shift: np.ndarray | None = None
-        self._scale: np.ndarray | None = None
+        self._standardization: Standardization | None = None
         self._client: EncoderClient | None = None
         self._client_pid = 0
 
@@ -116,28 +116,25 @@ class EncoderVectors:
             self.dim = len(next(iter(self._table.values())))
         log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, source)
 
-    def standardize(self, texts: Sequence[str], *, unit: bool = False) -> dict[str, list[float]]:
-        """From now on, serve vectors standardised per dimension with the mean and std over `texts`.
+    def standardize(self, texts: Sequence[str], *, unit_norm: bool = False) -> dict[str, list[float]]:
+        """From now on, serve vectors standardised per dimension with the mean and std over `texts`; returns
+        the statistics (`vector_scaling.json`).
 
-        LLM hidden states share a large common component and their projections run to tens per dimension,
-        which saturates the tanh nets; the task information is in the differences. Fit on the train
-        instructions only, so test instructions are scaled by what training saw. `unit` also divides by
-        sqrt(dim), so a vector's expected norm is 1 whatever its size, as the oracle's one-hot: a 16- or 576-d
-        vector then does not drown the state at the start of training, when its coordinates are noise to the
-        policy (measured in `bench/ppo_study.md`).
+        LLM hidden states share a large common component and their projections run large per dimension, which
+        saturates the tanh nets; the task information is in the differences. Fit on the train instructions only,
+        so test instructions are scaled by what training saw. `unit_norm` also divides by sqrt(dim): a vector of
+        any size then does not drown the state at the start of training, when its coordinates are noise to the
+        policy (`bench/ppo_study.md` measures it).
         """
-        # In float64: a dimension's mean can be ~100x its spread, and float32 sums then leave a visible offset.
-        stacked = np.stack([self._table[t] for t in texts]).astype(np.float64)
-        self._shift = stacked.mean(axis=0)
-        self._scale = np.maximum(stacked.std(axis=0), 1e-6) * (np.sqrt(stacked.shape[1]) if unit else 1.0)
-        return {"mean": self._shift.tolist(), "std": self._scale.tolist()}
+        self._standardization = Standardization.fit(np.stack([self._table[t] for t in texts]), unit_norm=unit_norm)
+        return self._standardization.to_json()
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
         if text not in self._table:
             self.prefetch([text])
         vector = self._table[text]
-        if self._shift is not None and self._scale is not None:
-            return ((vector - self._shift) / self._scale).astype(np.float32)
+        if self._standardization is not None:
+            return self._standardization(vector).astype(np.float32)
         return vector
 
 
@@ -151,10 +148,10 @@ def build_provider(config: RunConfig, connection: EncoderConnection) -> VectorPr
     return EncoderVectors(connection.for_run(config), config.encoder_request_options())
 
 
-def split_texts(config: RunConfig, split: ins.Split) -> list[str]:
+def split_texts(config: RunConfig, split: Split) -> list[str]:
     """Instructions of the run's tasks in `split`, in catalogue order."""
-    task_ids = {t.id for t in ins.select_tasks(config.env, config.tasks)}
-    return [s.text for s in ins.instructions(config.env, split) if s.task_id in task_ids]
+    task_ids = {t.id for t in select_tasks(config.env, config.tasks)}
+    return [s.text for s in instructions(config.env, split) if s.task_id in task_ids]
 
 
 class InstructionConditioned(gym.Wrapper):

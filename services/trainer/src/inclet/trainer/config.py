@@ -3,8 +3,8 @@
 The PPO and input defaults are the ones measured to learn CLEVR-Robot at the paper's pace on this project's
 environment (`bench/ppo_study.md`): learning rate 1e-3, rollouts of 2,048 (16 envs x 128 steps), minibatch 256,
 10 epochs, entropy 0.01, returns normalised (VecNormalize, rewards only), stochastic evaluation, and encoder
-vectors standardised with train statistics and scaled to norm ~1 (`vector_scaling="unit"`). The paper's Table 2
-values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards) stay one name away:
+vectors standardised with train statistics and scaled to norm ~1 (`vector_scaling="unit-norm"`). The paper's
+Table 2 values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards) stay one name away:
 `preset="paper-table2"`.
 """
 
@@ -12,36 +12,23 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID
-from inclet.envs import instructions as ins
-from inclet.shared.schemas import ENCODER_METHODS, EncodeRequest, default_n
+from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID, instructions
+from inclet.shared.methods import EMBEDDING_METHODS, METHOD_NAMES
+from inclet.shared.methods import LOCAL_METHODS as LOCAL_METHODS  # re-exported: the trainer's modules import it here
+from inclet.shared.schemas import EncodeRequest, default_n
 
 # An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
 EnvName = Annotated[
     Literal["clevr_robot", "franka_kitchen"],
     BeforeValidator(lambda v: ENV_OF_ID.get(v, v) if isinstance(v, str) else v),
 ]
-MethodName = Literal[
-    "inclet",
-    "inclet-last",
-    "inclet-norp",
-    "inclet-grounded",
-    "inclet-grounded-norp",
-    "llm",
-    "llm-rp",
-    "sentence",
-    "onehot",
-    "oracle",
-]
-METHODS: tuple[str, ...] = MethodName.__args__  # type: ignore[attr-defined]
+# Every method, from the one registry (`inclet.shared.methods`), which also says which are LOCAL_METHODS (computed
+# here, no encoder) and EMBEDDING_METHODS (read through a linear layer by default); a Literal for validation.
+MethodName = Literal[METHOD_NAMES]  # type: ignore[valid-type]
+METHODS: tuple[str, ...] = METHOD_NAMES
 # The InCLET configuration this project recommends (chosen in bench/representation_levers.md): the main job's
 # method and part of every default grid.
 CHOSEN_METHOD: MethodName = "inclet-grounded-norp"
-# Methods that need no LLM: their vectors come from the env's instruction catalogue.
-LOCAL_METHODS = frozenset({"onehot", "oracle"})
-# Methods whose vectors are hidden-size embeddings (384-576 dims): by default the policy reads them through a
-# trainable linear layer (paper §5.1), the others enter its first layer as they are.
-EMBEDDING_METHODS = frozenset({"inclet-norp", "inclet-grounded-norp", "llm", "sentence"})
 GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
@@ -52,16 +39,13 @@ def paper_steps(env: str | None) -> int:
     return PAPER_STEPS.get(env or "clevr_robot", PAPER_STEPS["clevr_robot"])
 
 
-assert set(ENCODER_METHODS) | LOCAL_METHODS == set(METHODS), "method list out of step with the encoder's"
-
-
 class PPOConfig(BaseModel):
     """SB3 PPO settings. One update uses `batch_size * n_minibatches` transitions summed over all envs."""
 
     model_config = ConfigDict(extra="forbid")
 
     learning_rate: float = Field(
-        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4; 1e-3 learned ~2x faster here)."
+        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4; 1e-3 learned faster here)."
     )
     batch_size: int = Field(256, ge=2, description="Minibatch size (Table 2: 128).")
     n_minibatches: int = Field(
@@ -123,6 +107,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 PresetName = Literal["default", "paper-table2"]
 assert set(PRESETS) == set(PresetName.__args__)  # type: ignore[attr-defined]
 
+# How encoder vectors are scaled. `unit-norm` was called `unit` before: saved config.json files and requests
+# still say so, and are read as `unit-norm` (accepted for one release).
+VectorScaling = Annotated[
+    Literal["standardize", "unit-norm", "none"],
+    BeforeValidator(lambda v: "unit-norm" if v == "unit" else v),
+]
+
 
 class RunConfig(BaseModel):
     """Everything that defines one training run; saved as `config.json` in the run folder."""
@@ -153,10 +144,11 @@ class RunConfig(BaseModel):
         "repeats a push that moves nothing (a ball against a wall) until the episode ends.",
     )
     checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
-    vector_scaling: Literal["standardize", "unit", "none"] = Field(
-        "unit",
-        description="Encoder vectors: standardise each dimension with train-instruction statistics; `unit`: "
-        "then divide by sqrt(dim), so every method's vector has norm about 1 like the oracle's one-hot; or as is.",
+    vector_scaling: VectorScaling = Field(
+        "unit-norm",
+        description="Encoder vectors: `standardize`: each dimension standardised with train-instruction "
+        "statistics; `unit-norm`: then divided by sqrt(dim), so every method's vector has norm about 1 like the "
+        "oracle's one-hot (`unit`, its former name, is read as `unit-norm`); `none`: as they are.",
     )
     vector_input: Literal["auto", "linear", "direct"] = Field(
         "auto",
@@ -205,7 +197,7 @@ class RunConfig(BaseModel):
         if self.encoder.n is None:  # the encoder's default for the method, written down in config.json
             self.encoder.n = default_n(self.method)
         if self.tasks is not None:
-            known = {t.id for t in ins.tasks(self.env)}
+            known = {t.id for t in instructions.tasks(self.env)}
             unknown = [t for t in self.tasks if t not in known]
             if unknown or not self.tasks:
                 raise ValueError(f"unknown tasks {unknown} for {self.env}; known: {sorted(known)}")

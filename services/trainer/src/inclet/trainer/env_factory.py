@@ -4,9 +4,9 @@ import os
 import sys
 
 import gymnasium as gym
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
 
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import Split
 from inclet.envs.vector import make_vec
 from inclet.shared.process import die_with_parent
 from inclet.trainer.conditioning import VecInstructionConditioned, VectorProvider
@@ -29,7 +29,7 @@ def env_threads(config: RunConfig) -> int:
 
 
 def make_vec_env(
-    config: RunConfig, provider: VectorProvider, split: ins.Split, num_envs: int, *, autoreset: bool = True
+    config: RunConfig, provider: VectorProvider, split: Split, num_envs: int, *, autoreset: bool = True
 ) -> VecEnv:
     """`num_envs` envs of the run's env on `split`, observing `[state, vector]`.
 
@@ -55,3 +55,12 @@ def make_vec_env(
     else:
         env = DummyVecEnv([lambda: gym.make(config.gym_id, **kwargs)] * num_envs)
     return VecInstructionConditioned(env, provider)
+
+
+def make_train_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
+    """The training envs: episode statistics (VecMonitor, raw rewards), then reward normalisation if configured."""
+    env: VecEnv = VecMonitor(make_vec_env(config, provider, "train", config.n_envs))
+    if config.ppo.normalize_reward:
+        # Rewards only: the policy sees raw states and vectors, so evaluation needs no statistics.
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.ppo.gamma)
+    return env

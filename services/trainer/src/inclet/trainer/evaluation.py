@@ -9,7 +9,9 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from inclet.envs import instructions as ins
+from inclet.envs.instructions import Split
+
+EVAL_SEED_OFFSET = 1_000_000  # a run's evaluation episodes are seeded apart from its training episodes
 
 
 class Predictor(Protocol):
@@ -53,7 +55,7 @@ def summarise(successes: list[bool], returns: list[float]) -> dict[str, Any]:
 def evaluate_split(
     model: Predictor,
     make_envs: Callable[[str, int], VecEnv],
-    split: ins.Split,
+    split: Split,
     task_ids: list[str],
     episodes: int,
     *,

@@ -76,59 +76,83 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, references:
     records = read_json(paths.evaluations, [])
     final = read_json(paths.final_evaluation) or (records[-1] if records else None)
     title = f"{config['env']} / {config['method']} / seed {config['seed']}"
-    curve = paths.learning_curve
     if records:
-        plot_learning_curve(records, curve, title)
-    lines = [f"# Training report: {title}", ""]
-    lines += [f"- {k}: {v}" for k, v in (extra or {}).items()]
-    encoder = config["encoder"]
-    lines += [
+        plot_learning_curve(records, paths.learning_curve, title)
+    lines = [f"# Training report: {title}", "", *_settings_lines(config, final, extra or {})]
+    if final:
+        lines += _final_lines(final)
+        if references:
+            lines += _reference_lines(config["method"], final, references)
+        lines += _per_task_lines(final)
+    if records:
+        lines += _curve_lines(records, paths.learning_curve.name)
+    paths.report.write_text("\n".join(lines))
+    return paths.report
+
+
+def _settings_lines(config: dict[str, Any], final: dict[str, Any] | None, extra: dict[str, str]) -> list[str]:
+    """The caller's facts (`extra`), then the run's method, budget and PPO settings."""
+    encoder, ppo = config["encoder"], config["ppo"]
+    return [
+        *(f"- {k}: {v}" for k, v in extra.items()),
         f"- method: {config['method']} (k {encoder['k']}, n {encoder['n']}, seed {encoder['seed']}), "
         f"tasks: {', '.join(config['tasks']) if config['tasks'] else 'all'}",
         f"- steps: {final['steps'] if final else 0} of {config['total_steps']} "
-        f"({config['n_envs']} envs, rollout {config['ppo']['batch_size'] * config['ppo']['n_minibatches']})",
-        f"- PPO: lr {config['ppo']['learning_rate']}, minibatch {config['ppo']['batch_size']}, "
-        f"entropy {config['ppo']['ent_coef']}, nets {config['ppo']['pi_layers']} tanh",
+        f"({config['n_envs']} envs, rollout {ppo['batch_size'] * ppo['n_minibatches']})",
+        f"- PPO: lr {ppo['learning_rate']}, minibatch {ppo['batch_size']}, "
+        f"entropy {ppo['ent_coef']}, nets {ppo['pi_layers']} tanh",
         "",
     ]
-    if final:
-        n = final["train"]["episodes"]
-        lines += [
-            f"## Final evaluation ({n} episodes per split, 95% Wilson interval)",
-            "",
-            "| split | success rate | mean return |",
-            "|---|---|---|",
-        ]
-        lines += [f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in ("train", "test")]
-        if references:
-            lines += [
-                "",
-                "### Beside other policies at the same budget",
-                "",
-                "| policy | steps | train success | test success |",
-                "|---|---|---|---|",
-                f"| {config['method']} (this run) | {final['steps']:,} | {100 * final['train']['success_rate']:.1f}% "
-                f"| {100 * final['test']['success_rate']:.1f}% |",
-            ]
-            notes = []
-            for reference in references:
-                step, (train, test) = reference.nearest(final["steps"])
-                lines.append(f"| {reference.label} | {step:,} | {100 * train:.1f}% | {100 * test:.1f}% |")
-                notes.append(
-                    f"- {reference.label}: mean of {reference.seeds} seeds, measured {reference.date} with "
-                    f"`{reference.command}`."
-                )
-            lines += ["", *notes]
-        lines += ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
-        for task_id, result in final["train"]["per_task"].items():
-            test = final["test"]["per_task"].get(task_id)
-            lines.append(f"| {task_id} | {_pct(result)} | {_pct(test) if test else '-'} |")
-        lines.append("")
-    if records:
-        lines += ["## Learning curve", "", f"![success rate vs steps]({curve.name})", ""]
-        lines += ["| steps | train success | test success |", "|---|---|---|"]
-        lines += [f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test'])} |" for r in records]
-        lines.append("")
-    report = paths.report
-    report.write_text("\n".join(lines))
-    return report
+
+
+def _final_lines(final: dict[str, Any]) -> list[str]:
+    return [
+        f"## Final evaluation ({final['train']['episodes']} episodes per split, 95% Wilson interval)",
+        "",
+        "| split | success rate | mean return |",
+        "|---|---|---|",
+        *(f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in ("train", "test")),
+    ]
+
+
+def _reference_lines(method: str, final: dict[str, Any], references: Sequence[Reference]) -> list[str]:
+    """The run's final success beside each reference's at the nearest budget, and where each comes from."""
+    lines = [
+        "",
+        "### Beside other policies at the same budget",
+        "",
+        "| policy | steps | train success | test success |",
+        "|---|---|---|---|",
+        f"| {method} (this run) | {final['steps']:,} | {100 * final['train']['success_rate']:.1f}% "
+        f"| {100 * final['test']['success_rate']:.1f}% |",
+    ]
+    notes = []
+    for reference in references:
+        step, (train, test) = reference.nearest(final["steps"])
+        lines.append(f"| {reference.label} | {step:,} | {100 * train:.1f}% | {100 * test:.1f}% |")
+        notes.append(
+            f"- {reference.label}: mean of {reference.seeds} seeds, measured {reference.date} with "
+            f"`{reference.command}`."
+        )
+    return [*lines, "", *notes]
+
+
+def _per_task_lines(final: dict[str, Any]) -> list[str]:
+    lines = ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
+    for task_id, result in final["train"]["per_task"].items():
+        test = final["test"]["per_task"].get(task_id)
+        lines.append(f"| {task_id} | {_pct(result)} | {_pct(test) if test else '-'} |")
+    return [*lines, ""]
+
+
+def _curve_lines(records: list[dict[str, Any]], figure: str) -> list[str]:
+    return [
+        "## Learning curve",
+        "",
+        f"![success rate vs steps]({figure})",
+        "",
+        "| steps | train success | test success |",
+        "|---|---|---|",
+        *(f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test'])} |" for r in records),
+        "",
+    ]

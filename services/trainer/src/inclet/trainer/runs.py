@@ -22,9 +22,10 @@ from pydantic import BaseModel, Field
 
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.listener import RunListener
 from inclet.trainer.report import write_report
 from inclet.trainer.run_folder import RunPaths, read_json, write_json
-from inclet.trainer.training import Hooks, train
+from inclet.trainer.training import train
 
 log = logging.getLogger("inclet.trainer")
 
@@ -179,22 +180,22 @@ def execute_run(
     connection: EncoderConnection,
     *,
     vectors: dict[str, list[float]] | None = None,
-    listener: Hooks | None = None,
+    listener: RunListener | None = None,
     node: str | None = None,
 ) -> Status:
     """Train one PENDING stored run in this process, recording progress, the outcome and a report.
 
     Holds the run's lock throughout: `RunBusy`, with nothing written, when another process has it; a run that is
     no longer PENDING (stopped before it started) is left as it is. `listener` also hears every event (the CLI's
-    progress bar); its `should_stop` is ignored: stopping goes through the run's `STOP` file, whoever asks.
-    `node` names the host in the status (default: this one). A failure even `status.json` cannot record is
-    raised, for the caller to pass on.
+    progress bar); stopping goes through the run's `STOP` file, whoever asks. `node` names the host in the status
+    (default: this one). A failure even `status.json` cannot record is raised, for the caller to pass on.
     """
     with run_lock(store.dir(run_id), LOCK_WAIT_S):
         state = store.get(run_id)
         if state is None or state.status != "PENDING":
             return state.status if state else "FAILED"
-        return _execute_locked(store, run_id, connection, vectors, listener or Hooks(), node or socket.gethostname())
+        listener = listener or RunListener()
+        return _execute_locked(store, run_id, connection, vectors, listener, node or socket.gethostname())
 
 
 def _execute_locked(
@@ -202,15 +203,60 @@ def _execute_locked(
     run_id: str,
     connection: EncoderConnection,
     vectors: dict[str, list[float]] | None,
-    listener: Hooks,
+    listener: RunListener,
     node: str,
 ) -> Status:
     paths = RunPaths(store.dir(run_id))
-    handler = logging.FileHandler(paths.log)
+    with _logging_to(paths.log):
+        try:
+            config = store.config(run_id)
+            store.update(
+                run_id, status="RUNNING", started_at=now(), error=None, finished_at=None, node=node, pid=os.getpid()
+            )
+            log.info("run %s on %s (pid %d): %s", run_id, node, os.getpid(), config.model_dump_json())
+            recording = _recording_listener(store, run_id, listener)
+            outcome = train(
+                paths.root,
+                config,
+                connection=connection,
+                vectors=vectors,
+                listener=recording,
+                should_stop=paths.stop_request.exists,
+            )
+            if outcome == "SUCCEEDED":
+                write_report(paths.root)
+        except Exception as exc:  # the reason must reach the status, whatever it was
+            _record_failure(store, run_id, exc)
+            return "FAILED"
+    paths.stop_request.unlink(missing_ok=True)
+    store.update(
+        run_id,
+        status=outcome,
+        stage=None,
+        eta_s=None if outcome == "STOPPED" else 0.0,
+        finished_at=now(),
+        resumable=outcome == "STOPPED",
+    )
+    return outcome
+
+
+@contextmanager
+def _logging_to(path: Path) -> Iterator[None]:
+    """The trainer's log records also go to `path` (the run's `train.log`) inside this block."""
+    handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     trainer_log = logging.getLogger("inclet.trainer")
     trainer_log.addHandler(handler)
     trainer_log.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        trainer_log.removeHandler(handler)
+        handler.close()
+
+
+def _recording_listener(store: RunStore, run_id: str, listener: RunListener) -> RunListener:
+    """A listener that records each event in the run's `status.json`, then passes it on to `listener`."""
 
     def stage(name: str) -> None:
         store.update(run_id, stage=name)
@@ -225,44 +271,24 @@ def _execute_locked(
         store.update(run_id, latest_evaluation=eval_summary(record))
         listener.evaluation(record)
 
-    hooks = Hooks(stage=stage, progress=progress, evaluation=evaluation, should_stop=paths.stop_request.exists)
+    return RunListener(stage=stage, progress=progress, evaluation=evaluation)
+
+
+def _record_failure(store: RunStore, run_id: str, exc: Exception) -> None:
+    """Record why the run failed in its status; `exc` itself is raised when even that write fails."""
+    log.exception("run %s failed", run_id)
     try:
-        config = store.config(run_id)
         store.update(
-            run_id, status="RUNNING", started_at=now(), error=None, finished_at=None, node=node, pid=os.getpid()
+            run_id,
+            status="FAILED",
+            error=f"{type(exc).__name__}: {exc}",
+            stage=None,
+            finished_at=now(),
+            resumable=RunPaths(store.dir(run_id)).latest_checkpoint() is not None,
         )
-        log.info("run %s on %s (pid %d): %s", run_id, node, os.getpid(), config.model_dump_json())
-        outcome: Status = train(paths.root, config, connection=connection, vectors=vectors, hooks=hooks)
-        if outcome == "SUCCEEDED":
-            write_report(paths.root)
-    except Exception as exc:  # the reason must reach the status, whatever it was
-        log.exception("run %s failed", run_id)
-        try:
-            store.update(
-                run_id,
-                status="FAILED",
-                error=f"{type(exc).__name__}: {exc}",
-                stage=None,
-                finished_at=now(),
-                resumable=paths.latest_checkpoint() is not None,
-            )
-        except OSError:
-            log.exception("run %s: status.json cannot record the failure", run_id)
-            raise exc from None
-        return "FAILED"
-    finally:
-        trainer_log.removeHandler(handler)
-        handler.close()
-    paths.stop_request.unlink(missing_ok=True)
-    store.update(
-        run_id,
-        status=outcome,
-        stage=None,
-        eta_s=None if outcome == "STOPPED" else 0.0,
-        finished_at=now(),
-        resumable=outcome == "STOPPED",
-    )
-    return outcome
+    except OSError:
+        log.exception("run %s: status.json cannot record the failure", run_id)
+        raise exc from None
 
 
 def request_stop(store: RunStore, run_id: str) -> None:

@@ -50,7 +50,7 @@ log = logging.getLogger("inclet.trainer")
 FINISHED: tuple[Status, ...] = ("SUCCEEDED", "FAILED", "STOPPED")
 # A finished run's actor that no trainer collects (the trainer is gone) exits after this, freeing its CPUs.
 LINGER_S = 300.0
-# The local Ray's object store holds vector tables only (kilobytes to a few MB): keep it small.
+# The local Ray's object store holds vector tables only (one vector per instruction): keep it small.
 LOCAL_OBJECT_STORE_BYTES = 128 * 2**20
 
 

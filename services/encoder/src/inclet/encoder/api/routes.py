@@ -9,9 +9,11 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from inclet.encoder.api.deps import EncoderDep, SettingsDep
 from inclet.encoder.backends.base import GeneratorUnavailable
 from inclet.encoder.core.admission import DeadlineExceeded, Overloaded
-from inclet.encoder.core.encoder import ClientGone, UnparsableDemos
-from inclet.encoder.core.pipeline import EncodeOptions
+from inclet.encoder.core.encoder import ClientGone, InstructionEncoder, UnparsableDemos
+from inclet.encoder.core.metrics import EncoderMetrics
+from inclet.encoder.core.pipeline import Encoded, EncodeOptions, ModelInfo, Timings
 from inclet.encoder.core.prompts import PROMPT_VERSION
+from inclet.encoder.settings import EncoderSettings
 from inclet.shared import schemas
 from inclet.shared.schemas import Demo, EncodeRequest, EncodeResponse, EncodeResult, StageTimings
 
@@ -38,15 +40,37 @@ async def encode(
 ) -> EncodeResponse | Response:
     """Turn one instruction or a batch into task vectors (cached)."""
     start = time.perf_counter()
-    metrics = encoder.metrics
     model = encoder.info
     if request.k > model.hidden_size:
-        metrics.requests.labels(request.method, "422").inc()
+        encoder.metrics.requests.labels(request.method, "422").inc()
         raise _field_error("k", f"k must be at most the model's hidden size {model.hidden_size}", request.k)
     options = EncodeOptions(request.method, request.n, request.k, request.seed, request.projection_seed)
     texts = request.texts
+    encoded = await _encoded_or_refusal(request, texts, options, encoder, settings, http)
+    if isinstance(encoded, Response):
+        return encoded
+    results, timings = encoded
+    total = time.perf_counter() - start
+    _observe_stages(encoder.metrics, timings, total)
+    encoder.metrics.requests.labels(request.method, "200").inc()
+    response = _encode_response(request, model, texts, results, timings, total)
+    # Serialised here: returning the model would have FastAPI validate it a second time (the hot path's cost).
+    return Response(response.model_dump_json(), media_type="application/json")
+
+
+async def _encoded_or_refusal(
+    request: EncodeRequest,
+    texts: list[str],
+    options: EncodeOptions,
+    encoder: InstructionEncoder,
+    settings: EncoderSettings,
+    http: Request,
+) -> tuple[list[tuple[Encoded, bool]], Timings] | Response:
+    """The encoder's results for `texts` (the request's), or the response that refuses the request (a 422 is
+    raised instead). A refusal is counted under its status here; a success is the caller's to count."""
+    metrics = encoder.metrics
     try:
-        results, timings = await encoder.encode(
+        return await encoder.encode(
             texts,
             options,
             require_parsed=request.require_parsed,
@@ -71,33 +95,34 @@ async def encode(
     except Exception:
         metrics.requests.labels(request.method, "500").inc()
         raise
-    total = time.perf_counter() - start
+
+
+def _observe_stages(metrics: EncoderMetrics, timings: Timings, total_s: float) -> None:
     for stage, seconds in (
         ("cache", timings.cache_s),
         ("generate", timings.generate_s),
         ("extract", timings.extract_s),
         ("project", timings.project_s),
-        ("total", total),
+        ("total", total_s),
     ):
         metrics.stage_seconds.labels(stage).observe(seconds)
-    metrics.requests.labels(request.method, "200").inc()
-    response = EncodeResponse(
+
+
+def _encode_response(
+    request: EncodeRequest,
+    model: ModelInfo,
+    texts: list[str],
+    results: list[tuple[Encoded, bool]],
+    timings: Timings,
+    total_s: float,
+) -> EncodeResponse:
+    return EncodeResponse(
         model=model.name,
         revision=model.revision,
         method=request.method,
         dim=len(results[0][0].vector),
         results=[
-            EncodeResult(
-                instruction=text,
-                vector=encoded.vector.tolist(),
-                cached=cached,
-                demos_parsed=encoded.demos_parsed,
-                demos_resampled=encoded.demos_resampled,
-                demos_fallback=encoded.demos_fallback,
-                demos=[Demo(initial=d.initial, terminal=d.terminal, parsed=d.parsed) for d in encoded.demos]
-                if request.return_demos
-                else None,
-            )
+            _encode_result(text, encoded, cached, request.return_demos)
             for text, (encoded, cached) in zip(texts, results, strict=True)
         ],
         timings=StageTimings(
@@ -105,11 +130,23 @@ async def encode(
             generate_ms=timings.generate_s * 1e3,
             extract_ms=timings.extract_s * 1e3,
             project_ms=timings.project_s * 1e3,
-            total_ms=total * 1e3,
+            total_ms=total_s * 1e3,
         ),
     )
-    # Serialised here: returning the model would have FastAPI validate it a second time (the hot path's cost).
-    return Response(response.model_dump_json(), media_type="application/json")
+
+
+def _encode_result(text: str, encoded: Encoded, cached: bool, return_demos: bool) -> EncodeResult:
+    return EncodeResult(
+        instruction=text,
+        vector=encoded.vector.tolist(),
+        cached=cached,
+        demos_parsed=encoded.demos_parsed,
+        demos_resampled=encoded.demos_resampled,
+        demos_fallback=encoded.demos_fallback,
+        demos=[Demo(initial=d.initial, terminal=d.terminal, parsed=d.parsed) for d in encoded.demos]
+        if return_demos
+        else None,
+    )
 
 
 @api.get("/info", response_model=schemas.InfoResponse, tags=["info"])

@@ -9,6 +9,7 @@ import copy
 import logging
 from collections import deque
 from collections.abc import Callable, Generator, Iterable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -63,27 +64,12 @@ class TransformersLM:
         # Decoding is memory-bound, so sampling can run on a lower-precision copy; hidden states for the
         # vectors always come from the model as loaded.
         dtype = generation_dtype or self.model.dtype
-        # `auto` takes the llama decoder on a CPU, or where a sampling copy is made anyway (another dtype): with one
-        # dtype for both roles on a GPU its fused matrices would cost memory the transformers forward does not.
-        copied = dtype != self.model.dtype or self.device.type == "cpu"
-        lean = copied and llama_decoder.supports(self.model)
-        precision = str(dtype).removeprefix("torch.")
-        self.sampler: PreTrainedModel | llama_decoder.LlamaDecoder | LlamaCppDecoder
-        if decoder == "llamacpp":
-            # its KV streams are sized for the longest completion asked for
-            self.sampler = _llamacpp_decoder(loaded, max_batch_rows, max_new_tokens)
-            self.decoder, decoded_by = "llamacpp", self.sampler.version  # the GGUF's own formats, whatever dtype
-        elif decoder == "llama" or (decoder == "auto" and lean):
-            self.sampler = llama_decoder.LlamaDecoder(self.model, dtype)
-            self.decoder, decoded_by = "llama", f"{precision}-{llama_decoder.VERSION}"
-        else:
-            self.sampler = self.model if dtype == self.model.dtype else copy.deepcopy(self.model).to(dtype).eval()
-            self.decoder, decoded_by = "transformers", precision
+        self.sampler, self.decoder, decoded_by = _sampler(loaded, dtype, decoder, max_batch_rows, max_new_tokens)
         # Instructions decoded together come out bit for bit as alone where the decoder's row products do not
         # depend on their batch (checked on this machine's kernels); other decoders may only share them when
         # allowed to, and then a sample may depend on its batch-mates.
-        self._merges = isinstance(self.sampler, llama_decoder.LlamaDecoder) and self.sampler.rows_independent
-        self.share_batches = share_batches and not self._merges
+        self._merge_forwards = isinstance(self.sampler, llama_decoder.LlamaDecoder) and self.sampler.rows_independent
+        self.share_batches = share_batches and not self._merge_forwards
         # Part of the demos' cache key: each decoder rounds its own way.
         self.sampler_id = decoded_by + ("-shared" if self.share_batches else "")
         self.tokenizer = loaded.tokenizer
@@ -198,7 +184,7 @@ class TransformersLM:
                 advance(waiting.popleft(), None)
             if self._before_step is not None:
                 self._before_step()
-            if self._merges:
+            if self._merge_forwards:
                 outs = self.sampler.forward_many(list(asked.values()))
             else:
                 outs = [self.sampler(**request) for request in asked.values()]
@@ -228,14 +214,27 @@ class TransformersLM:
         on_finish: Callable[[int, str], set[int]],
     ) -> Decoding:
         """One batch's decoding loop: it yields each forward it needs (the arguments) and is sent the output."""
-        rows = len(prompt_ids)
+        batch = yield from self._prefill(prompt_ids, head_ids)
+        rows = _Rows(self.tokenizer, self._eos_ids, seeds, max_new_tokens, guide, on_finish)
+        while rows.active:
+            feed, keep = rows.step(batch.logits, sampling)
+            if not keep:
+                break
+            if len(keep) < len(rows.active):
+                batch.select(self._tensor(keep))
+                rows.active = [rows.active[i] for i in keep]
+            yield from self._decode_step(batch, [feed[r] for r in rows.active])
+        return rows.generations()
+
+    def _prefill(self, prompt_ids: list[list[int]], head_ids: list[int]) -> Generator[ForwardRequest, object, "_Batch"]:
+        """The prompts' forward after their common head (from its kept KV cache), one row per distinct prompt, then
+        spread to the batch's rows: rows asking for the same prompt (the n demos of one instruction) share it."""
         # The head is computed once per process. The split depends on the head and the prompt only (never on
         # earlier requests), so a prompt is always computed the same way. Every row keeps a token to prefill.
         prefix_len = _common_prefix_len([*prompt_ids, head_ids], limit=min(len(p) for p in prompt_ids) - 1)
         prefix = tuple(prompt_ids[0][:prefix_len])
         suffixes = [p[prefix_len:] for p in prompt_ids]
 
-        # Rows asking for the same prompt (the n demos of one instruction) share one prefill.
         distinct: dict[tuple[int, ...], int] = {}
         row_to_distinct = [distinct.setdefault(tuple(s), len(distinct)) for s in suffixes]
         uniq = list(distinct)
@@ -254,73 +253,20 @@ class TransformersLM:
         index = self._tensor(row_to_distinct)
         cache = out.cache
         cache.batch_select_indices(index)
-        logits = out.logits[index, -1]
-        attention_mask = attention_mask[index]
-        positions = position_ids[index, -1]
+        return _Batch(cache, out.logits[index, -1], attention_mask[index], position_ids[index, -1])
 
-        generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
-        tokens: list[list[int]] = [[] for _ in range(rows)]
-        forced: list[deque[int]] = [deque() for _ in range(rows)]  # written tokens still to feed, one a step
-        sampled = [0] * rows  # tokens sampled since the guide last wrote text (the current state's length)
-        texts = [""] * rows
-        abandoned: set[int] = set()
-        ended: set[int] = set()  # rows that sampled an end of sequence (a decoded token, not in the text)
-        active = list(range(rows))  # original row ids still generating, in batch order
-        while active:
-            # A few rows: decoding is memory-bound, so text the guide writes goes in at once, with the row's next
-            # token. Many rows: a wide step would cost as many forwards as it saves; one token a step.
-            wide = len(active) <= WIDE_WRITE_ROWS
-            feed: dict[int, list[int]] = {}
-            # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
-            probs = next_token_probs(logits.float().cpu(), [tokens[r] for r in active], sampling)
-            drawn = draw_tokens(probs, [None if forced[r] else generators[r] for r in active])
-            keep = []
-            for i, r in enumerate(active):
-                was_written = bool(forced[r])
-                tok = forced[r].popleft() if was_written else drawn[i]
-                if tok in self._eos_ids:
-                    ended.add(r)
-                else:
-                    tokens[r].append(tok)
-                    feed[r] = [tok]
-                    sampled[r] += not was_written
-                    texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                    decision = False if forced[r] else guide(r, texts[r], sampled[r])
-                    while isinstance(decision, str) and decision:
-                        ids = self.tokenizer(decision, add_special_tokens=False).input_ids
-                        sampled[r] = 0
-                        if not wide:
-                            forced[r].extend(ids)
-                            break
-                        tokens[r] += ids
-                        feed[r] += ids
-                        texts[r] = self.tokenizer.decode(tokens[r], skip_special_tokens=True)
-                        decision = guide(r, texts[r], 0)  # then the guide asks again, as after any write
-                    if decision is not True and len(tokens[r]) < max_new_tokens:
-                        keep.append(i)
-                        continue
-                abandoned |= on_finish(r, texts[r])
-            keep = [i for i in keep if active[i] not in abandoned]
-            if not keep:
-                break
-            if len(keep) < len(active):
-                select = self._tensor(keep)
-                cache.batch_select_indices(select)
-                attention_mask = attention_mask[select]
-                positions = positions[select]
-                active = [active[i] for i in keep]
-            # Left-padded, so that every row's last position is its real last token.
-            feed_rows = [feed[r] for r in active]
-            width = max(len(f) for f in feed_rows)
-            step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed_rows])
-            step_positions = positions.unsqueeze(1) + step_mask.cumsum(1)
-            attention_mask = torch.cat([attention_mask, step_mask], 1)
-            step_ids = self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed_rows])
-            out = yield _request(step_ids, attention_mask, step_positions, cache)
-            positions = step_positions[:, -1]
-            cache = out.cache
-            logits = out.logits[:, -1]
-        return [Generation(texts[r], len(tokens[r]) + (r in ended), r not in abandoned) for r in range(rows)]
+    def _decode_step(self, batch: "_Batch", feed_rows: list[list[int]]) -> Generator[ForwardRequest, object, None]:
+        """One decode step's forward: each row's tokens to feed (its next, and any written text with it)."""
+        # Left-padded, so that every row's last position is its real last token.
+        width = max(len(f) for f in feed_rows)
+        step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed_rows])
+        step_positions = batch.positions.unsqueeze(1) + step_mask.cumsum(1)
+        batch.attention_mask = torch.cat([batch.attention_mask, step_mask], 1)
+        step_ids = self._tensor([[self._pad_id] * (width - len(f)) + f for f in feed_rows])
+        out = yield _request(step_ids, batch.attention_mask, step_positions, batch.cache)
+        batch.positions = step_positions[:, -1]
+        batch.cache = out.cache
+        batch.logits = out.logits[:, -1]
 
     # --- extraction -----------------------------------------------------------------------------------------
 
@@ -342,6 +288,106 @@ class TransformersLM:
         out = self.model.base_model(input_ids=self._tensor([enc["input_ids"]]), output_hidden_states=not final)
         hidden = out.last_hidden_state[0] if final else out.hidden_states[layer][0]
         return hidden[positions].float().cpu().numpy()
+
+
+@dataclass
+class _Batch:
+    """What the forwards carry for one batch's rows still decoding, in batch order."""
+
+    cache: object  # the KV cache (a DynamicCache, or the decoder's own)
+    logits: torch.Tensor  # [rows, vocab]: at each row's last position
+    attention_mask: torch.Tensor  # [rows, positions so far]
+    positions: torch.Tensor  # [rows]: each row's last position
+
+    def select(self, index: torch.Tensor) -> None:
+        """Keep the rows at `index` (batch positions), in that order."""
+        self.cache.batch_select_indices(index)
+        self.attention_mask = self.attention_mask[index]
+        self.positions = self.positions[index]
+
+
+class _Rows:
+    """One batch's rows as they decode, each by its row id in the batch: its tokens and text, its own seeded random
+    stream, the text the guide wrote that is still to feed, and whether it ended or was abandoned."""
+
+    def __init__(
+        self,
+        tokenizer,
+        eos_ids: frozenset[int],
+        seeds: Sequence[int],
+        max_new_tokens: int,
+        guide: Callable[[int, str, int], bool | str],
+        on_finish: Callable[[int, str], set[int]],
+    ) -> None:
+        self._tokenizer, self._eos_ids, self._max_new_tokens = tokenizer, eos_ids, max_new_tokens
+        self._guide, self._on_finish = guide, on_finish
+        rows = len(seeds)
+        self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        self.tokens: list[list[int]] = [[] for _ in range(rows)]
+        self.forced: list[deque[int]] = [deque() for _ in range(rows)]  # written tokens still to feed, one a step
+        self.sampled = [0] * rows  # tokens sampled since the guide last wrote text (the current state's length)
+        self.texts = [""] * rows
+        self.abandoned: set[int] = set()
+        self.ended: set[int] = set()  # rows that sampled an end of sequence (a decoded token, not in the text)
+        self.active = list(range(rows))  # row ids still generating, in batch order
+
+    def step(self, logits: torch.Tensor, sampling: Sampling) -> tuple[dict[int, list[int]], list[int]]:
+        """Every active row takes its next token, written or sampled from its row of `logits`. Returns the tokens
+        to feed per row id, and the batch positions of the rows that go on (the others finished or were
+        abandoned; `on_finish` heard of each that finished)."""
+        # A few rows: decoding is memory-bound, so text the guide writes goes in at once, with the row's next
+        # token. Many rows: a wide step would cost as many forwards as it saves; one token a step.
+        write_at_once = len(self.active) <= WIDE_WRITE_ROWS
+        feed: dict[int, list[int]] = {}
+        # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
+        probs = next_token_probs(logits.float().cpu(), [self.tokens[r] for r in self.active], sampling)
+        drawn = draw_tokens(probs, [None if self.forced[r] else self.generators[r] for r in self.active])
+        keep = []
+        for i, r in enumerate(self.active):
+            if self._take(r, drawn[i], feed, write_at_once):
+                keep.append(i)
+            else:
+                self.abandoned |= self._on_finish(r, self.texts[r])
+        return feed, [i for i in keep if self.active[i] not in self.abandoned]
+
+    def _take(self, r: int, drawn: int, feed: dict[int, list[int]], write_at_once: bool) -> bool:
+        """Row r takes its next token: the next written one, else `drawn`. Whether the row goes on."""
+        was_written = bool(self.forced[r])
+        tok = self.forced[r].popleft() if was_written else drawn
+        if tok in self._eos_ids:
+            self.ended.add(r)
+            return False
+        self.tokens[r].append(tok)
+        feed[r] = [tok]
+        self.sampled[r] += not was_written
+        self.texts[r] = self._decoded(r)
+        decision = False if self.forced[r] else self._ask_guide(r, feed, write_at_once)
+        return decision is not True and len(self.tokens[r]) < self._max_new_tokens
+
+    def _ask_guide(self, r: int, feed: dict[int, list[int]], write_at_once: bool) -> bool | str:
+        """The guide's say on row r's text (True: it is done). Text the guide writes is fed with this step's token
+        and the guide asked again (`write_at_once`), or else fed a token a step from the next step on."""
+        decision = self._guide(r, self.texts[r], self.sampled[r])
+        while isinstance(decision, str) and decision:
+            ids = self._tokenizer(decision, add_special_tokens=False).input_ids
+            self.sampled[r] = 0
+            if not write_at_once:
+                self.forced[r].extend(ids)
+                break
+            self.tokens[r] += ids
+            feed[r] += ids
+            self.texts[r] = self._decoded(r)
+            decision = self._guide(r, self.texts[r], 0)  # then the guide asks again, as after any write
+        return decision
+
+    def _decoded(self, r: int) -> str:
+        return self._tokenizer.decode(self.tokens[r], skip_special_tokens=True)
+
+    def generations(self) -> list[Generation]:
+        return [
+            Generation(text, len(self.tokens[r]) + (r in self.ended), r not in self.abandoned)
+            for r, text in enumerate(self.texts)
+        ]
 
 
 def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampling: Sampling) -> torch.Tensor:
@@ -374,7 +420,8 @@ def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampl
 def nucleus(probs: torch.Tensor, top_p: float, candidates: int = NUCLEUS_CANDIDATES) -> torch.Tensor:
     """`probs` with all but each row's nucleus zeroed: the smallest set of likeliest tokens whose mass reaches
     `top_p` (a token goes when the mass before it already does). Only the likeliest `candidates` are sorted, as a
-    full sort of a 49k vocabulary costs ~3 ms a row; a row whose nucleus may reach past them is sorted in full."""
+    full sort of the vocabulary for every row at every step was a large share of an encode
+    (`bench/encoder_profile.md`); a row whose nucleus may reach past them is sorted in full."""
     full = candidates >= probs.shape[-1]
     if full:
         top, order = torch.sort(probs, dim=-1, descending=True)
@@ -390,8 +437,8 @@ def nucleus(probs: torch.Tensor, top_p: float, candidates: int = NUCLEUS_CANDIDA
 
 def draw_tokens(probs: torch.Tensor, generators: Sequence[torch.Generator | None]) -> list[int]:
     """One token per row of `probs`, by inverse CDF from one uniform of the row's own generator (rows whose
-    generator is None draw nothing and get -1). One batched search, where torch.multinomial costs ~1 ms a row
-    over a 49k vocabulary."""
+    generator is None draw nothing and get -1). One batched search for all rows, rather than a torch.multinomial
+    call per row, whose cost over a whole vocabulary adds up over rows and steps."""
     rows = [i for i, g in enumerate(generators) if g is not None]
     out = [-1] * len(generators)
     if rows:
@@ -440,6 +487,27 @@ def _common_prefix_len(sequences: list[list[int]], limit: int) -> int:
     while length < limit and all(seq[length] == first[length] for seq in sequences):
         length += 1
     return length
+
+
+def _sampler(
+    loaded: LoadedModel, dtype: torch.dtype, decoder: Decoder, max_rows: int, max_new_tokens: int
+) -> tuple["PreTrainedModel | llama_decoder.LlamaDecoder | LlamaCppDecoder", str, str]:
+    """The forward that samples, sampling in `dtype`: (it, the decoder's name, what it decodes by: its part of the
+    demos' cache key)."""
+    model = loaded.model
+    # `auto` takes the llama decoder on a CPU, or where a sampling copy is made anyway (another dtype): with one
+    # dtype for both roles on a GPU its fused matrices would cost memory the transformers forward does not.
+    copied = dtype != model.dtype or model.device.type == "cpu"
+    lean = copied and llama_decoder.supports(model)
+    precision = str(dtype).removeprefix("torch.")
+    if decoder == "llamacpp":
+        # its KV streams are sized for the longest completion asked for
+        sampler = _llamacpp_decoder(loaded, max_rows, max_new_tokens)
+        return sampler, "llamacpp", sampler.version  # the GGUF's own formats, whatever dtype
+    if decoder == "llama" or (decoder == "auto" and lean):
+        return llama_decoder.LlamaDecoder(model, dtype), "llama", f"{precision}-{llama_decoder.VERSION}"
+    sampler = model if dtype == model.dtype else copy.deepcopy(model).to(dtype).eval()  # a copy in another dtype
+    return sampler, "transformers", precision
 
 
 def _llamacpp_decoder(loaded: LoadedModel, max_rows: int, max_new_tokens: int) -> "LlamaCppDecoder":

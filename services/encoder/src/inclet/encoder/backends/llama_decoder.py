@@ -1,12 +1,11 @@
 """A lean decoder for Llama-architecture models (SmolLM2 and the like), used to sample demonstrations.
 
-transformers' forward costs about as much again as its matrix products for a small model on a CPU: a decode step
-of SmolLM2-135M for one row takes ~52 ms there, of which the linear layers are ~26 ms. The rest is per-step
-bookkeeping: the KV cache is re-concatenated every step, a 4-D mask is rebuilt, every module is a Python call.
-This forward keeps the KV cache in preallocated tensors written in place, fuses the q/k/v and gate/up
-projections into one matrix each, and calls the attention kernel directly. It computes what the model computes
-(the equivalence is tested against transformers), with different rounding: a decoder is part of the demos'
-cache key.
+For a small model on a CPU, much of transformers' decode step is not its matrix products but per-step bookkeeping: the
+KV cache is re-concatenated every step, a 4-D mask is rebuilt, every module is a Python call (the figures, against
+transformers: `bench/encoder_latency.md`). This forward keeps the KV cache in preallocated tensors written in place,
+fuses the q/k/v and gate/up projections into one matrix each, and calls the attention kernel directly. It computes what
+the model computes (the equivalence is tested against transformers), with different rounding: a decoder is part of the
+demos' cache key.
 
 Hidden states for the vectors never come from here; the extractor is always the transformers model.
 """

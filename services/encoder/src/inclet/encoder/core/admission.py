@@ -25,7 +25,8 @@ class DeadlineExceeded(Exception):
 @dataclass
 class Admission:
     max_queued: int  # samples
-    seconds_per_sample: float = 0.5  # a first guess (SmolLM2 on 2 cores), replaced by what is measured
+    # A first guess, of SmolLM2's order on a small CPU (`bench/encoder_latency.md`), replaced by what is measured.
+    seconds_per_sample: float = 0.5
     queued: int = 0
     observed: bool = False  # whether seconds_per_sample has been measured yet
 

@@ -1,7 +1,10 @@
 """What each representation method computes: how its demonstrations are imagined and how its vector is read.
 
-The paper's methods (`inclet` and its ablations, `llm`, `llm-rp`, `sentence`) keep the paper's definition; methods
-that are not the paper's have names of their own. Every field of a spec is part of the method's cache key.
+Which methods there are, and what they are to the services (demos, projection, default n), is the registry's
+(`inclet.shared.methods`); this module defines how each of its `LLM_METHODS` is computed (`sentence` is the
+sentence embedder's, the pipeline's own case), checked against the registry by a test. The paper's methods
+(`inclet` and its ablations, `llm`, `llm-rp`, `sentence`) keep the paper's definition; methods that are not the
+paper's have names of their own. Every field of a spec is part of the method's cache key.
 """
 
 from dataclasses import dataclass

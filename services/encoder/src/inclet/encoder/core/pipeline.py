@@ -233,62 +233,58 @@ class EncodingPipeline:
         if len(unique) < len(texts):  # a text's samples are decoded as one batch, once
             imagined = dict(zip(unique, self.imagine(unique, n, seed, imagination), strict=True))
             return [imagined[t] for t in texts]
-        config = self.generation
-        limit = config.samples_per_demo * n
-        samples: list[list[tuple[int, str]]] = [[] for _ in texts]  # (sample index, completion), finished ones
+        limit = self.generation.samples_per_demo * n
+        finished: list[list[tuple[int, str]]] = [[] for _ in texts]  # per text: (sample index, completion)
+        counted: list[list[tuple[int, prompts.DemoText]]] = [[] for _ in texts]  # per text: the demos that count
+        drawn = [0] * len(texts)
+        while rows := _next_round(n, limit, self.generation.oversample, counted, drawn):
+            generations = self._sample_round(texts, rows, seed, imagination, n, counted)
+            _take_finished(texts, n, imagination, rows, generations, finished, counted)
+        return [self._chosen(n, limit, counted[i], finished[i]) for i in range(len(texts))]
+
+    def _sample_round(
+        self,
+        texts: list[str],
+        rows: list[tuple[int, int]],
+        seed: int,
+        imagination: Imagination,
+        n: int,
+        counted: list[list[tuple[int, prompts.DemoText]]],
+    ) -> list[Generation]:
+        """One round's samples, (text index, sample index) each: all instructions' in one call (the generator
+        decides what to decode together), a text's running rows abandoned once its demos are settled."""
 
         def counts(i: int, completion: str) -> bool:
             return _accept(completion, texts[i], imagination) is not None
 
-        parsed: list[list[tuple[int, prompts.DemoText]]] = [[] for _ in texts]
-        drawn = [0] * len(texts)
-        while True:
-            rows: list[tuple[int, int]] = []  # (text index, sample index)
-            for i in range(len(texts)):
-                missing = n - len(parsed[i])
-                if missing > 0 and drawn[i] < limit:
-                    count = min(missing + math.ceil(missing * config.oversample), limit - drawn[i])
-                    rows += [(i, j) for j in range(drawn[i], drawn[i] + count)]
-                    drawn[i] += count
-            if not rows:
-                break
-            # All instructions' samples in one call: the generator decides what to decode together.
-            generations = self._sample(
-                [texts[i] for i, _ in rows],
-                [_sample_seed(seed, texts[i], j) for i, j in rows],
-                imagination,
-                max_new_tokens=config.max_new_tokens,
-                abandon=_Settled(rows, parsed, n, counts),
-            )
-            self.metrics.demo_samples.inc(len(rows))
-            self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
-            # In the order samples finish: a text's demos are the first n that count.
-            finishing = sorted(zip(rows, generations, strict=True), key=lambda r: (r[0][0], r[1].n_tokens, r[0][1]))
-            for (i, j), generation in finishing:
-                if not generation.complete:  # settled: after this text's n-th counted sample finished
-                    continue
-                if len(parsed[i]) == n:  # finished after the n-th counted one (a backend that does not abandon)
-                    continue
-                samples[i].append((j, generation.text))
-                demo = _accept(generation.text, texts[i], imagination)
-                if demo is not None:
-                    parsed[i].append((j, demo))
+        generations = self._sample(
+            [texts[i] for i, _ in rows],
+            [_sample_seed(seed, texts[i], j) for i, j in rows],
+            imagination,
+            max_new_tokens=self.generation.max_new_tokens,
+            abandon=_RowsToAbandon(rows, counted, n, counts),
+        )
+        self.metrics.demo_samples.inc(len(rows))
+        self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
+        return generations
 
-        results = []
-        for i in range(len(texts)):
-            chosen = parsed[i]
-            if len(chosen) == n:
-                considered = len(samples[i])  # the samples that finished, up to the n-th that counted
-            else:
-                considered = limit
-                used = {j for j, _ in chosen}
-                spare = [(j, prompts.fallback_demo(s)) for j, s in sorted(samples[i]) if j not in used]
-                chosen = chosen + spare[: n - len(chosen)]
-            n_parsed = sum(d.parsed for _, d in chosen)
-            self.metrics.parse_failures.inc(considered - n_parsed)
-            self.metrics.demo_fallbacks.inc(n - n_parsed)
-            results.append(([d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)))
-        return results
+    def _chosen(
+        self, n: int, limit: int, counted: list[tuple[int, prompts.DemoText]], finished: list[tuple[int, str]]
+    ) -> "Imagined":
+        """A text's n demos and (parsed, resampled, fallback) counts: the first n that counted; when fewer did
+        within the bound of `limit` samples, the rest are the raw text of its other finished samples, in order."""
+        chosen = counted
+        if len(chosen) == n:
+            considered = len(finished)  # the samples that finished, up to the n-th that counted
+        else:
+            considered = limit
+            used = {j for j, _ in chosen}
+            spare = [(j, prompts.fallback_demo(s)) for j, s in sorted(finished) if j not in used]
+            chosen = chosen + spare[: n - len(chosen)]
+        n_parsed = sum(d.parsed for _, d in chosen)
+        self.metrics.parse_failures.inc(considered - n_parsed)
+        self.metrics.demo_fallbacks.inc(n - n_parsed)
+        return [d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)
 
     def _sample(
         self,
@@ -335,6 +331,44 @@ def _timed(timings: Timings, stage: str) -> Iterator[None]:
         setattr(timings, stage, getattr(timings, stage) + time.perf_counter() - start)
 
 
+def _next_round(
+    n: int, limit: int, oversample: float, counted: list[list[tuple[int, prompts.DemoText]]], drawn: list[int]
+) -> list[tuple[int, int]]:
+    """The next round's samples, (text index, sample index): for each text short of n demos that count, the
+    missing ones and `oversample` times as many again, within `limit` samples per text (`drawn` counts them)."""
+    rows: list[tuple[int, int]] = []
+    for i in range(len(counted)):
+        missing = n - len(counted[i])
+        if missing > 0 and drawn[i] < limit:
+            count = min(missing + math.ceil(missing * oversample), limit - drawn[i])
+            rows += [(i, j) for j in range(drawn[i], drawn[i] + count)]
+            drawn[i] += count
+    return rows
+
+
+def _take_finished(
+    texts: list[str],
+    n: int,
+    imagination: Imagination,
+    rows: list[tuple[int, int]],
+    generations: list[Generation],
+    finished: list[list[tuple[int, str]]],
+    counted: list[list[tuple[int, prompts.DemoText]]],
+) -> None:
+    """A round's samples added to each text's `finished`, and those that count to its `counted`, in the order
+    they finished (fewest tokens, then sample index): a text's demos are the first n that count."""
+    finishing = sorted(zip(rows, generations, strict=True), key=lambda r: (r[0][0], r[1].n_tokens, r[0][1]))
+    for (i, j), generation in finishing:
+        if not generation.complete:  # abandoned: after this text's n-th counted sample finished
+            continue
+        if len(counted[i]) == n:  # finished after the n-th counted one (a backend that does not abandon)
+            continue
+        finished[i].append((j, generation.text))
+        demo = _accept(generation.text, texts[i], imagination)
+        if demo is not None:
+            counted[i].append((j, demo))
+
+
 def _accept(completion: str, instruction: str, imagination: Imagination) -> prompts.DemoText | None:
     """The demo a sample gives, or None when it does not count (unparsable, or off-topic when asked)."""
     demo = prompts.parse_demo(completion)
@@ -343,15 +377,16 @@ def _accept(completion: str, instruction: str, imagination: Imagination) -> prom
     return demo
 
 
-class _Settled:
-    """The `abandon` callback of one sampling round: running rows no longer needed. A text's demos are the first n
-    samples that count (`counts(text index, completion)`) in the order they finish, so once n have, the text's
-    running rows cannot change them. Each finished row is judged once, when it is first seen finished."""
+class _RowsToAbandon:
+    """The `abandon` callback of one sampling round: the running rows no longer needed. A text's demos are the
+    first n samples that count (`counts(text index, completion)`) in the order they finish, so once n have (with
+    `counted` from earlier rounds), the text is settled and its running rows cannot change them. Each finished row
+    is judged once, when it is first seen finished."""
 
     def __init__(
         self,
         rows: list[tuple[int, int]],
-        parsed: list[list],
+        counted: list[list],
         n: int,
         counts: Callable[[int, str], bool] = lambda i, completion: prompts.parse_demo(completion) is not None,
     ) -> None:
@@ -359,7 +394,7 @@ class _Settled:
         self._positions: dict[int, list[int]] = {}
         for k, i in enumerate(self._text_of):
             self._positions.setdefault(i, []).append(k)
-        self._have = {i: len(parsed[i]) for i in self._positions}
+        self._have = {i: len(counted[i]) for i in self._positions}
         self._n, self._counts = n, counts
         self._judged: set[int] = set()
         self._done = {i for i, have in self._have.items() if have >= n}

@@ -1,0 +1,35 @@
+"""`inclet-trainer evaluate-vectors`: the offline quality of an encoder's task vectors (`vector_quality`)."""
+
+import argparse
+import sys
+from typing import Any
+
+from pydantic import ValidationError
+
+from inclet.envs.instructions import ENVS
+from inclet.shared.client import EncoderError
+from inclet.shared.schemas import EncodeRequest
+from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.vector_quality.evaluate import DEFAULT_METHODS, evaluate
+
+
+def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace, options: dict[str, Any]) -> int:
+    """`inclet-trainer evaluate-vectors`: encode every instruction set, score and draw; exit 1 on encoder errors."""
+    methods = args.methods or DEFAULT_METHODS
+    try:
+        for method in methods:
+            EncodeRequest(instruction="check", method=method, **options)
+        bad_envs = [e for e in args.envs if e not in ENVS]
+        if bad_envs:
+            raise ValueError(f"unknown envs {bad_envs}; expected some of {list(ENVS)}")
+    except (ValidationError, ValueError, TypeError) as exc:
+        print(f"evaluate-vectors: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with settings.encoder(args.encoder_url).client() as client:
+            results = evaluate(client, args.envs, methods, options, args.out)
+    except EncoderError as exc:
+        print(f"the encoder failed: {exc}", file=sys.stderr)
+        return 1
+    print(f"{results['model']}: {args.out / 'results.md'}")
+    return 0

@@ -1,0 +1,58 @@
+"""`inclet-trainer experiment`: a grid of runs on Ray, resumable by its folder, then its results and Figure 3."""
+
+import argparse
+import sys
+from typing import Any
+
+from inclet.shared.client import EncoderError
+from inclet.trainer.commands.encoder_process import encoder_unless_given
+from inclet.trainer.commands.fetch_vectors import fetch_vectors
+from inclet.trainer.config import paper_steps
+from inclet.trainer.experiment import Experiment, ExperimentMismatch, ExperimentSpec
+from inclet.trainer.scheduler import RayRuns, check_reachable, cluster_address
+from inclet.trainer.settings import TrainerSettings
+
+
+def experiment_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """`inclet-trainer experiment`: the grid, resumable by its folder, then results.{json,md} and figure3.png."""
+    check_reachable(cluster_address(settings))  # before minutes of encoding
+    try:
+        experiment = _open(args, overrides)
+    except (ValueError, ExperimentMismatch) as exc:
+        print(f"experiment: {exc}", file=sys.stderr)
+        return 2
+    spec = experiment.spec
+    print(f"experiment {args.out}: {spec.env}, {spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each")
+    needs_encoder = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
+    with encoder_unless_given(args.encoder_url, args.out / "encoder.log", needs_encoder, {}) as started:
+        connection = settings.encoder(started or args.encoder_url)
+        try:
+            experiment.fetch_vectors(lambda config: fetch_vectors(config, connection))
+        except EncoderError as exc:
+            print(f"the encoder failed: {exc}", file=sys.stderr)
+            return 1
+        runs = RayRuns(experiment.store, connection, settings)
+        try:
+            failed = experiment.run(runs, log=print)
+        except KeyboardInterrupt:  # Ctrl-C: close() checkpoints and stops the runs of a local Ray
+            print(f"\nstopped; the same command resumes the experiment in {args.out}", file=sys.stderr)
+            return 130
+        finally:
+            runs.close()
+    paths = experiment.write_results()
+    print(f"results: {paths['markdown'].resolve()}\nfigure: {paths['figure'].resolve()}")
+    return 1 if failed else 0
+
+
+def _open(args: argparse.Namespace, overrides: dict[str, Any]) -> Experiment:
+    """The experiment in `args.out`: the saved one when the command names no grid, else the grid it names."""
+    if args.preset:
+        overrides = {**overrides, "preset": args.preset}
+    given = {"env": args.env, "methods": args.methods, "seeds": args.seeds, "total_steps": args.steps}
+    grid: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
+    if overrides:
+        grid["overrides"] = overrides
+    resuming = (args.out / "experiment.json").exists() and not grid
+    if not resuming:
+        grid.setdefault("total_steps", paper_steps(grid.get("env")))
+    return Experiment(args.out, None if resuming else ExperimentSpec.model_validate(grid))

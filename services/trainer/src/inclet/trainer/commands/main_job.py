@@ -1,0 +1,80 @@
+"""`inclet-trainer main`, the main job: encoder up -> vectors -> PPO on CLEVR-Robot -> evaluation -> report."""
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from inclet.shared.client import EncoderError
+from inclet.trainer.commands.encoder_process import encoder_unless_given
+from inclet.trainer.commands.fetch_vectors import fetch_vectors
+from inclet.trainer.commands.main_references import main_references
+from inclet.trainer.commands.terminal_run import run_in_terminal
+from inclet.trainer.config import LOCAL_METHODS, RunConfig, merge_overrides
+from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.report import write_report
+from inclet.trainer.runs import RunStore
+from inclet.trainer.settings import TrainerSettings
+
+# The main job's embedded encoder: imagining demos is most of the job's time on a CPU (bench/encoder_profile.md),
+# so its demos are shorter and a demo that does not parse or stays off topic is used as it is, not drawn again.
+# An experiment's embedded encoder keeps the encoder's own defaults, the vectors its methods define. The caller's
+# INCLET_ENCODER_* variables win over both.
+MAIN_ENCODER_DEFAULTS = {
+    "INCLET_ENCODER_MAX_NEW_TOKENS": "48",
+    "INCLET_ENCODER_SAMPLES_PER_DEMO": "1",
+    "INCLET_ENCODER_OVERSAMPLE": "0",
+    "INCLET_ENCODER_SHARE_BATCHES": "true",
+}
+
+
+def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """Encoder up -> vectors -> PPO on CLEVR-Robot -> evaluation on train and test instructions -> report."""
+    started = time.perf_counter()
+    store = RunStore(settings.runs_dir)
+    base = {
+        "env": "clevr_robot",
+        "method": args.method,
+        "total_steps": args.steps,
+        "seed": args.seed,
+        "eval_every": args.eval_every,
+    }
+    config = RunConfig.model_validate(merge_overrides(base, overrides))
+    print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
+    needed = config.method not in LOCAL_METHODS
+    with encoder_unless_given(args.encoder_url, store.root / "encoder.log", needed, MAIN_ENCODER_DEFAULTS) as url:
+        connection = settings.encoder(url)
+        config = connection.resolve(config)
+        try:
+            encode_s = _encode_instructions(config, connection)
+        except EncoderError as exc:
+            print(f"the encoder failed: {exc}", file=sys.stderr)
+            return 1
+        run_id = store.create(config).id
+        print(f"[3/4] training {config.total_steps} steps, run {run_id}", flush=True)
+        train_start = time.perf_counter()
+        status = run_in_terminal(store, run_id, settings)
+        train_s = time.perf_counter() - train_start
+    if status != "SUCCEEDED":
+        return 1
+    print("[4/4] report", flush=True)
+    extra = {
+        "encoder": config.encoder_url or "none (method needs no LLM)",
+        "time encoding instructions": f"{encode_s:.0f} s",
+        "time training and evaluating": f"{train_s:.0f} s",
+        "total time": f"{time.perf_counter() - started:.0f} s",
+    }
+    report = write_report(store.dir(run_id), extra=extra, references=main_references(config.method))
+    print(f"report: {report.resolve()}")
+    return 0
+
+
+def _encode_instructions(config: RunConfig, connection: EncoderConnection) -> float:
+    """Seconds spent encoding every instruction of the run (none for a method that needs no encoder). It warms
+    the encoder's cache: the run's own fetch then hits it."""
+    if config.method in LOCAL_METHODS:
+        return 0.0
+    print("[2/4] task vectors for every instruction", flush=True)
+    start = time.perf_counter()
+    fetch_vectors(config, connection)
+    return time.perf_counter() - start

@@ -1,0 +1,32 @@
+"""A run's progress in the terminal: a tqdm bar over environment steps, stages and evaluations printed above it."""
+
+from typing import Any
+
+from tqdm import tqdm
+
+from inclet.trainer.listener import RunListener
+
+
+class ProgressBar(RunListener):
+    """A tqdm bar over environment steps; stages and evaluations are printed above it."""
+
+    def __init__(self, total: int, initial: int = 0) -> None:
+        self.bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True)
+        super().__init__(stage=self._stage, progress=self._progress, evaluation=self._evaluation)
+
+    def _stage(self, name: str) -> None:
+        self.bar.set_description(name)
+
+    def _progress(self, steps: int, total: int, steps_per_s: float) -> None:
+        self.bar.update(max(0, min(steps, total) - self.bar.n))
+
+    def _evaluation(self, record: dict[str, Any]) -> None:
+        train, test = record["train"], record["test"]
+        self.bar.write(
+            f"eval @ {record['steps']} steps: success on train instructions {train['success_rate']:.2f} "
+            f"[{train['ci_low']:.2f}, {train['ci_high']:.2f}], on test instructions {test['success_rate']:.2f} "
+            f"[{test['ci_low']:.2f}, {test['ci_high']:.2f}]"
+        )
+
+    def close(self) -> None:
+        self.bar.close()

@@ -1,0 +1,34 @@
+"""Every instruction set of an env encoded through a running encoder, in batches, with the demos behind them."""
+
+from typing import Any
+
+import numpy as np
+
+from inclet.shared.client import EncoderClient
+from inclet.shared.schemas import DEMO_METHODS, MAX_BATCH
+from inclet.trainer.vector_quality.sets import instruction_sets
+
+
+def encode_sets(
+    client: EncoderClient, env: str, method: str, options: dict[str, Any]
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Vectors of every set, and for demo methods the parse counts and each text's demos."""
+    vectors: dict[str, np.ndarray] = {}
+    demos: dict[str, list[dict[str, Any]]] = {}
+    parsed = total = 0
+    with_demos = method in DEMO_METHODS
+    for split, sentences in instruction_sets(env).items():
+        texts = [s.text for s in sentences]
+        rows = []
+        for start in range(0, len(texts), MAX_BATCH):
+            response = client.encode_batch(texts[start : start + MAX_BATCH], method=method, return_demos=with_demos,
+                                           **options)  # fmt: skip
+            for text, result in zip(texts[start : start + MAX_BATCH], response.results, strict=True):
+                rows.append(result.vector)
+                if with_demos:
+                    parsed += result.demos_parsed
+                    total += result.demos_parsed + result.demos_fallback
+                    demos[text] = [d.model_dump() for d in result.demos or []]
+        vectors[split] = np.asarray(rows, dtype=np.float64)
+    extra = {"parse_rate": parsed / total if total else None, "demos": demos} if with_demos else {}
+    return vectors, extra

@@ -1,0 +1,50 @@
+"""`inclet-trainer evaluate-vectors`: encode every instruction set, score it and write the report."""
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from inclet.envs.instructions import tasks
+from inclet.shared.client import EncoderClient
+from inclet.trainer.config import CHOSEN_METHOD
+from inclet.trainer.run_folder import write_json
+from inclet.trainer.vector_quality.encoding import encode_sets
+from inclet.trainer.vector_quality.report import demo_sample, plot_pca, results_markdown
+from inclet.trainer.vector_quality.scores import scores
+from inclet.trainer.vector_quality.sets import instruction_sets
+
+DEFAULT_METHODS = ["sentence", "llm", "llm-rp", "inclet", CHOSEN_METHOD]
+
+
+def evaluate(
+    client: EncoderClient, envs: Sequence[str], methods: Sequence[str], options: dict[str, Any], out: Path
+) -> dict[str, Any]:
+    """Encode, score and draw; writes `results.json`, `results.md`, `pca_<env>.png` and `demos.md` in `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    info = client.info()
+    results: dict[str, Any] = {"model": info.model, "revision": info.revision, "options": options, "envs": {}}
+    demo_lines = [f"# Imagined demonstrations ({info.model})", ""]
+    for env in envs:
+        sets = instruction_sets(env)
+        labels = {s: np.array([i.task_index for i in sentences]) for s, sentences in sets.items()}
+        per_method: dict[str, Any] = {}
+        embeddings: dict[str, dict[str, np.ndarray]] = {}
+        for method in methods:
+            vectors, extra = encode_sets(client, env, method, options)
+            embeddings[method] = vectors
+            per_method[method] = {"dim": int(vectors["train"].shape[1]), **scores(vectors, labels)}
+            if extra:
+                per_method[method]["parse_rate"] = extra["parse_rate"]
+                demo_lines += demo_sample(env, method, sets, extra["demos"])
+        results["envs"][env] = {
+            "sizes": {s: len(v) for s, v in sets.items()},
+            "chance": 1.0 / len(tasks(env)),
+            "methods": per_method,
+        }
+        results["envs"][env]["pca_colours"] = plot_pca(env, embeddings, labels, out / f"pca_{env}.png")
+    write_json(out / "results.json", results)
+    (out / "results.md").write_text(results_markdown(results))
+    (out / "demos.md").write_text("\n".join(demo_lines) + "\n")
+    return results

@@ -1,0 +1,59 @@
+"""Scores of task vectors by task: 1-NN (leave-one-out and against the train set), nearest centroid, silhouette."""
+
+import numpy as np
+
+from inclet.trainer.standardization import Standardization
+from inclet.trainer.vector_quality.sets import EVAL_SETS, SETS
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def one_nn_accuracy(train: np.ndarray, train_y: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
+    """Share of `x` whose most cosine-similar train vector has the same task."""
+    nearest = np.argmax(_unit(x) @ _unit(train).T, axis=1)
+    return float(np.mean(train_y[nearest] == y))
+
+
+def loo_accuracy(x: np.ndarray, y: np.ndarray) -> float:
+    """Leave-one-out 1-NN (cosine) within one set: the score to choose a configuration on (never the test)."""
+    similarity = _unit(x) @ _unit(x).T
+    np.fill_diagonal(similarity, -np.inf)
+    return float(np.mean(y[np.argmax(similarity, axis=1)] == y))
+
+
+def centroid_accuracy(train: np.ndarray, train_y: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
+    """Share of `x` whose most cosine-similar task centroid (mean train vector) is its own task."""
+    labels = np.unique(train_y)
+    centroids = np.stack([train[train_y == label].mean(axis=0) for label in labels])
+    return float(np.mean(labels[np.argmax(_unit(x) @ _unit(centroids).T, axis=1)] == y))
+
+
+def silhouette(x: np.ndarray, y: np.ndarray) -> float:
+    """Mean cosine-distance silhouette of `x` labelled `y` (in [-1, 1]; higher: tasks better separated)."""
+    distance = 1.0 - _unit(x) @ _unit(x).T
+    scores = []
+    for i in range(len(x)):
+        same = (y == y[i]) & (np.arange(len(x)) != i)
+        if not same.any():
+            continue
+        a = distance[i, same].mean()
+        b = min(distance[i, y == other].mean() for other in np.unique(y) if other != y[i])
+        scores.append((b - a) / max(a, b, 1e-12))
+    return float(np.mean(scores)) if scores else 0.0
+
+
+def scores(vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Every score on raw and on train-standardised vectors (each set's vectors and task labels, by set name)."""
+    standardise = Standardization.fit(vectors["train"])
+    out: dict[str, dict[str, float]] = {}
+    for scaling in ("raw", "standardised"):
+        v = vectors if scaling == "raw" else {s: standardise(x) for s, x in vectors.items()}
+        row: dict[str, float] = {"1nn_train_loo": loo_accuracy(v["train"], labels["train"])}
+        for split in EVAL_SETS:
+            row[f"1nn_{split}"] = one_nn_accuracy(v["train"], labels["train"], v[split], labels[split])
+            row[f"centroid_{split}"] = centroid_accuracy(v["train"], labels["train"], v[split], labels[split])
+        row["silhouette"] = silhouette(np.concatenate([v[s] for s in SETS]), np.concatenate([labels[s] for s in SETS]))
+        out[scaling] = row
+    return out
