@@ -1,10 +1,13 @@
 """Model-free pieces: config validation, vector providers, the conditioning wrapper, the features layer, CIs."""
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from pydantic import ValidationError
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 import inclet.envs  # noqa: F401
 from inclet.envs.instructions import instruction_texts, instructions, tasks
@@ -14,6 +17,7 @@ from inclet.trainer.config import METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
 from inclet.trainer.experiment import ExperimentSpec
 from inclet.trainer.policy import InstructionFeatures
+from inclet.trainer.ppo import build_ppo
 from inclet.trainer.standardization import Standardization
 
 
@@ -144,6 +148,19 @@ def test_raw_embeddings_go_through_a_trainable_linear_layer() -> None:
     assert raw.linear is not None and raw.linear.weight.requires_grad
     projected = InstructionFeatures(gym.spaces.Box(-np.inf, np.inf, shape=(26,)), state_dim=10)
     assert projected.features_dim == 26 and projected.linear is None and projected.vector_mlp is None
+
+
+@pytest.mark.parametrize(("vector_input", "linear_out"), [("auto", None), ("linear", 16)])
+def test_the_built_policy_reads_a_one_hot_as_vector_input_says(
+    tmp_path: Path, vector_input: str, linear_out: int | None
+) -> None:
+    config = RunConfig(env="clevr_robot", method="onehot", total_steps=64, n_envs=2, vector_input=vector_input)
+    env = DummyVecEnv([lambda: InstructionConditioned(gym.make(config.gym_id), OneHotVectors("clevr_robot"))] * 2)
+    policy = build_ppo(config, env, state_dim=10, tb_dir=tmp_path).policy
+    for extractor in (policy.pi_features_extractor, policy.vf_features_extractor):
+        linear = extractor.linear
+        assert (linear.out_features if linear is not None else None) == linear_out
+        assert extractor.features_dim == 10 + (linear_out or 144)  # what the nets' first layer receives
 
 
 def test_vector_layers_map_the_task_vector_before_the_nets() -> None:
