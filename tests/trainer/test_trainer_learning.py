@@ -3,6 +3,8 @@ uniform random policy measured on the same evaluation episodes, and on four goal
 a constant task vector (so the policy reads the vector)."""
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
@@ -51,25 +53,31 @@ def test_oracle_ppo_beats_a_random_policy(tmp_path: Path) -> None:
 FOUR_GOALS = ["red_behind_blue", "green_in_front_of_purple", "purple_right_of_cyan", "blue_left_of_green"]
 
 
-def test_the_policy_reads_the_task_vector(tmp_path: Path) -> None:
-    """The oracle-conditioned policy beats the same policy given one constant vector for every instruction, the
-    95% intervals apart (measured here: .84 [.78, .88] against .52 [.45, .59])."""
+def _train_four_goals(run_dir: Path, method: str) -> str:
+    """One of the two runs below, in a process of its own (one physics thread): the two train side by side."""
     common = {
         "env": "clevr_robot",
         "tasks": FOUR_GOALS,
         "total_steps": 122_880,
         "n_envs": 8,
+        "env_threads": 1,
         "eval_every": 0,
         "eval_episodes": 200,
         "checkpoint_every": 10**9,
     }
-    assert train(tmp_path / "oracle", RunConfig(method="oracle", **common)) == "SUCCEEDED"
+    if method == "oracle":
+        return train(run_dir, RunConfig(method="oracle", **common))
     # An encoder method whose every instruction has the same vector (shipped with the run: no encoder involved).
     constant = RunConfig(method="inclet", vector_scaling="none", **common)
-    vectors = {text: [0.25] * 16 for text in instruction_texts("clevr_robot")}
-    assert train(tmp_path / "constant", constant, vectors=vectors) == "SUCCEEDED"
-    scores = {
-        name: json.loads((tmp_path / name / "final_evaluation.json").read_text())["train"]
-        for name in ("oracle", "constant")
-    }
+    return train(run_dir, constant, vectors={text: [0.25] * 16 for text in instruction_texts("clevr_robot")})
+
+
+def test_the_policy_reads_the_task_vector(tmp_path: Path) -> None:
+    """The oracle-conditioned policy beats the same policy given one constant vector for every instruction, the
+    95% intervals apart (measured here: .84 [.78, .88] against .52 [.45, .59])."""
+    names = ("oracle", "constant")
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        outcomes = list(pool.map(_train_four_goals, [tmp_path / n for n in names], names))
+    assert outcomes == ["SUCCEEDED", "SUCCEEDED"]
+    scores = {n: json.loads((tmp_path / n / "final_evaluation.json").read_text())["train"] for n in names}
     assert scores["oracle"]["ci_low"] > scores["constant"]["ci_high"], scores
