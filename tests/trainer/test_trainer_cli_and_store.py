@@ -45,6 +45,9 @@ def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
                         {1_000: (0.5, 0.25), 300_000: (0.9, 0.95)})  # fmt: skip
     committed = main_references("inclet-grounded-norp")  # the main job's, from committed results
     assert [r.label.split()[0] for r in committed] == ["oracle", "inclet"]
+    assert committed[1].command == (  # rebuilt from the grid its results.json records
+        "inclet-trainer experiment --env clevr_robot --methods inclet-grounded-norp,inclet --seeds 0,1 --steps 1000000"
+    )
     report = write_report(run_dir, extra={"note": "test"}, references=[ceiling, *committed]).read_text()
     assert "| train instructions (seen) |" in report and "| test instructions (unseen) |" in report
     assert "| 2048 |" in report and "- note: test" in report

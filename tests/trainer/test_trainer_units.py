@@ -12,12 +12,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import inclet.envs  # noqa: F401
 from inclet.envs.instructions import instruction_texts, instructions, tasks
 from inclet.trainer.api.routes import RunRequest
+from inclet.trainer.cli import _overrides, build_parser
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
 from inclet.trainer.config import METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
 from inclet.trainer.experiment import ExperimentSpec
 from inclet.trainer.policy import InstructionFeatures
 from inclet.trainer.ppo import build_ppo
+from inclet.trainer.report import experiment_command
 from inclet.trainer.standardization import Standardization
 
 
@@ -91,6 +93,18 @@ def test_every_encoder_method_plus_onehot_and_oracle() -> None:
     assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp"}
 
 
+def test_an_experiments_command_is_rebuilt_from_its_grid() -> None:
+    grid = {"env": "franka_kitchen", "methods": ["oracle", "sentence"], "seeds": [0, 1], "total_steps": 300000,
+            "overrides": {"vector_input": "linear", "ppo": {"ent_coef": 0.05, "pi_layers": [64, 64]}}}  # fmt: skip
+    command = experiment_command(grid)
+    assert command == (
+        "inclet-trainer experiment --env franka_kitchen --methods oracle,sentence --seeds 0,1 --steps 300000 "
+        "--set vector_input=linear --set ppo.ent_coef=0.05 --set ppo.pi_layers=[64,64]"
+    )
+    args = build_parser().parse_args(["experiment", "--out", "x", *command.split()[2:]])
+    assert _overrides(args.overrides) == grid["overrides"]  # the CLI reads back the very overrides
+
+
 def test_merge_overrides_is_deep() -> None:
     merged = merge_overrides({"a": 1, "ppo": {"x": 1, "y": 2}}, {"ppo": {"y": 3}, "b": 4})
     assert merged == {"a": 1, "ppo": {"x": 1, "y": 3}, "b": 4}
@@ -115,6 +129,9 @@ def test_a_train_only_onehot_codes_an_unseen_instruction_as_zeros() -> None:
     assert {tuple(onehot.vector(t, 0)) for t in train} == {tuple(row) for row in np.eye(72)}
     for sentence in instructions("clevr_robot", "test"):
         assert not onehot.vector(sentence.text, sentence.task_index).any()
+    for columns in ("all", "train"):  # a string outside the env's catalogue is refused, whatever the span
+        with pytest.raises(KeyError, match="not one of the env's instructions"):
+            OneHotVectors("clevr_robot", columns=columns).vector("Juggle the red ball", 0)
 
 
 def test_split_texts_follow_the_task_subset() -> None:

@@ -10,7 +10,7 @@ import logging
 import os
 import time
 from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -54,15 +54,18 @@ class OneHotVectors:
     """One-hot of the instruction among the env's distinct instruction strings: every train and test string
     (`columns="all"`), or the train strings only, an instruction outside them coded as zeros (`"train"`)."""
 
-    def __init__(self, env: str, columns: str = "all") -> None:
+    def __init__(self, env: str, columns: Literal["all", "train"] = "all") -> None:
         texts = instruction_texts(env) if columns == "all" else [s.text for s in instructions(env, "train")]
         self._index = {text: i for i, text in enumerate(dict.fromkeys(texts))}
+        self._known = set(instruction_texts(env))  # any other text is an error, never a zero vector
         self.dim = len(self._index)
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
+        if text not in self._known:
+            raise KeyError(f"{text!r} is not one of the env's instructions")
         code = np.zeros(self.dim, dtype=np.float32)
         if text in self._index:
             code[self._index[text]] = 1.0

@@ -1,5 +1,6 @@
 """The run report: a markdown summary of the final evaluation and a learning-curve PNG (success vs steps)."""
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,15 +25,42 @@ class Reference:
     success: dict[int, tuple[float, float]]  # evaluation step -> (train, test) mean success over seeds
 
     @classmethod
-    def from_experiment(cls, results: Path, method: str, label: str, command: str, date: str) -> "Reference":
-        """`method`'s mean curve in an experiment's `results.json` (KeyError when the experiment lacks it)."""
-        entry = read_json(results)["methods"][method]
+    def from_experiment(cls, results: Path, method: str, label: str, date: str) -> "Reference":
+        """`method`'s mean curve in an experiment's `results.json` (KeyError when the experiment lacks it), and the
+        command that ran the experiment, rebuilt from the grid the file records."""
+        data = read_json(results)
+        entry = data["methods"][method]
         success = {c["steps"]: (c["train"]["mean"], c["test"]["mean"]) for c in entry["curve"]}
+        command = experiment_command(data["experiment"])
         return cls(label=label, command=command, date=date, seeds=len(entry["seeds"]), success=success)
 
     def nearest(self, steps: int) -> tuple[int, tuple[float, float]]:
         step = min(self.success, key=lambda s: abs(s - steps))
         return step, self.success[step]
+
+
+def experiment_command(grid: dict[str, Any]) -> str:
+    """The `inclet-trainer experiment` arguments of a grid (an `experiment.json`), without its `--out`."""
+    words = ["inclet-trainer experiment", f"--env {grid['env']}", f"--methods {','.join(grid['methods'])}"]
+    words += [f"--seeds {','.join(map(str, grid['seeds']))}", f"--steps {grid['total_steps']}"]
+    words += [f"--set {key}={_cli_value(value)}" for key, value in _flat(grid.get("overrides", {}))]
+    return " ".join(words)
+
+
+def _cli_value(value: Any) -> str:
+    """A value as `--set` reads it: JSON, a bare word for a string (what a shell leaves of `"linear"`)."""
+    return value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
+
+
+def _flat(overrides: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """Nested overrides as the dotted keys `--set` takes (`{"ppo": {"ent_coef": 0}}` -> `ppo.ent_coef`)."""
+    pairs: list[tuple[str, Any]] = []
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            pairs += _flat(value, f"{prefix}{key}.")
+        else:
+            pairs.append((f"{prefix}{key}", value))
+    return pairs
 
 
 SPLIT_LABEL = {"train": "train instructions (seen)", "test": "test instructions (unseen)"}
