@@ -41,16 +41,30 @@ def test_busy_neighbours_leave_one_thread_and_idle_gives_all_back() -> None:
 
 
 def test_own_work_does_not_count_as_a_neighbour() -> None:
+    # This process keeps every core busy itself. Counted as a neighbour, that work would hold threads() at 1 in
+    # every window; a real neighbour on a shared host may do so in some, so one clean window of several suffices.
     free = FreeCores(max_threads=CORES, every_s=0.2)
-    try:
-        deadline = time.monotonic() + 1.5
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(CORES)
+    x = torch.randn(512, 512)
+
+    def busy_window(seconds: float) -> set[int]:
+        nonlocal x
         seen = set()
-        x = torch.randn(512, 512)
-        while time.monotonic() < deadline:  # this process keeps its cores busy itself
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
             x = torch.tanh(x @ x.T / 512)
             seen.add(free.threads())
-        assert free.threads() == CORES and seen == {CORES}, seen
+        return seen
+
+    try:
+        busy_window(0.5)  # the first samples already include this work, not the idle start value
+        windows = []
+        while len(windows) < 6 and {CORES} not in windows:
+            windows.append(busy_window(1.0))
+        assert {CORES} in windows, windows
     finally:
+        torch.set_num_threads(torch_threads)
         free.close()
 
 

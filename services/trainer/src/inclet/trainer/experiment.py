@@ -142,7 +142,8 @@ class Experiment:
         """
         grid = self.spec.grid()
         done = [(m, s) for m, s in grid if self.status(m, s) == "SUCCEEDED"]
-        todo = [(m, s) for m, s in grid if (m, s) not in done]
+        # Seed by seed: a grid stopped part way has every method on its first seeds, a figure already.
+        todo = sorted(((m, s) for m, s in grid if (m, s) not in done), key=lambda run: self.spec.seeds.index(run[1]))
         if done:
             log(f"{len(done)} of {len(grid)} runs already succeeded; running the other {len(todo)}")
         vectors = self.vector_refs() if todo else {}
