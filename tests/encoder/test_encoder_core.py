@@ -110,6 +110,27 @@ def test_methods_fuse_and_project_as_specified(tiny_lm):
     np.testing.assert_allclose(llm_rp, project(llm, 8, 0), atol=1e-5)
 
 
+class TextLengthEmbedder:
+    """A stand-in sentence embedder for the pipeline's own logic (the real MiniLM is tested end to end)."""
+
+    def embed(self, texts):
+        return np.stack([np.random.default_rng(len(t)).standard_normal(24) for t in texts]).astype(np.float32)
+
+
+def test_sentence_rp_is_the_sentence_vector_projected_and_keyed_by_its_projection(tiny_lm):
+    pipeline = EncodingPipeline(tiny_lm, embedder_factory=TextLengthEmbedder, generation=GenerationConfig())
+    encoder = InstructionEncoder(pipeline, TieredCache(MemoryCache()))
+    sentence, rp, rp_seed1 = (
+        EncodeOptions(m, 3, 8, 0, p) for m, p in [("sentence", 0), ("sentence-rp", 0), ("sentence-rp", 1)]
+    )
+    plain = vectors(encode(encoder, INSTRUCTIONS[:2], sentence)[0])
+    np.testing.assert_allclose(vectors(encode(encoder, INSTRUCTIONS[:2], rp)[0]), project(plain, 8, 0), atol=1e-6)
+    text = INSTRUCTIONS[0]
+    assert pipeline.key(text, rp) != pipeline.key(text, rp_seed1)
+    # The plain sentence vector has no projection, so neither k nor the projection seed is in its key.
+    assert pipeline.key(text, sentence) == pipeline.key(text, EncodeOptions("sentence", 3, 16, 0, 1))
+
+
 def test_duplicates_and_concurrent_identical_misses_are_computed_once(tiny_lm):
     counting = CountingLM(tiny_lm)
     encoder = make_encoder(counting)
@@ -245,9 +266,9 @@ def test_grounded_demos_name_the_task_and_are_read_over_the_terminal_state(tiny_
 
 
 def test_the_encoder_defines_the_registrys_llm_methods_as_the_registry_says():
-    assert set(METHODS) == LLM_METHODS and LLM_METHODS | {"sentence"} == set(ENCODER_METHODS)
+    assert set(METHODS) == LLM_METHODS and LLM_METHODS | {"sentence", "sentence-rp"} == set(ENCODER_METHODS)
     assert {m for m, s in METHODS.items() if s.imagination} == DEMO_METHODS
-    assert {m for m, s in METHODS.items() if s.projection} == PROJECTED_METHODS
+    assert {m for m, s in METHODS.items() if s.projection} | {"sentence-rp"} == PROJECTED_METHODS
     assert layer_index(METHODS["inclet"], 30) == 30
 
 

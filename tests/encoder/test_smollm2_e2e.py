@@ -52,6 +52,12 @@ def test_baseline_methods_dimensions(smollm2_url):
     sentence = encode("sentence")
     assert sentence["dim"] == 384
     assert np.linalg.norm(sentence["results"][0]["vector"]) == pytest.approx(1.0, abs=1e-5)
+    # The 16-d control: the same sentence vector through InCLET's projection.
+    sentence_rp = encode("sentence-rp")
+    seed = httpx.get(smollm2_url + "/info", timeout=30).json()["projection_seed"]
+    expected = project(np.asarray([sentence["results"][0]["vector"]], dtype=np.float32), 16, seed)[0]
+    assert sentence_rp["dim"] == 16
+    np.testing.assert_allclose(sentence_rp["results"][0]["vector"], expected, rtol=1e-5, atol=1e-6)
 
 
 def test_the_arrow_token_boundary_of_the_real_tokenizer():

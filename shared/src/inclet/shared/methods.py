@@ -44,6 +44,9 @@ TRAITS: dict[str, MethodTraits] = {
     "llm": MethodTraits("llm", embedding=True),
     "llm-rp": MethodTraits("llm", projected=True),
     "sentence": MethodTraits("sentence", embedding=True),
+    # Not the paper's: the sentence embedding through the same random projection as InCLET, a 16-d control that
+    # enters the policy the way `inclet` does.
+    "sentence-rp": MethodTraits("sentence", projected=True),
     # The trainer's own, from the env's instruction catalogue.
     "onehot": MethodTraits("catalogue"),
     "oracle": MethodTraits("catalogue"),
@@ -54,6 +57,8 @@ METHOD_NAMES: tuple[str, ...] = tuple(TRAITS)
 ENCODER_METHODS: tuple[str, ...] = tuple(m for m, t in TRAITS.items() if t.source != "catalogue")
 # What the encoder's LLM computes: the methods `inclet.encoder.core.methods.METHODS` defines.
 LLM_METHODS = frozenset(m for m, t in TRAITS.items() if t.source == "llm")
+# What the encoder's sentence embedder computes.
+SENTENCE_METHODS = frozenset(m for m, t in TRAITS.items() if t.source == "sentence")
 # Local to the trainer: computed from the env's instruction catalogue, no encoder needed.
 LOCAL_METHODS = frozenset(m for m, t in TRAITS.items() if t.source == "catalogue")
 DEMO_METHODS = frozenset(m for m, t in TRAITS.items() if t.demos)

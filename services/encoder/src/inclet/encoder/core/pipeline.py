@@ -31,8 +31,11 @@ from inclet.encoder.core.cache import cache_key
 from inclet.encoder.core.methods import METHODS, PAPER, SAMPLING_PRESETS, Imagination, MethodSpec, layer_index
 from inclet.encoder.core.metrics import EncoderMetrics
 from inclet.encoder.core.projection import project
+from inclet.shared.methods import PROJECTED_METHODS, SENTENCE_METHODS
 
 log = logging.getLogger(__name__)
+
+SENTENCE_EMBEDDER = "all-MiniLM-L6-v2"  # in the sentence methods' cache key (the service loads no other)
 
 
 @dataclass(frozen=True)
@@ -156,8 +159,14 @@ class EncodingPipeline:
 
     def key(self, text: str, options: EncodeOptions) -> str:
         """The cache key of one instruction's result: everything that determines it."""
-        if options.method == "sentence":
-            return cache_key(text=text, method="sentence", embedder="all-MiniLM-L6-v2")
+        if options.method in SENTENCE_METHODS:
+            projection = {"k": options.k, "projection_seed": options.projection_seed}
+            return cache_key(
+                text=text,
+                method=options.method,
+                embedder=SENTENCE_EMBEDDER,
+                **(projection if options.method in PROJECTED_METHODS else {}),
+            )
         spec = METHODS[options.method]
         return cache_key(
             text=text,
@@ -188,9 +197,12 @@ class EncodingPipeline:
     ) -> list[Encoded]:
         """Vectors of `texts` through the stages; `known` holds demos already imagined (cached) for some of them.
         Each stage's time is added to `timings` (fusion counts with the projection)."""
-        if options.method == "sentence":
+        if options.method in SENTENCE_METHODS:
             with _timed(timings, "extract_s"):
                 vectors = self._sentence_embedder().embed(texts)
+            if options.method in PROJECTED_METHODS:
+                with _timed(timings, "project_s"):
+                    vectors = project(vectors, options.k, options.projection_seed).astype(np.float32)
             return [Encoded(v) for v in vectors]
 
         spec = METHODS[options.method]
