@@ -1,5 +1,5 @@
 # The local stack: Redis (the encoder's shared cache), the encoder service and the trainer service.
-#   docker compose up --build                        # redis + encoder + trainer
+#   docker compose up --build                        # redis + encoder + trainer; pages on http://127.0.0.1:8100/ui/
 #   docker compose --profile tensorboard up --build  # ... and TensorBoard on the runs volume
 # Every setting comes from the environment (or a `.env` file beside this one). A variable listed here without a
 # value is passed through when it is set and left out otherwise, so the service's own default applies (see the
@@ -117,6 +117,8 @@ services:
         condition: service_healthy
     environment:
       INCLET_TRAINER_RUNS_DIR: /data/runs
+      # Where the pages (http://127.0.0.1:8100/ui/) look for experiment folders; unset: the runs volume.
+      INCLET_TRAINER_EXPERIMENTS_DIR:
       INCLET_TRAINER_ENCODER_URL: ${INCLET_TRAINER_ENCODER_URL:-http://encoder:8000}
       INCLET_TRAINER_ENCODER_TOKEN: ${INCLET_API_TOKEN:-}
       INCLET_TRAINER_API_TOKEN: ${INCLET_API_TOKEN:-}

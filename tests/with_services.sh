@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Run a command (the test suite) with what the tests need up: Redis on 127.0.0.1:6379, Debian's docker-compose
 # (validates docker-compose.yml), a Docker engine and debootstrap (the stack test builds images from Debian's
-# packages). What is missing is installed from Debian's packages; what this script starts, it stops.
+# packages), chromium and Mesa (the pages' browser tests; offscreen rendering). What is missing is installed from
+# Debian's packages; what this script starts, it stops.
 # Without root it cannot install or start an engine: it names what to start, in one line, and exits.
 set -euo pipefail
 
@@ -28,6 +29,11 @@ command -v redis-server >/dev/null 2>&1 || missing+=(redis-server)
 command -v docker-compose >/dev/null 2>&1 || missing+=(docker-compose)
 command -v dockerd >/dev/null 2>&1 || missing+=(docker.io)
 command -v debootstrap >/dev/null 2>&1 || missing+=(debootstrap)
+# The pages' browser tests drive chromium; MuJoCo renders episodes offscreen with Mesa.
+command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+for package in libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri; do
+  dpkg -s "$package" >/dev/null 2>&1 || missing+=("$package")
+done
 if [ ${#missing[@]} -gt 0 ]; then
   need_root "Debian's ${missing[*]} (apt-get install ${missing[*]})"
   echo "installing ${missing[*]} from Debian's packages"

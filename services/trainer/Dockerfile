@@ -1,5 +1,5 @@
-# The trainer service image: torch (CPU) + Stable-Baselines3 + MuJoCo/Gymnasium; no transformers (vectors come
-# from the encoder over HTTP).
+# The trainer service image: torch (CPU) + Stable-Baselines3 + MuJoCo/Gymnasium and the pages (/ui/); no
+# transformers (vectors come from the encoder over HTTP).
 # Build from the repository root (it needs shared/ and services/envs/):
 #   docker build -f services/trainer/Dockerfile -t inclet-trainer .
 # With no container registry: docker/build-local-bases.sh, then --build-arg PYTHON_IMAGE=inclet-local/python:3.11-slim
@@ -27,7 +27,10 @@ RUN python /app/docker/requirements.py /app/shared /app/services/envs /app/servi
 COPY shared /app/shared
 COPY services/envs /app/services/envs
 COPY services/trainer /app/services/trainer
-RUN pip install --no-deps /app/shared /app/services/envs /app/services/trainer
+# The pages' htmx and uPlot: already in the build context after `make install` (nothing is fetched then), else
+# from the npm registry, pinned and checked; the package then carries them.
+RUN python /app/services/trainer/src/inclet/trainer/web/vendor.py \
+    && pip install --no-deps /app/shared /app/services/envs /app/services/trainer
 
 FROM ${PYTHON_IMAGE}
 ENV PYTHONDONTWRITEBYTECODE=1 \

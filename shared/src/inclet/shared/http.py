@@ -31,14 +31,17 @@ async def _send_json(send: Send, status: int, detail: str, headers: list[tuple[b
 
 class TokenAuth:
     """With a token configured, every path but OPEN_PATHS needs `Authorization: Bearer <token>`:
-    401 without a bearer credential, 403 with a wrong one."""
+    401 without a bearer credential, 403 with a wrong one. Paths under `own_auth_prefixes` check access themselves
+    (the trainer's pages: a login form and a session cookie)."""
 
-    def __init__(self, app: ASGIApp, token: str) -> None:
+    def __init__(self, app: ASGIApp, token: str, own_auth_prefixes: tuple[str, ...] = ()) -> None:
         self.app = app
         self.token = token.encode()
+        self.own_auth_prefixes = own_auth_prefixes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or path in OPEN_PATHS or path.startswith(self.own_auth_prefixes):
             await self.app(scope, receive, send)
             return
         header = dict(scope["headers"]).get(b"authorization", b"")
@@ -98,25 +101,32 @@ class BodySizeLimit:
         await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
 
 
-def add_guards(app: FastAPI, settings: ServiceSettings) -> None:
+def add_guards(app: FastAPI, settings: ServiceSettings, own_auth_prefixes: tuple[str, ...] = ()) -> None:
     """The services' common middleware. Added last = runs first: size limit, CORS (preflights need no token),
-    then the token."""
+    then the token (not under `own_auth_prefixes`, whose routes check it themselves)."""
     if settings.api_token:
-        app.add_middleware(TokenAuth, token=settings.api_token.get_secret_value())
+        token = settings.api_token.get_secret_value()
+        app.add_middleware(TokenAuth, token=token, own_auth_prefixes=own_auth_prefixes)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"])
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
 
 
 def service_app(
-    *, title: str, description: str, lifespan: Callable, settings: ServiceSettings, routers: Iterable[APIRouter]
+    *,
+    title: str,
+    description: str,
+    lifespan: Callable,
+    settings: ServiceSettings,
+    routers: Iterable[APIRouter],
+    own_auth_prefixes: tuple[str, ...] = (),
 ) -> FastAPI:
     """A service's FastAPI app: its routers behind the common guards, its settings on `app.state`."""
     app = FastAPI(title=title, version="0.1.0", description=description, lifespan=lifespan)
     app.state.settings = settings
     for router in routers:
         app.include_router(router)
-    add_guards(app, settings)
+    add_guards(app, settings, own_auth_prefixes)
     return app
 
 

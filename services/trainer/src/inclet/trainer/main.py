@@ -1,4 +1,4 @@
-"""The trainer application: settings -> run store + Ray scheduler -> routes."""
+"""The trainer application: settings -> run store + Ray scheduler -> routes, and the pages under /ui/."""
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -10,6 +10,7 @@ from inclet.trainer.api.routes import api, health
 from inclet.trainer.runs import RunStore
 from inclet.trainer.scheduler import RayRuns
 from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.web import routes as web
 
 
 def create_app(settings: TrainerSettings) -> FastAPI:
@@ -22,11 +23,14 @@ def create_app(settings: TrainerSettings) -> FastAPI:
         yield
         app.state.manager.close()
 
-    return service_app(
+    app = service_app(
         title="InCLET trainer",
         description="Trains PPO instruction-following policies conditioned on encoder task vectors; every run is "
         "a Ray actor, on a local Ray or a cluster.",
         lifespan=lifespan,
         settings=settings,
         routers=[health, api],
+        own_auth_prefixes=(web.PREFIX + "/",),  # the pages check the token themselves, via a session cookie
     )
+    web.mount(app)
+    return app

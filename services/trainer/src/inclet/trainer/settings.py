@@ -15,6 +15,11 @@ class TrainerSettings(ServiceSettings):
     runs_dir: Path = Field(
         Path("runs"), description="Folder of one sub-folder per run; on a Ray cluster, a path every node can write."
     )
+    experiments_dir: Path | None = Field(
+        None,
+        description="Folder whose experiment folders (holding experiment.json, up to two levels down) the pages "
+        "list, e.g. bench/results; unset: the runs folder.",
+    )
     encoder_url: str = Field("http://127.0.0.1:8000", description="Base URL of the encoder service.")
     encoder_token: SecretStr | None = Field(None, description="Bearer token for the encoder; unset: none sent.")
     encoder_deadline_s: float = Field(

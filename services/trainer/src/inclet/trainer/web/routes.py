@@ -1,0 +1,285 @@
+"""The pages' routes: the HTTP layer over `encoding`, `runs_view` and the run manager the JSON API uses."""
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import urlencode
+
+import numpy as np
+from fastapi import APIRouter, Depends, FastAPI, Form, HTTPException, Request
+from fastapi.responses import FileResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import ValidationError
+
+from inclet.envs.instructions import ENVS
+from inclet.shared.client import EncoderError
+from inclet.shared.methods import ENCODER_METHODS
+from inclet.trainer.api.deps import ManagerDep, SettingsDep
+from inclet.trainer.api.routes import RunRequest, create_runs
+from inclet.trainer.config import CHOSEN_METHOD, METHODS
+from inclet.trainer.run_folder import RunPaths
+from inclet.trainer.runs import RunBusy, RunState
+from inclet.trainer.scheduler import RayRuns
+from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.web import encoding, runs_view
+from inclet.trainer.web.auth import (
+    COOKIE,
+    PREFIX,
+    CrossSite,
+    guard,
+    safe_next,
+    same_origin,
+    session_value,
+    token_matches,
+    token_required,
+)
+from inclet.trainer.web.pages import EXCEPTION_HANDLERS, HERE, is_htmx, render
+
+public = APIRouter(prefix=PREFIX, include_in_schema=False)
+pages = APIRouter(prefix=PREFIX, include_in_schema=False, dependencies=[Depends(guard)])
+
+FormText = Annotated[str, Form()]
+
+
+# --- login ------------------------------------------------------------------------------------------------------
+
+
+@public.get("/login")
+def login_form(request: Request, next: str | None = None) -> Response:
+    if not token_required(request):
+        return RedirectResponse(safe_next(next), status_code=303)
+    return render(request, "login.html", {"next": safe_next(next)})
+
+
+@public.post("/login")
+def login(request: Request, token: FormText, next: Annotated[str, Form()] = "") -> Response:
+    if not same_origin(request):
+        raise CrossSite
+    if not token_matches(request, token):
+        return render(request, "login.html", {"next": safe_next(next), "error": "Wrong token."}, 403)
+    response = RedirectResponse(safe_next(next), status_code=303)
+    value = session_value(token)
+    secure = request.url.scheme == "https"
+    response.set_cookie(COOKIE, value, httponly=True, samesite="strict", secure=secure, path=PREFIX + "/")
+    return response
+
+
+@pages.post("/logout")
+def logout(request: Request) -> Response:
+    response = RedirectResponse(f"{PREFIX}/login" if token_required(request) else f"{PREFIX}/", status_code=303)
+    response.delete_cookie(COOKIE, path=PREFIX + "/", httponly=True, samesite="strict")
+    return response
+
+
+# --- try an instruction -----------------------------------------------------------------------------------------
+
+
+def _encode_form(instruction: str = "", env: str = "clevr_robot", method: str = CHOSEN_METHOD) -> dict[str, Any]:
+    return {
+        "form": {"instruction": instruction, "env": env, "method": method},
+        "envs": ENVS,
+        "methods": ENCODER_METHODS,
+    }
+
+
+@pages.get("/")
+@pages.get("/encode")
+def encode_page(request: Request) -> Response:
+    return render(request, "encode.html", _encode_form())
+
+
+def _problem(exc: Exception) -> str:
+    if isinstance(exc, ValidationError):
+        return "; ".join(e["msg"] for e in exc.errors())
+    return str(exc)
+
+
+@pages.post("/encode")
+def encode(request: Request, settings: SettingsDep, instruction: FormText, env: FormText, method: FormText) -> Response:
+    context = _encode_form(instruction, env, method)
+    if env not in ENVS or method not in ENCODER_METHODS:
+        context["error"] = f"Choose an environment of {list(ENVS)} and a method of {list(ENCODER_METHODS)}."
+    else:
+        try:
+            response, round_trip_ms = encoding.encode_instruction(settings.encoder(), instruction, method)
+        except (EncoderError, ValidationError) as exc:
+            context["error"] = f"Could not encode it: {_problem(exc)}"
+        else:
+            result = response.results[0]
+            query = urlencode({"instruction": result.instruction, "env": env, "method": method})
+            context.update(response=response, result=result, round_trip_ms=round_trip_ms, map_query=query)
+    htmx = is_htmx(request)
+    # htmx swaps only 2xx answers: a fragment says what went wrong in its text, a whole page in its status too.
+    status = 422 if "error" in context and not htmx else 200
+    return render(request, "_encode_result.html" if htmx else "encode.html", context, status)
+
+
+@pages.get("/encode/map")
+def encode_map(request: Request, settings: SettingsDep, instruction: str, env: str, method: str) -> Response:
+    if env not in ENVS or method not in ENCODER_METHODS:
+        raise HTTPException(404, f"no map for env {env!r} and method {method!r}")
+    connection = settings.encoder()
+    try:
+        train = request.app.state.train_sets.get(connection, env, method)
+        response, _ = encoding.encode_instruction(connection, instruction, method)  # a cache hit by now
+    except (EncoderError, ValidationError) as exc:
+        return render(request, "_map.html", {"error": f"The train instructions could not be encoded: {_problem(exc)}"})
+    vector = np.asarray(response.results[0].vector, dtype=np.float64)
+    context = {
+        "env": env,
+        "map": encoding.map_view(train, vector, response.results[0].instruction, env),
+        "near": encoding.neighbours(train, vector),
+    }
+    return render(request, "_map.html", context)
+
+
+# --- runs -------------------------------------------------------------------------------------------------------
+
+
+def _experiments_root(settings: TrainerSettings) -> Path:
+    return settings.experiments_dir or settings.runs_dir
+
+
+@pages.get("/runs")
+def runs_page(request: Request, manager: ManagerDep, settings: SettingsDep) -> Response:
+    context = {
+        "runs": manager.store.all(),
+        "envs": ENVS,
+        "methods": METHODS,
+        "chosen": CHOSEN_METHOD,
+        "experiments": runs_view.experiment_folders(_experiments_root(settings)),
+    }
+    return render(request, "runs.html", context)
+
+
+@pages.get("/runs/table")
+def runs_table(request: Request, manager: ManagerDep) -> Response:
+    return render(request, "_runs_table.html", {"runs": manager.store.all()})
+
+
+def _messages(detail: Any) -> list[str]:
+    if isinstance(detail, str):
+        return [detail]
+    return [f"{'.'.join(str(p) for p in e['loc'] if p != 'body') or 'request'}: {e['msg']}" for e in detail]
+
+
+@pages.post("/runs")
+def start_runs(
+    request: Request,
+    manager: ManagerDep,
+    settings: SettingsDep,
+    env: FormText,
+    method: FormText,
+    budget: FormText,
+    seeds: Annotated[str, Form()] = "0",
+    overrides: Annotated[str, Form()] = "",
+) -> Response:
+    """The JSON API's `POST /runs`, validation and all, from the form's fields."""
+    try:
+        body = {"env": env, "method": method, "budget": budget, "seeds": _seeds(seeds), "overrides": _json(overrides)}
+        started = create_runs(RunRequest.model_validate(body), manager, settings)
+    except ValidationError as exc:
+        errors = _messages(exc.errors(include_url=False))
+    except (ValueError, HTTPException) as exc:
+        errors = _messages(exc.detail if isinstance(exc, HTTPException) else str(exc))
+    else:
+        return render(request, "_started.html", {"started": started})
+    return render(request, "_started.html", {"errors": errors}, 200 if is_htmx(request) else 422)
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.replace(",", " ").split()]
+    except ValueError:
+        raise ValueError(f"seeds: give whole numbers separated by commas, not {text!r}") from None
+
+
+def _json(text: str) -> Any:
+    try:
+        return json.loads(text) if text.strip() else {}
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"overrides: not JSON ({exc})") from None
+
+
+def _run(manager: RayRuns, run_id: str) -> RunState:
+    state = manager.store.get(run_id)
+    if state is None:
+        raise HTTPException(404, f"There is no run {run_id!r}.")
+    return state
+
+
+def _live(manager: RayRuns, state: RunState, message: str | None = None) -> dict[str, Any]:
+    run_dir = manager.store.dir(state.id)
+    return {
+        "state": state,
+        "curve": runs_view.curve(run_dir),
+        "active": state.status in runs_view.ACTIVE,
+        "message": message,
+    }
+
+
+@pages.get("/runs/{run_id}")
+def run_page(request: Request, run_id: str, manager: ManagerDep) -> Response:
+    state = _run(manager, run_id)
+    paths = RunPaths(manager.store.dir(run_id))
+    watchable = paths.model.exists() or paths.latest_checkpoint() is not None
+    return render(request, "run.html", {**_live(manager, state), "watchable": watchable})
+
+
+@pages.get("/runs/{run_id}/live")
+def run_live(request: Request, run_id: str, manager: ManagerDep) -> Response:
+    return render(request, "_run_live.html", _live(manager, _run(manager, run_id)))
+
+
+@pages.post("/runs/{run_id}/stop")
+def stop(request: Request, run_id: str, manager: ManagerDep) -> Response:
+    _run(manager, run_id)
+    try:
+        state, message = manager.stop(run_id), "Asked to checkpoint and stop."
+    except RunBusy as exc:
+        state, message = _run(manager, run_id), str(exc)
+    return render(request, "_run_live.html", _live(manager, state, message))
+
+
+@pages.post("/runs/{run_id}/resume")
+def resume(request: Request, run_id: str, manager: ManagerDep) -> Response:
+    _run(manager, run_id)
+    try:
+        state, message = manager.resume(run_id), "Resumed from its latest checkpoint."
+    except RunBusy as exc:
+        state, message = _run(manager, run_id), str(exc)
+    return render(request, "_run_live.html", _live(manager, state, message))
+
+
+# --- experiments ------------------------------------------------------------------------------------------------
+
+
+def _experiment(settings: TrainerSettings, name: str) -> Path:
+    folder = runs_view.experiment_folder(_experiments_root(settings), name)
+    if folder is None:
+        raise HTTPException(404, f"There is no experiment folder {name!r}.")
+    return folder
+
+
+@pages.get("/experiments")
+def experiment_page(request: Request, settings: SettingsDep, name: str) -> Response:
+    results = runs_view.experiment_results(_experiment(settings, name))
+    return render(request, "experiment.html", {"name": name, **results})
+
+
+@pages.get("/experiments/figure3.png")
+def experiment_figure(settings: SettingsDep, name: str) -> Response:
+    figure = _experiment(settings, name) / "figure3.png"
+    if not figure.exists():
+        raise HTTPException(404, f"{name} has no figure3.png yet.")
+    return FileResponse(figure, media_type="image/png")
+
+
+def mount(app: FastAPI) -> None:
+    """The pages, their static files and their error handling, on `app`."""
+    app.state.train_sets = encoding.TrainSets()
+    app.include_router(public)
+    app.include_router(pages)
+    app.mount(PREFIX + "/static", StaticFiles(directory=HERE / "static"), name="ui-static")
+    for exception, handler in EXCEPTION_HANDLERS.items():
+        app.add_exception_handler(exception, handler)
