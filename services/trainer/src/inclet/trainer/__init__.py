@@ -13,5 +13,12 @@ The modules, in the order the data flows (instruction -> encoder vector -> polic
   `report.md`.
 - `runs`: the run store and `execute_run`; `scheduler`: runs on Ray; `main`, `api`: the HTTP service.
 - `experiment`: a grid of runs and its results; `vector_quality`: offline scores of task vectors.
+- `render`: an episode of a trained policy as frames and a GIF, and the clips of a run's report.
 - `cli`, `commands`: the `inclet-trainer` command line, one module per command.
 """
+
+import os
+
+# MuJoCo binds its OpenGL backend from MUJOCO_GL when it is first imported; unset, that is GLFW, which needs a
+# display. Rendering episodes (`render`) is headless: Mesa's EGL, on the CPU, unless the caller chose a backend.
+os.environ.setdefault("MUJOCO_GL", "egl")

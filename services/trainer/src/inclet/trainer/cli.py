@@ -1,4 +1,4 @@
-"""`inclet-trainer serve | train | experiment | evaluate-vectors | main`: the run service, and the commands
+"""`inclet-trainer serve | train | experiment | evaluate-vectors | main | render`: the run service, and the commands
 (`inclet.trainer.commands`, one module each)."""
 
 import argparse
@@ -108,6 +108,16 @@ def build_parser() -> argparse.ArgumentParser:
     main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
     main.add_argument("--method", default=CHOSEN_METHOD, help=f"Task representation (default {CHOSEN_METHOD}).")
     _add_run_arguments(main)
+
+    render = commands.add_parser("render", help="Watch a trained run: one episode of its policy as an animated GIF.")
+    render.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="The run folder (its latest checkpoint plays).")
+    render.add_argument("--instruction", required=True, help="What the policy is told, e.g. a catalogue instruction.")
+    render.add_argument(
+        "--task", help="Task id to score against (default: the instruction's own; required outside the catalogue)."
+    )
+    render.add_argument("--seed", type=int, default=0, help="Seed of the episode's start (and sampled actions).")
+    render.add_argument("--out", type=Path, default=Path("episode.gif"), help="The GIF (default: episode.gif).")
+    render.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
     return parser
 
 
@@ -143,6 +153,10 @@ def _run(args: argparse.Namespace) -> None:
         from inclet.trainer.commands.experiment import experiment_command
 
         sys.exit(experiment_command(settings, args, _overrides(args.overrides)))
+    elif args.command == "render":
+        from inclet.trainer.commands.render import render_command
+
+        sys.exit(render_command(settings, args))
     else:
         from inclet.trainer.commands.main_job import main_job
 

@@ -1,4 +1,5 @@
-"""The run report: a markdown summary of the final evaluation and a learning-curve PNG (success vs steps)."""
+"""The run report: a markdown summary of the final evaluation, a learning-curve PNG (success vs steps) and the
+clips of two episodes rendered after training (`render.render_clips`)."""
 
 import json
 from collections.abc import Sequence
@@ -114,6 +115,9 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, references:
         lines += _per_task_lines(final)
     if records:
         lines += _curve_lines(records, paths.learning_curve.name)
+    clips = read_json(paths.clips)
+    if clips is not None:
+        lines += _clip_lines(clips)
     paths.report.write_text("\n".join(lines))
     return paths.report
 
@@ -184,3 +188,26 @@ def _curve_lines(records: list[dict[str, Any]], figure: str) -> list[str]:
         *(f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test'])} |" for r in records),
         "",
     ]
+
+
+def _clip_lines(record: dict[str, Any]) -> list[str]:
+    """The episode clips, or the one line that says why there are none."""
+    if not record["clips"]:
+        return ["## Episodes", "", f"No clips: {record['error']}", ""]
+    lines = [
+        "## Episodes",
+        "",
+        f"The final policy on one train and one test instruction (seed {record['seed']}, as it plays in evaluation; "
+        f"rendered after training in {record['seconds']:.1f} s):",
+        "",
+    ]
+    for clip in record["clips"]:
+        steps = clip["frames"] - 1
+        outcome = f"success after {steps} steps" if clip["success"] else f"no success in {steps} steps"
+        lines += [
+            f'- {SPLIT_LABEL[clip["split"]]}: "{clip["instruction"]}" (task `{clip["task"]}`), {outcome}',
+            "",
+            f"  ![{clip['split']} episode]({clip['file']})",
+            "",
+        ]
+    return lines

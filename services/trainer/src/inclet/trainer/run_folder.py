@@ -66,6 +66,14 @@ class RunPaths:
         return self.root / "learning_curve.png"
 
     @property
+    def clips(self) -> Path:
+        """What the report's episode clips are (`render.render_clips`), or why there are none."""
+        return self.root / "clips.json"
+
+    def clip(self, split: str) -> Path:
+        return self.root / f"clip_{split}.gif"
+
+    @property
     def stop_request(self) -> Path:
         """Present while someone asks the run to checkpoint and stop; the trainer polls it."""
         return self.root / "STOP"

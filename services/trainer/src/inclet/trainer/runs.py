@@ -23,6 +23,7 @@ from pydantic import BaseModel, Field
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.listener import RunListener
+from inclet.trainer.render import render_clips
 from inclet.trainer.report import write_report
 from inclet.trainer.run_folder import RunPaths, read_json, write_json
 from inclet.trainer.training import train
@@ -183,7 +184,7 @@ def execute_run(
     listener: RunListener | None = None,
     node: str | None = None,
 ) -> Status:
-    """Train one PENDING stored run in this process, recording progress, the outcome and a report.
+    """Train one PENDING stored run in this process, recording progress, the outcome and a report with clips.
 
     Holds the run's lock throughout: `RunBusy`, with nothing written, when another process has it; a run that is
     no longer PENDING (stopped before it started) is left as it is. `listener` also hears every event (the CLI's
@@ -224,6 +225,8 @@ def _execute_locked(
                 should_stop=paths.stop_request.exists,
             )
             if outcome == "SUCCEEDED":
+                recording.stage("rendering clips")  # after training, outside its timings
+                render_clips(paths.root, connection, vectors)
                 write_report(paths.root)
         except Exception as exc:  # the reason must reach the status, whatever it was
             _record_failure(store, run_id, exc)

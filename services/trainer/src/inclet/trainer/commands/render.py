@@ -1,0 +1,30 @@
+"""`inclet-trainer render`: one episode of a trained run's policy, its verdict printed and its frames as a GIF."""
+
+import argparse
+import sys
+
+from inclet.shared.client import EncoderError
+from inclet.trainer.render import RenderUnavailable, render_episode
+from inclet.trainer.settings import TrainerSettings
+
+
+def render_command(settings: TrainerSettings, args: argparse.Namespace) -> int:
+    """Render the episode and write the GIF; exit 1, with one line and no traceback, on bad input or no GL."""
+    try:
+        episode = render_episode(
+            args.run_dir,
+            args.instruction,
+            args.task,
+            seed=args.seed,
+            connection=settings.encoder(args.encoder_url) if args.encoder_url else None,  # None: the run's own
+        )
+        args.out.write_bytes(episode.gif())
+    except (ValueError, RenderUnavailable, EncoderError, OSError) as exc:
+        print(f"render: {exc}", file=sys.stderr)
+        return 1
+    verdict = "success" if episode.success else "no success"
+    split = f"a {episode.split} instruction" if episode.split else "an instruction outside the catalogue"
+    print(f"{verdict} on task {episode.task} ({split}), return {episode.episode_return:.2f}")
+    print(f"{len(episode.frames)} frames ({len(episode.actions)} steps), {episode.render_ms_per_frame:.1f} ms a frame")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,342 @@
+"""Watch a trained policy: one episode of a run's latest checkpoint, rendered offscreen to frames and a GIF.
+
+The policy plays as the run's evaluation plays it (greedy or sampled, `eval_deterministic`), its sampled actions
+drawn from a generator seeded with the episode's seed, so a seed always gives the same frames. MuJoCo renders on
+the CPU through Mesa (EGL by default, `MUJOCO_GL`); rendering is for demos and reports, never during training.
+"""
+
+import importlib
+import io
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+from PIL import Image, ImageDraw
+from pydantic import ValidationError
+from stable_baselines3 import PPO
+
+import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
+from inclet.envs import ENV_OF_ID
+from inclet.envs import instructions as ins
+from inclet.shared.client import EncoderError
+from inclet.trainer.conditioning import OneHotVectors, OracleVectors, split_texts
+from inclet.trainer.config import RunConfig
+from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.run_folder import RunPaths, read_json, write_json
+from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.standardization import Standardization
+
+log = logging.getLogger("inclet.trainer")
+
+GL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (MUJOCO_GL=egl) or libosmesa6 (MUJOCO_GL=osmesa)"
+_GL_MODULES = {"egl": "mujoco.egl", "osmesa": "mujoco.osmesa"}  # MUJOCO_GL -> its context's module; else GLFW
+CLIP_SIZE = (240, 180)  # width, height of the report's clips: small files, the balls still tell apart
+
+
+class RenderUnavailable(RuntimeError):
+    """MuJoCo cannot get an offscreen OpenGL context here."""
+
+
+@dataclass(frozen=True)
+class _View:
+    """A free camera on the scene (none of the model's own cameras shows the whole table)."""
+
+    lookat: tuple[float, float, float]
+    distance: float
+    elevation: float
+    azimuth: float
+    headlight: tuple[float, float] | None = None  # (ambient, diffuse); the scene has no lights of its own
+
+
+# From the front (-y), so that "behind" is up the image and "left of" is to the left, as the instructions say.
+_VIEWS = {
+    "clevr_robot": _View(lookat=(0.0, 0.2, 0.0), distance=1.85, elevation=-70.0, azimuth=90.0, headlight=(0.45, 0.6))
+}
+
+
+@dataclass
+class Episode:
+    """One rendered episode: frame 0 is the start, frame i the scene after action i."""
+
+    instruction: str
+    task: str  # the goal the episode is scored against (the env's task id)
+    split: str | None  # "train", "test" or None for an instruction outside the env's catalogue
+    frames: list[np.ndarray]  # H x W x 3 uint8
+    actions: list[int]
+    rewards: list[float]
+    success: bool
+    episode_return: float
+    render_ms_per_frame: float
+
+    def gif(self, fps: int = 10) -> bytes:
+        """An animated GIF (looping) with the step and, on the last frame, the verdict in a corner. The label also
+        keeps each frame distinct: the GIF writer merges identical frames (a push against a wall moves nothing)."""
+        images = []
+        for i, frame in enumerate(self.frames):
+            image = Image.fromarray(frame)
+            label = f"{i}/{len(self.frames) - 1}"
+            if i == len(self.frames) - 1:
+                label += " success" if self.success else " no success"
+            draw = ImageDraw.Draw(image)
+            left, top, right, bottom = draw.textbbox((4, 2), label)
+            draw.rectangle((left - 2, top - 2, right + 2, bottom + 2), fill=(255, 255, 255))
+            draw.text((4, 2), label, fill=(0, 0, 0))
+            images.append(image)
+        # One palette for all frames, without dithering: a third of the bytes of per-frame dithered palettes.
+        samples = [images[0], images[len(images) // 2], images[-1]]
+        mosaic = Image.new("RGB", (images[0].width, images[0].height * len(samples)))
+        for k, image in enumerate(samples):
+            mosaic.paste(image, (0, image.height * k))
+        palette = mosaic.quantize(colors=64, dither=Image.Dither.NONE)
+        frames = [image.quantize(palette=palette, dither=Image.Dither.NONE) for image in images]
+        out = io.BytesIO()
+        frames[0].save(out, format="GIF", save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)
+        return out.getvalue()
+
+
+def tasks(env_name: str) -> list[str]:
+    """The task ids of `env_name` (a short name or its Gymnasium id), in index order."""
+    return [t.id for t in ins.tasks(ENV_OF_ID.get(env_name, env_name))]
+
+
+def render_episode(
+    run_dir: Path,
+    instruction: str,
+    task: str | None = None,
+    *,
+    seed: int = 0,
+    connection: EncoderConnection | None = None,
+    width: int = 320,
+    height: int = 240,
+) -> Episode:
+    """One episode of the latest checkpoint of the run in `run_dir`, conditioned on `instruction`, scored against
+    `task` (default: the instruction's own task; required for an instruction outside the env's catalogue).
+
+    Encoder methods take the vector from the run's `vector_table` when it has the instruction, else from the
+    encoder through `connection` (default: the run's own encoder URL and deadline, the environment's token).
+    ValueError on bad input (no run, no checkpoint, an unknown task, ...), `RenderUnavailable` when OpenGL cannot
+    be had, `EncoderError` from the encoder.
+    """
+    config, paths, policy = _load_run(Path(run_dir))
+    return _episode(config, paths, policy, instruction, task, seed, connection, None, width, height)
+
+
+def render_clips(
+    run_dir: Path, connection: EncoderConnection | None = None, vectors: dict[str, list[float]] | None = None
+) -> dict[str, Any]:
+    """GIFs of one train and one test instruction's episode in the run folder, recorded in its `clips.json` for the
+    report; when they cannot be rendered, the record says why. `vectors`: the table the run trained with, if any
+    (else its `vector_table`, else the encoder, whose cache has the run's instructions)."""
+    paths = RunPaths(Path(run_dir))
+    start = time.perf_counter()
+    try:
+        config, _, policy = _load_run(paths.root)
+        link = connection.for_run(config) if connection else None  # the encoder the run trained with
+        # The first task's train instruction and the last task's test one: two different goals to watch.
+        chosen = [("train", split_texts(config, "train")[0]), ("test", split_texts(config, "test")[-1])]
+        clips = []
+        for split, text in chosen:
+            width, height = CLIP_SIZE
+            episode = _episode(config, paths, policy, text, None, config.seed, link, vectors, width, height)
+            paths.clip(split).write_bytes(episode.gif())
+            clips.append(
+                {
+                    "split": split,
+                    "instruction": text,
+                    "task": episode.task,
+                    "file": paths.clip(split).name,
+                    "success": episode.success,
+                    "frames": len(episode.frames),
+                    "render_ms_per_frame": round(episode.render_ms_per_frame, 2),
+                }
+            )
+        record: dict[str, Any] = {"clips": clips, "seed": config.seed}
+    except Exception as exc:  # a clip is the report's extra: whatever stops it must not fail a run that trained
+        log.warning("no clips: %s", exc, exc_info=not isinstance(exc, RenderUnavailable | EncoderError | ValueError))
+        record = {"clips": [], "error": f"{type(exc).__name__}: {exc}"}
+    record["seconds"] = round(time.perf_counter() - start, 2)
+    write_json(paths.clips, record)
+    log.info("clips rendered in %.1fs", record["seconds"])
+    return record
+
+
+# --- the run, the task and the vector ---------------------------------------------------------------------------
+
+
+def _load_run(run_dir: Path) -> tuple[RunConfig, RunPaths, PPO]:
+    paths = RunPaths(run_dir)
+    data = read_json(paths.config) if run_dir.is_dir() else None
+    if data is None:
+        raise ValueError(f"{run_dir} is not a run folder (no config.json)")
+    try:
+        config = RunConfig.model_validate(data)
+    except ValidationError as exc:  # pydantic's own message runs over many lines
+        raise ValueError(f"{paths.config} is not a config this trainer reads: {exc.errors()[0]['msg']}") from None
+    if config.env not in _VIEWS:
+        # Its scene renders at ~1 s a frame on a CPU here, 280 frames an episode.
+        raise ValueError(f"rendering {config.env} is not supported: only {', '.join(_VIEWS)}")
+    checkpoint = paths.latest_checkpoint()
+    if checkpoint is None:
+        raise ValueError(f"run {run_dir.name} has no checkpoint yet: nothing to watch")
+    return config, paths, PPO.load(checkpoint[0], device="cpu")
+
+
+def _resolve_task(env: str, instruction: str, task: str | None) -> tuple[ins.Task, ins.Instruction | None]:
+    """The task to score against and the catalogue entry of `instruction` (None outside the catalogue)."""
+    known = next((s for s in ins.instructions(env) if s.text == instruction), None)
+    choices = ", ".join(tasks(env))
+    if task is None:
+        if known is None:
+            raise ValueError(
+                f"{instruction!r} is not one of {env}'s instructions: pick a task to score it against, one of {choices}"
+            )
+        task = known.task_id
+    elif task not in tasks(env):
+        raise ValueError(f"unknown task {task!r} for {env}; choose one of {choices}")
+    return ins.task(env, task), known
+
+
+def _task_vector(
+    config: RunConfig,
+    paths: RunPaths,
+    instruction: str,
+    scored: ins.Task,
+    known: ins.Instruction | None,
+    connection: EncoderConnection | None,
+    vectors: dict[str, list[float]] | None,
+) -> np.ndarray:
+    """The vector the run's policy reads for `instruction`, made and scaled as its training made them."""
+    if config.method == "oracle":
+        # The goal the instruction names; outside the catalogue only the scored task can stand for it.
+        return OracleVectors(config.env).vector(instruction, known.task_index if known else scored.index)
+    if config.method == "onehot":
+        if known is None:
+            raise ValueError(f"a one-hot run codes only {config.env}'s own instructions, not {instruction!r}")
+        return OneHotVectors(config.env, config.onehot_columns).vector(instruction, scored.index)
+    table = vectors or (read_json(Path(config.vector_table), {}) if config.vector_table else {})
+    raw = table.get(instruction)
+    if raw is None:
+        with (connection or TrainerSettings().encoder().for_run(config)).client() as client:
+            raw = client.encode([instruction], **config.encoder_request_options())[0]
+    vector = np.asarray(raw, dtype=np.float32)  # as `EncoderVectors` holds it, so the scaling rounds alike
+    if config.vector_scaling != "none":
+        scaling = read_json(paths.vector_scaling)
+        if scaling is None:
+            raise ValueError(f"run {paths.root.name} has no {paths.vector_scaling.name} to scale its vectors with")
+        vector = Standardization(np.asarray(scaling["mean"]), np.asarray(scaling["std"]))(vector)
+    return vector.astype(np.float32)
+
+
+# --- playing and rendering -------------------------------------------------------------------------------------
+
+# Sampled actions come from torch's global generator, seeded per episode: one episode at a time keeps a seed's
+# frames the same when a threaded server renders for several callers.
+_PLAYING = threading.Lock()
+
+
+def _episode(
+    config: RunConfig,
+    paths: RunPaths,
+    policy: PPO,
+    instruction: str,
+    task: str | None,
+    seed: int,
+    connection: EncoderConnection | None,
+    vectors: dict[str, list[float]] | None,
+    width: int,
+    height: int,
+) -> Episode:
+    scored, known = _resolve_task(config.env, instruction, task)
+    vector = _task_vector(config, paths, instruction, scored, known, connection, vectors)
+    expected = int(policy.observation_space.shape[0])
+    frames: list[np.ndarray] = []
+    actions: list[int] = []
+    rewards: list[float] = []
+    render_s = 0.0
+    info: dict[str, Any] = {"is_success": False}
+    env = gym.make(config.gym_id, split="all")  # every task, whichever the run trained on
+    try:
+        state_dim = int(np.prod(env.observation_space.shape))
+        if state_dim + len(vector) != expected:
+            raise ValueError(f"the vector has {len(vector)} dimensions, the run's policy reads {expected - state_dim}")
+        with _PLAYING, torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            renderer, camera, data = _renderer(env, config.env, height, width)
+            try:
+                obs, _ = env.reset(seed=seed, options={"task_id": scored.id})
+                done = False
+                while True:
+                    start = time.perf_counter()
+                    renderer.update_scene(data, camera=camera)
+                    frames.append(renderer.render())
+                    render_s += time.perf_counter() - start
+                    if done:
+                        break
+                    observation = np.concatenate((obs, vector))
+                    action, _ = policy.predict(observation, deterministic=config.eval_deterministic)
+                    obs, reward, terminated, truncated, info = env.step(int(action))
+                    actions.append(int(action))
+                    rewards.append(float(reward))
+                    done = terminated or truncated
+            finally:
+                renderer.close()  # left to the garbage collector, mujoco's GL context prints an AttributeError at exit
+    finally:
+        env.close()
+    return Episode(
+        instruction=instruction,
+        task=scored.id,
+        split=known.split if known else None,
+        frames=frames,
+        actions=actions,
+        rewards=rewards,
+        success=bool(info["is_success"]),
+        episode_return=float(sum(rewards)),
+        render_ms_per_frame=1000 * render_s / len(frames),
+    )
+
+
+def _renderer(
+    env: gym.Env, env_name: str, height: int, width: int
+) -> tuple[mujoco.Renderer, mujoco.MjvCamera, mujoco.MjData]:
+    """An offscreen renderer of `env`'s scene, the camera to render it with and the data it shows."""
+    inner = env.unwrapped
+    model, data = inner.model, inner.data  # type: ignore[attr-defined]
+    view = _VIEWS[env_name]
+    if view.headlight is not None:  # the render env's own model: what the lights look like, not the physics
+        model.vis.headlight.ambient[:] = view.headlight[0]
+        model.vis.headlight.diffuse[:] = view.headlight[1]
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.lookat[:] = view.lookat
+    camera.distance, camera.elevation, camera.azimuth = view.distance, view.elevation, view.azimuth
+    backend = os.environ.get("MUJOCO_GL", "")
+    try:
+        _bind_gl_backend(backend)
+        return mujoco.Renderer(model, height, width), camera, data
+    except Exception as exc:  # no display for GLFW, or Mesa's EGL / OSMesa absent: all mean no offscreen GL
+        raise RenderUnavailable(
+            f"MuJoCo cannot render offscreen (MUJOCO_GL={backend or 'unset'}: {type(exc).__name__}: {exc}); "
+            f"headless rendering needs the Debian packages {GL_PACKAGES}"
+        ) from exc
+
+
+def _bind_gl_backend(backend: str) -> None:
+    """Make MuJoCo's renderer use the backend MUJOCO_GL names now, even if mujoco was imported before it was chosen.
+
+    mujoco binds its GL context class once, when `mujoco.rendering.classic.gl_context` is first imported, from
+    MUJOCO_GL; unset, that is GLFW, which needs a display. The trainer package sets a headless default where it
+    starts, but the envs may have imported mujoco before: bind again then.
+    """
+    from mujoco.rendering.classic import gl_context
+
+    bound = getattr(getattr(gl_context, "GLContext", None), "__module__", None)
+    if bound != _GL_MODULES.get(backend, "mujoco.glfw"):
+        importlib.reload(gl_context)

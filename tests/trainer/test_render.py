@@ -1,0 +1,148 @@
+"""Watching a policy: real MuJoCo rendering offscreen (Mesa), a tiny real run, the GIF, the CLI and the report."""
+
+import io
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from inclet.envs.instructions import instructions
+from inclet.trainer.cli import build_parser
+from inclet.trainer.commands.render import render_command
+from inclet.trainer.config import PPOConfig, RunConfig
+from inclet.trainer.render import RenderUnavailable, render_clips, render_episode, tasks
+from inclet.trainer.report import write_report
+from inclet.trainer.runs import RunStore, execute_run
+from inclet.trainer.settings import TrainerSettings
+
+TRAIN = instructions("clevr_robot", "train")[0]  # "Push the red ball behind the blue ball"
+TINY = RunConfig(
+    env="clevr_robot",
+    method="oracle",
+    total_steps=1024,
+    n_envs=2,
+    eval_every=0,
+    eval_episodes=2,
+    ppo=PPOConfig(batch_size=64, n_minibatches=8, n_epochs=2),
+)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny oracle run, trained and reported as every run is (clips included)."""
+    store = RunStore(tmp_path_factory.mktemp("runs"))
+    run_id = store.create(TINY).id
+    assert execute_run(store, run_id, TrainerSettings().encoder()) == "SUCCEEDED"
+    return store.dir(run_id)
+
+
+def test_frames_have_the_size_asked_show_the_scene_and_repeat_for_a_seed(run_dir: Path) -> None:
+    first = render_episode(run_dir, TRAIN.text, seed=3, width=160, height=120)
+    again = render_episode(run_dir, TRAIN.text, seed=3, width=160, height=120)
+    assert first.task == TRAIN.task_id and first.split == "train"
+    assert len(first.frames) == len(first.actions) + 1 == len(first.rewards) + 1
+    assert all(f.shape == (120, 160, 3) and f.dtype == np.uint8 for f in first.frames)
+    assert len(np.unique(first.frames[0].reshape(-1, 3), axis=0)) > 10  # balls, walls, table: not one colour
+    assert first.episode_return == pytest.approx(sum(first.rewards)) and first.render_ms_per_frame > 0
+    assert first.actions == again.actions
+    assert all(np.array_equal(a, b) for a, b in zip(first.frames, again.frames, strict=True))
+    other = render_episode(run_dir, TRAIN.text, seed=4, width=160, height=120)
+    assert not np.array_equal(other.frames[0], first.frames[0])  # the seed places the balls
+
+
+def test_the_gif_decodes_to_every_frame_and_loops(run_dir: Path) -> None:
+    episode = render_episode(run_dir, TRAIN.text, "blue_right_of_red", width=96, height=72)
+    assert episode.task == "blue_right_of_red"  # scored against the task asked, told the train instruction
+    gif = Image.open(io.BytesIO(episode.gif(fps=20)))
+    assert gif.format == "GIF" and gif.size == (96, 72) and gif.info["loop"] == 0
+    assert gif.n_frames == len(episode.frames)
+
+
+def test_an_instruction_outside_the_catalogue_needs_a_task(run_dir: Path) -> None:
+    episode = render_episode(
+        run_dir, "Roll the red ball up behind the blue one", "red_behind_blue", width=64, height=48
+    )
+    assert episode.split is None and episode.task == "red_behind_blue"
+    with pytest.raises(ValueError, match="pick a task to score it against, one of red_behind_blue, "):
+        render_episode(run_dir, "Roll the red ball up behind the blue one")
+    with pytest.raises(ValueError, match="unknown task 'red_under_blue'"):
+        render_episode(run_dir, TRAIN.text, "red_under_blue")
+    assert tasks("clevr_robot")[0] == "red_behind_blue" and tasks("inclet/ClevrRobot-v0") == tasks("clevr_robot")
+
+
+def test_the_cli_renders_in_a_fresh_process_that_imported_mujoco_first(run_dir: Path, tmp_path: Path) -> None:
+    # mujoco imported before the trainer package, MUJOCO_GL unset: it bound GLFW, and rendering must still work.
+    script = "import mujoco, sys; from inclet.trainer.cli import main; main(sys.argv[1:])"
+    out = tmp_path / "episode.gif"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    args = ["render", str(run_dir), "--instruction", TRAIN.text, "--seed", "1", "--out", str(out)]
+    done = subprocess.run([sys.executable, "-c", script, *args], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "on task red_behind_blue (a train instruction), return" in done.stdout
+    assert " frames (" in done.stdout and "ms a frame" in done.stdout and Image.open(out).n_frames > 1
+    assert "AttributeError" not in done.stderr  # the renderer was closed, not left to the garbage collector
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("no folder", "is not a run folder"),
+        ("no checkpoint", "has no checkpoint yet"),
+        ("unknown task", "unknown task 'nope' for clevr_robot; choose one of red_behind_blue"),
+        ("outside the catalogue", "pick a task to score it against"),
+    ],
+)
+def test_the_cli_says_what_is_wrong_in_one_line(
+    case: str, message: str, run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder, instruction, task = run_dir, TRAIN.text, []
+    if case == "no folder":
+        folder = tmp_path / "missing"
+    elif case == "no checkpoint":
+        store = RunStore(tmp_path)
+        folder = store.dir(store.create(TINY).id)
+    elif case == "unknown task":
+        task = ["--task", "nope"]
+    else:
+        instruction = "Dance with the balls"
+    args = build_parser().parse_args(["render", str(folder), "--instruction", instruction, *task])
+    assert render_command(TrainerSettings(), args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("render: ") and message in err and err.count("\n") == 1
+
+
+def test_the_report_links_a_train_and_a_test_clip(run_dir: Path) -> None:
+    report = (run_dir / "report.md").read_text()
+    assert "## Episodes" in report
+    for split in ("train", "test"):
+        assert f"![{split} episode](clip_{split}.gif)" in report
+        clip = Image.open(run_dir / f"clip_{split}.gif")
+        assert clip.size == (240, 180) and 1 < clip.n_frames <= 51  # at most an episode: 50 steps and the start
+
+
+def test_without_gl_the_cli_fails_cleanly_and_the_report_says_so(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # GLFW without a display is what a machine without offscreen GL gives; once MUJOCO_GL is restored, the next
+    # render binds EGL again.
+    monkeypatch.setenv("MUJOCO_GL", "glfw")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RenderUnavailable, match="libegl1 libegl-mesa0 libgl1-mesa-dri"):
+        render_episode(run_dir, TRAIN.text, width=64, height=48)
+    args = build_parser().parse_args(["render", str(run_dir), "--instruction", TRAIN.text])
+    assert render_command(TrainerSettings(), args) == 1
+    assert "render: MuJoCo cannot render offscreen" in capsys.readouterr().err
+    copy = tmp_path / "run"
+    copy.mkdir()
+    for name in ("config.json", "evaluations.json", "final_evaluation.json"):
+        (copy / name).write_bytes((run_dir / name).read_bytes())
+    (copy / "checkpoints").symlink_to(run_dir / "checkpoints")
+    assert render_clips(copy)["clips"] == []
+    report = write_report(copy).read_text()
+    (line,) = [line for line in report.splitlines() if line.startswith("No clips: ")]
+    assert "cannot render offscreen" in line and not (copy / "clip_train.gif").exists()
