@@ -11,7 +11,7 @@ from fastapi.responses import RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from inclet.trainer.web.auth import PREFIX, CrossSite, LoginRequired, token_required
+from inclet.trainer.web.auth import PREFIX, CrossSite, LoginRequired, signed_in, token_required
 
 HERE = Path(__file__).parent
 templates = Jinja2Templates(directory=HERE / "templates")  # autoescapes: instructions and demos stay text
@@ -33,7 +33,7 @@ def is_htmx(request: Request) -> bool:
 
 
 def render(request: Request, name: str, context: dict[str, Any] | None = None, status_code: int = 200) -> Response:
-    context = {"token_required": token_required(request), **(context or {})}
+    context = {"can_log_out": token_required(request) and signed_in(request), **(context or {})}
     response = templates.TemplateResponse(request, name, context, status_code=status_code)
     response.headers.update(HEADERS)
     return response

@@ -17,11 +17,12 @@ from inclet.shared.methods import ENCODER_METHODS
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
 from inclet.trainer.api.routes import RunRequest, create_runs
 from inclet.trainer.config import CHOSEN_METHOD, METHODS
+from inclet.trainer.render import RenderUnavailable
 from inclet.trainer.run_folder import RunPaths
 from inclet.trainer.runs import RunBusy, RunState
 from inclet.trainer.scheduler import RayRuns
 from inclet.trainer.settings import TrainerSettings
-from inclet.trainer.web import encoding, runs_view
+from inclet.trainer.web import encoding, runs_view, watch
 from inclet.trainer.web.auth import (
     COOKIE,
     PREFIX,
@@ -140,16 +141,19 @@ def _experiments_root(settings: TrainerSettings) -> Path:
     return settings.experiments_dir or settings.runs_dir
 
 
-@pages.get("/runs")
-def runs_page(request: Request, manager: ManagerDep, settings: SettingsDep) -> Response:
-    context = {
+def _runs_context(manager: RayRuns, settings: TrainerSettings) -> dict[str, Any]:
+    return {
         "runs": manager.store.all(),
         "envs": ENVS,
         "methods": METHODS,
         "chosen": CHOSEN_METHOD,
         "experiments": runs_view.experiment_folders(_experiments_root(settings)),
     }
-    return render(request, "runs.html", context)
+
+
+@pages.get("/runs")
+def runs_page(request: Request, manager: ManagerDep, settings: SettingsDep) -> Response:
+    return render(request, "runs.html", _runs_context(manager, settings))
 
 
 @pages.get("/runs/table")
@@ -175,6 +179,8 @@ def start_runs(
     overrides: Annotated[str, Form()] = "",
 ) -> Response:
     """The JSON API's `POST /runs`, validation and all, from the form's fields."""
+    started: list[RunState] = []
+    errors: list[str] = []
     try:
         body = {"env": env, "method": method, "budget": budget, "seeds": _seeds(seeds), "overrides": _json(overrides)}
         started = create_runs(RunRequest.model_validate(body), manager, settings)
@@ -182,9 +188,10 @@ def start_runs(
         errors = _messages(exc.errors(include_url=False))
     except (ValueError, HTTPException) as exc:
         errors = _messages(exc.detail if isinstance(exc, HTTPException) else str(exc))
-    else:
-        return render(request, "_started.html", {"started": started})
-    return render(request, "_started.html", {"errors": errors}, 200 if is_htmx(request) else 422)
+    outcome = {"errors": errors, "started": started}
+    if is_htmx(request):
+        return render(request, "_started.html", outcome)
+    return render(request, "runs.html", {**_runs_context(manager, settings), **outcome}, 422 if errors else 201)
 
 
 def _seeds(text: str) -> list[int]:
@@ -249,6 +256,40 @@ def resume(request: Request, run_id: str, manager: ManagerDep) -> Response:
     except RunBusy as exc:
         state, message = _run(manager, run_id), str(exc)
     return render(request, "_run_live.html", _live(manager, state, message))
+
+
+# --- watch the policy -------------------------------------------------------------------------------------------
+
+
+@pages.get("/runs/{run_id}/watch")
+def watch_page(request: Request, run_id: str, manager: ManagerDep) -> Response:
+    state = _run(manager, run_id)
+    return render(request, "watch.html", {"state": state, **watch.choices(manager.store.config(run_id).env)})
+
+
+@pages.post("/runs/{run_id}/watch")
+def play(
+    request: Request,
+    run_id: str,
+    manager: ManagerDep,
+    settings: SettingsDep,
+    instruction: Annotated[str, Form()] = "",
+    custom: Annotated[str, Form()] = "",
+    task: Annotated[str, Form()] = "",
+    seed: Annotated[int, Form(ge=0)] = 0,
+) -> Response:
+    """One episode, rendered: the typed instruction when there is one, else the picked one."""
+    state = _run(manager, run_id)
+    env = manager.store.config(run_id).env
+    text = custom.strip() or instruction
+    try:
+        context = watch.episode_view(manager.store.dir(run_id), env, text, task or None, seed, settings.encoder())
+    except (ValueError, EncoderError, RenderUnavailable) as exc:
+        context = {"error": f"Could not play it: {exc}"}
+    if is_htmx(request):
+        return render(request, "_episode.html", context)
+    page = {"state": state, **watch.choices(env), **context}
+    return render(request, "watch.html", page, 422 if "error" in context else 200)
 
 
 # --- experiments ------------------------------------------------------------------------------------------------
