@@ -14,7 +14,8 @@ from fastapi.testclient import TestClient
 
 from inclet.shared.http import service_app
 from inclet.trainer.api.routes import api, health
-from inclet.trainer.runs import RunStore
+from inclet.trainer.config import RunConfig
+from inclet.trainer.runs import RunBusy, RunState, RunStore
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.web import routes as web
 from inclet.trainer.web import vendor
@@ -127,3 +128,25 @@ def test_a_tarball_that_is_not_the_pinned_one_is_refused(tmp_path: Path, monkeyp
     with pytest.raises(SystemExit, match="does not match its pinned sha512"):
         vendor.fetch(tmp_path)
     assert not (tmp_path / "htmx.min.js").exists()
+
+
+def test_stop_and_resume_call_the_manager_and_say_what_it_said(tmp_path: Path) -> None:
+    with TestClient(make_app(tmp_path)) as client:
+        client.cookies.set(COOKIE, session_value(TOKEN))
+        store = client.app.state.manager.store
+        run = store.create(RunConfig(env="clevr_robot", method="oracle", total_steps=512))
+        store.update(run.id, status="RUNNING")
+
+        def stop(run_id: str) -> RunState:
+            return store.update(run_id, status="STOPPED", resumable=True)
+
+        def resume(run_id: str) -> RunState:
+            raise RunBusy(f"run {run_id} is being written by another process")
+
+        client.app.state.manager.stop, client.app.state.manager.resume = stop, resume
+        live = client.get(f"/ui/runs/{run.id}/live")
+        assert 'id="stop"' in live.text and "every 2s" in live.text  # polled while it trains
+        stopped = client.post(f"/ui/runs/{run.id}/stop", headers=SAME_SITE)
+        assert "STOPPED" in stopped.text and 'id="resume"' in stopped.text and "every 2s" not in stopped.text
+        busy = client.post(f"/ui/runs/{run.id}/resume", headers=SAME_SITE)
+        assert busy.status_code == 200 and "being written by another process" in busy.text

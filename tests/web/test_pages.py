@@ -148,6 +148,12 @@ def test_a_run_started_from_the_form_trains_live_and_plays(
     assert page.inner_text("#verdict") in ("success", "no success")
     assert page.locator("table.steps tr").count() > 1
     shot(page, screenshots, "watch", docs_screenshots, "main")
+
+    page.fill("input[name=custom]", "Shove the red ball so that it ends up behind the blue one")
+    page.select_option("select[name=task]", "red_behind_blue")
+    page.click("#watch-form button[type=submit]")
+    expect(page.locator("#played")).to_contain_text("(a new instruction)", timeout=120_000)
+    assert page.inner_text("#played h2") == "Shove the red ball so that it ends up behind the blue one"
     assert page.console.errors == []
 
 
