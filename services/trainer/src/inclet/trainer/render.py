@@ -9,8 +9,11 @@ import importlib
 import io
 import logging
 import os
+import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -303,10 +306,8 @@ def _episode(
     )
 
 
-def _renderer(
-    env: gym.Env, env_name: str, height: int, width: int
-) -> tuple[mujoco.Renderer, mujoco.MjvCamera, mujoco.MjData]:
-    """An offscreen renderer of `env`'s scene, the camera to render it with and the data it shows."""
+def _renderer(env: gym.Env, env_name: str, height: int, width: int) -> tuple[Any, mujoco.MjvCamera, mujoco.MjData]:
+    """An offscreen renderer (`mujoco.Renderer`) of `env`'s scene, the camera to render it with and its data."""
     inner = env.unwrapped
     model, data = inner.model, inner.data  # type: ignore[attr-defined]
     view = _VIEWS[env_name]
@@ -318,14 +319,37 @@ def _renderer(
     camera.lookat[:] = view.lookat
     camera.distance, camera.elevation, camera.azimuth = view.distance, view.elevation, view.azimuth
     backend = os.environ.get("MUJOCO_GL", "")
+    with _quiet_failed_gl_context():
+        try:
+            _bind_gl_backend(backend)
+            # `mujoco.Renderer` itself, which mujoco leaves out when its GL import failed at its own import.
+            from mujoco.rendering.classic.renderer import Renderer
+
+            return Renderer(model, height, width), camera, data
+        except Exception as exc:  # no display for GLFW, or Mesa's EGL / OSMesa absent: all mean no offscreen GL
+            error = f"{type(exc).__name__}: {exc}"
+        # Not chained: the traceback would keep the failed GL context alive past the quiet block.
+    raise RenderUnavailable(
+        f"MuJoCo cannot render offscreen (MUJOCO_GL={backend or 'unset'}: {error}); headless rendering needs the "
+        f"Debian packages {GL_PACKAGES}"
+    )
+
+
+@contextmanager
+def _quiet_failed_gl_context() -> Iterator[None]:
+    """Drop the AttributeError that the `__del__` of mujoco's EGL or OSMesa `GLContext` raises when its
+    `__init__` failed (Python would print it as "Exception ignored ... Traceback" beside our one-line error)."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable: Any) -> None:
+        if not (isinstance(unraisable.exc_value, AttributeError) and "GLContext" in repr(unraisable.object)):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
     try:
-        _bind_gl_backend(backend)
-        return mujoco.Renderer(model, height, width), camera, data
-    except Exception as exc:  # no display for GLFW, or Mesa's EGL / OSMesa absent: all mean no offscreen GL
-        raise RenderUnavailable(
-            f"MuJoCo cannot render offscreen (MUJOCO_GL={backend or 'unset'}: {type(exc).__name__}: {exc}); "
-            f"headless rendering needs the Debian packages {GL_PACKAGES}"
-        ) from exc
+        yield
+    finally:
+        sys.unraisablehook = previous
 
 
 def _bind_gl_backend(backend: str) -> None:
