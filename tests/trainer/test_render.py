@@ -10,14 +10,20 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from inclet.envs.instructions import instructions
+from inclet.envs.instructions import instruction_texts, instructions
+from inclet.shared.client import EncoderError
+from inclet.trainer import render
 from inclet.trainer.cli import build_parser
 from inclet.trainer.commands.render import render_command
+from inclet.trainer.conditioning import EncoderVectors, split_texts
 from inclet.trainer.config import PPOConfig, RunConfig
+from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.render import RenderUnavailable, render_clips, render_episode, tasks
 from inclet.trainer.report import write_report
+from inclet.trainer.run_folder import RunPaths, write_json
 from inclet.trainer.runs import RunStore, execute_run
 from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.training import train
 
 TRAIN = instructions("clevr_robot", "train")[0]  # "Push the red ball behind the blue ball"
 TINY = RunConfig(
@@ -74,6 +80,28 @@ def test_an_instruction_outside_the_catalogue_needs_a_task(run_dir: Path) -> Non
     assert tasks("clevr_robot")[0] == "red_behind_blue" and tasks("inclet/ClevrRobot-v0") == tasks("clevr_robot")
 
 
+def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: Path) -> None:
+    # An encoder method's run without an encoder: its vectors come from a table, as an experiment's do.
+    rng = np.random.default_rng(0)
+    table = {text: rng.normal(3.0, 2.0, 16).tolist() for text in instruction_texts("clevr_robot")}
+    write_json(tmp_path / "vectors.json", table)
+    config = TINY.model_copy(update={"method": "inclet", "vector_table": str(tmp_path / "vectors.json")})
+    assert train(tmp_path / "run", config) == "SUCCEEDED"
+    nowhere = EncoderConnection(url="http://127.0.0.1:9", deadline_s=0.2, timeout_s=0.1)
+    first = render_episode(tmp_path / "run", TRAIN.text, connection=nowhere, width=64, height=48)
+    again = render_episode(tmp_path / "run", TRAIN.text, connection=nowhere, width=64, height=48)
+    assert first.actions == again.actions and len(first.frames) == len(first.actions) + 1
+
+    trained = EncoderVectors(nowhere, config.encoder_request_options())  # what training fed the policy
+    trained.load_table(table, "the table")
+    trained.standardize(split_texts(config, "train"), unit_norm=True)
+    scored, known = render._resolve_task("clevr_robot", TRAIN.text, None)
+    rendered = render._task_vector(config, RunPaths(tmp_path / "run"), TRAIN.text, scored, known, nowhere, None)
+    assert np.array_equal(rendered, trained.vector(TRAIN.text, 0))
+    with pytest.raises(EncoderError):  # outside the table: the encoder is asked
+        render_episode(tmp_path / "run", "Dance", "red_behind_blue", connection=nowhere)
+
+
 def test_the_cli_renders_in_a_fresh_process_that_imported_mujoco_first(run_dir: Path, tmp_path: Path) -> None:
     # mujoco imported before the trainer package, MUJOCO_GL unset: it bound GLFW, and rendering must still work.
     script = "import mujoco, sys; from inclet.trainer.cli import main; main(sys.argv[1:])"
@@ -94,6 +122,7 @@ def test_the_cli_renders_in_a_fresh_process_that_imported_mujoco_first(run_dir: 
         ("no checkpoint", "has no checkpoint yet"),
         ("unknown task", "unknown task 'nope' for clevr_robot; choose one of red_behind_blue"),
         ("outside the catalogue", "pick a task to score it against"),
+        ("kitchen", "rendering franka_kitchen is not supported: only clevr_robot"),
     ],
 )
 def test_the_cli_says_what_is_wrong_in_one_line(
@@ -105,6 +134,9 @@ def test_the_cli_says_what_is_wrong_in_one_line(
     elif case == "no checkpoint":
         store = RunStore(tmp_path)
         folder = store.dir(store.create(TINY).id)
+    elif case == "kitchen":
+        store = RunStore(tmp_path)
+        folder = store.dir(store.create(RunConfig(env="franka_kitchen", method="oracle", total_steps=1)).id)
     elif case == "unknown task":
         task = ["--task", "nope"]
     else:
@@ -124,6 +156,7 @@ def test_the_report_links_a_train_and_a_test_clip(run_dir: Path) -> None:
         assert clip.size == (240, 180) and 1 < clip.n_frames <= 51  # at most an episode: 50 steps and the start
 
 
+@pytest.mark.filterwarnings("ignore::glfw.GLFWError")  # GLFW's own complaint that there is no display
 def test_without_gl_the_cli_fails_cleanly_and_the_report_says_so(
     run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
