@@ -1,7 +1,7 @@
 """The pages' guards and failure pages without a browser or Ray: an in-process app over a run store."""
 
-import io
 import json
+import os
 import shutil
 import types
 from collections.abc import AsyncIterator, Iterator
@@ -124,10 +124,20 @@ def test_vendor_files_of_other_versions_count_as_missing(tmp_path: Path) -> None
 
 
 def test_a_tarball_that_is_not_the_pinned_one_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(vendor.urllib.request, "urlopen", lambda url, timeout: io.BytesIO(b"not htmx"))
+    # An npm whose registry serves something else (the real npm fetches at `make install`).
+    fake = tmp_path / "bin" / "npm"
+    fake.parent.mkdir()
+    fake.write_text(
+        "#!/bin/sh\n"
+        'while [ "$1" != "--pack-destination" ]; do shift; done\n'
+        'printf "not htmx" > "$2/htmx.org-2.0.11.tgz"\n'
+        'echo \'[{"filename": "htmx.org-2.0.11.tgz"}]\'\n'
+    )
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake.parent}:{os.environ['PATH']}")
     with pytest.raises(SystemExit, match="does not match its pinned sha512"):
-        vendor.fetch(tmp_path)
-    assert not (tmp_path / "htmx.min.js").exists()
+        vendor.fetch(tmp_path / "vendor")
+    assert not (tmp_path / "vendor" / "htmx.min.js").exists()
 
 
 def test_stop_and_resume_call_the_manager_and_say_what_it_said(tmp_path: Path) -> None:

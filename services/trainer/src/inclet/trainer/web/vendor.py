@@ -1,19 +1,21 @@
 """Fetch the pages' JavaScript and CSS (htmx, uPlot) from the npm registry into `static/vendor/`.
 
 Run at install and image build time (`make install`, the trainer's Dockerfile), never by the service: the pages
-must work offline. Standard library only, so it runs before (or without) the venv. Each tarball is pinned by
-version and checked against the registry's sha512 integrity; files already there at the pinned versions are kept,
-so a build context that holds them fetches nothing. `INCLET_NPM_REGISTRY` names a mirror.
+must work offline. Standard library and `npm pack` only, so it runs before (or without) the venv, through npm's
+own registry configuration. Each tarball is pinned by version and checked against its sha512 integrity; files
+already there at the pinned versions are kept, so a build context that holds them fetches nothing (and needs no
+npm).
 """
 
 import base64
 import hashlib
 import io
 import json
-import os
+import shutil
+import subprocess
 import sys
 import tarfile
-import urllib.request
+import tempfile
 from pathlib import Path
 
 VENDOR_DIR = Path(__file__).parent / "static" / "vendor"
@@ -52,13 +54,23 @@ def missing(folder: Path = VENDOR_DIR) -> list[str]:
 
 
 def _tarball(name: str, version: str, integrity: str) -> bytes:
-    registry = os.environ.get("INCLET_NPM_REGISTRY") or "https://registry.npmjs.org"
-    url = f"{registry.rstrip('/')}/{name}/-/{name.split('/')[-1]}-{version}.tgz"
-    with urllib.request.urlopen(url, timeout=60) as response:
-        data = response.read()
+    spec = f"{name}@{version}"
+    npm = shutil.which("npm")
+    if npm is None:
+        raise SystemExit(f"{spec}: npm is not installed (apt-get install npm), and static/vendor/ lacks the file")
+    with tempfile.TemporaryDirectory() as folder:
+        packed = subprocess.run(
+            [npm, "pack", spec, "--pack-destination", folder, "--json", "--silent"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        if packed.returncode != 0:
+            raise SystemExit(f"npm pack {spec} failed: {packed.stderr.strip()[-2000:]}")
+        data = (Path(folder) / json.loads(packed.stdout)[0]["filename"]).read_bytes()
     algorithm, _, expected = integrity.partition("-")
     if base64.b64encode(hashlib.new(algorithm, data).digest()).decode() != expected:
-        raise SystemExit(f"{url}: the download does not match its pinned {algorithm} integrity")
+        raise SystemExit(f"{spec}: the tarball does not match its pinned {algorithm} integrity")
     return data
 
 
