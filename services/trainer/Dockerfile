@@ -36,11 +36,12 @@ FROM ${PYTHON_IMAGE}
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PATH=/opt/inclet/bin:$PATH
-COPY --from=build /opt/inclet /opt/inclet
-# Mesa, for the watch page's offscreen MuJoCo rendering on the CPU (EGL, software rasteriser).
+# Mesa, for the watch page's offscreen MuJoCo rendering on the CPU (EGL, software rasteriser);
+# before the venv, so a code change reuses this layer.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri \
     && rm -rf /var/lib/apt/lists/*
+COPY --from=build /opt/inclet /opt/inclet
 ENV MUJOCO_GL=egl \
     PYOPENGL_PLATFORM=egl
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin inclet \
