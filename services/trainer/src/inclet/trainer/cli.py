@@ -117,7 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     render.add_argument("--seed", type=int, default=0, help="Seed of the episode's start (and sampled actions).")
     render.add_argument("--out", type=Path, default=Path("episode.gif"), help="The GIF (default: episode.gif).")
-    render.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
+    render.add_argument(
+        "--encoder-url", help="Encoder for an instruction outside the run's vector table (default: the run's own)."
+    )
     return parser
 
 
