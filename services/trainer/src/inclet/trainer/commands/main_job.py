@@ -13,6 +13,7 @@ from inclet.trainer.commands.terminal_run import run_in_terminal
 from inclet.trainer.config import LOCAL_METHODS, RunConfig, merge_overrides
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.report import write_report
+from inclet.trainer.run_folder import RunPaths, read_json
 from inclet.trainer.runs import RunStore
 from inclet.trainer.settings import TrainerSettings
 
@@ -58,10 +59,12 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     if status != "SUCCEEDED":
         return 1
     print("[4/4] report", flush=True)
+    clip_s = read_json(RunPaths(store.dir(run_id)).clips, {}).get("seconds", 0.0)  # rendered after training
     extra = {
         "encoder": config.encoder_url or "none (method needs no LLM)",
         "time encoding instructions": f"{encode_s:.0f} s",
-        "time training and evaluating": f"{train_s:.0f} s",
+        "time training and evaluating": f"{train_s - clip_s:.0f} s",
+        "time rendering the clips": f"{clip_s:.1f} s",
         "total time": f"{time.perf_counter() - started:.0f} s",
     }
     report = write_report(store.dir(run_id), extra=extra, references=main_references(config.method))
