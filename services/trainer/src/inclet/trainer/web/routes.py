@@ -1,6 +1,7 @@
 """The pages' routes: the HTTP layer over `encoding`, `runs_view` and the run manager the JSON API uses."""
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlencode
@@ -240,19 +241,19 @@ def run_live(request: Request, run_id: str, manager: ManagerDep) -> Response:
 
 @pages.post("/runs/{run_id}/stop")
 def stop(request: Request, run_id: str, manager: ManagerDep) -> Response:
-    _run(manager, run_id)
-    try:
-        state, message = manager.stop(run_id), "Asked to checkpoint and stop."
-    except RunBusy as exc:
-        state, message = _run(manager, run_id), str(exc)
-    return render(request, "_run_live.html", _live(manager, state, message))
+    return _act(request, manager, run_id, manager.stop, "Asked to checkpoint and stop.")
 
 
 @pages.post("/runs/{run_id}/resume")
 def resume(request: Request, run_id: str, manager: ManagerDep) -> Response:
+    return _act(request, manager, run_id, manager.resume, "Resumed from its latest checkpoint.")
+
+
+def _act(request: Request, manager: RayRuns, run_id: str, action: Callable[[str], RunState], done: str) -> Response:
+    """Stop or resume through the manager, as the JSON API does; the live panel says what happened."""
     _run(manager, run_id)
     try:
-        state, message = manager.resume(run_id), "Resumed from its latest checkpoint."
+        state, message = action(run_id), done
     except RunBusy as exc:
         state, message = _run(manager, run_id), str(exc)
     return render(request, "_run_live.html", _live(manager, state, message))
