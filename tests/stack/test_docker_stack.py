@@ -193,6 +193,18 @@ def test_oracle_and_inclet_runs_through_the_stack(stack: Stack) -> None:
     assert keys >= len(texts)
 
 
+def test_the_pages_and_the_report_clips_work_in_the_trainer_image(stack: Stack) -> None:
+    base = stack.trainer.base_url
+    login = httpx.get(f"{base}/ui/", follow_redirects=True)  # no session cookie: the login form
+    assert login.status_code == 200 and 'name="token"' in login.text, login.text[:500]
+    htmx = httpx.get(f"{base}/ui/static/vendor/htmx.min.js")  # fetched at the image build, served by the service
+    assert htmx.status_code == 200 and htmx.text.startswith("var htmx"), htmx.text[:200]
+    # The oracle run above rendered its report's clips inside the container: the image's Mesa renders offscreen.
+    run = next(s for s in stack.trainer.get("/runs").json() if s["method"] == "oracle")
+    clips = json.loads(stack.compose.exec("trainer", "cat", f"/data/runs/{run['id']}/clips.json"))
+    assert [clip["split"] for clip in clips["clips"]] == ["train", "test"], clips
+
+
 def test_restarted_redis_and_encoder_keep_the_vectors(stack: Stack) -> None:
     FACTS["restart_to_healthy_s"] = {**stack.up("redis"), **stack.up("encoder")}
     # a fresh encoder process: nothing computed, nothing in its in-process cache
