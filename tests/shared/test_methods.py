@@ -12,6 +12,7 @@ from inclet.shared.methods import (
     LOCAL_METHODS,
     METHOD_NAMES,
     PROJECTED_METHODS,
+    SENTENCE_METHODS,
     TRAITS,
     default_n,
 )
@@ -21,7 +22,8 @@ def test_every_method_is_the_encoders_or_local_to_the_trainer():
     assert tuple(TRAITS) == METHOD_NAMES and len(set(METHOD_NAMES)) == len(METHOD_NAMES)
     assert set(ENCODER_METHODS) | LOCAL_METHODS == set(METHOD_NAMES)
     assert not set(ENCODER_METHODS) & LOCAL_METHODS
-    assert LLM_METHODS | {"sentence"} == set(ENCODER_METHODS) and {"onehot", "oracle"} == LOCAL_METHODS
+    assert LLM_METHODS | SENTENCE_METHODS == set(ENCODER_METHODS) and not LLM_METHODS & SENTENCE_METHODS
+    assert SENTENCE_METHODS == {"sentence", "sentence-rp"} and {"onehot", "oracle"} == LOCAL_METHODS
 
 
 def test_demos_projection_and_embeddings_are_encoder_traits():
