@@ -7,11 +7,9 @@ import time
 from pathlib import Path
 
 import httpx
-import pytest
+from playwright.sync_api import expect
 
 from tests.web.conftest import TOKEN, log_in
-
-expect = pytest.importorskip("playwright.sync_api").expect
 
 # A few thousand steps: rollouts of 512 over 2 envs, an evaluation every rollout, small evaluations.
 SMALL = {
