@@ -22,8 +22,8 @@ def test_every_method_is_the_encoders_or_local_to_the_trainer():
     assert tuple(TRAITS) == METHOD_NAMES and len(set(METHOD_NAMES)) == len(METHOD_NAMES)
     assert set(ENCODER_METHODS) | LOCAL_METHODS == set(METHOD_NAMES)
     assert not set(ENCODER_METHODS) & LOCAL_METHODS
-    assert LLM_METHODS | SENTENCE_METHODS == set(ENCODER_METHODS) and not LLM_METHODS & SENTENCE_METHODS
-    assert SENTENCE_METHODS == {"sentence", "sentence-rp"} and {"onehot", "oracle"} == LOCAL_METHODS
+    assert set(ENCODER_METHODS) == LLM_METHODS | SENTENCE_METHODS and not LLM_METHODS & SENTENCE_METHODS
+    assert {"sentence", "sentence-rp"} == SENTENCE_METHODS and {"onehot", "oracle"} == LOCAL_METHODS
 
 
 def test_demos_projection_and_embeddings_are_encoder_traits():
