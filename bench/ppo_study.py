@@ -34,6 +34,8 @@ VARIANTS: dict[str, list[str]] = {
     # The one-hot over the train strings only: an unseen instruction is the zero vector.
     "train-direct": ["vector_input=direct", "onehot_columns=train"],
     "train-linear16": ["vector_input=linear", "onehot_columns=train"],
+    # The nets' first layers start at zero on the task vector: every instruction starts from one policy.
+    "zero-task-columns": ["task_columns_init=zero"],
 }
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from inclet.envs.instructions import instruction_texts
 from inclet.trainer.experiment import Experiment, plot_figure3
+from inclet.trainer.run_folder import RunPaths
 
 BIN = Path(sys.executable).parent
 SMALL = [
@@ -44,7 +45,11 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
     assert set(table) == set(instruction_texts("clevr_robot")) and {len(v) for v in table.values()} == {16}
     for run in ("inclet-s0", "inclet-s1"):
         config = json.loads((out / "runs" / run / "config.json").read_text())
-        assert Path(config["vector_table"]) == (out / "vectors" / "inclet.json").resolve()
+        # Named from the run folder, so the experiment's folder can be moved or committed without a machine path.
+        assert config["vector_table"] == "../../vectors/inclet.json"
+        assert RunPaths(out / "runs" / run).vector_table(config["vector_table"]).resolve() == (
+            out / "vectors" / "inclet.json"
+        ).resolve()
         log = (out / "runs" / run / "train.log").read_text()
         # From Ray's object store (put there once for both seeds); no encoder call of its own.
         assert "loaded 144 vectors (dim 16) from the vectors shipped with the run" in log and "fetched" not in log

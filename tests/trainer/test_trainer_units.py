@@ -180,6 +180,25 @@ def test_the_built_policy_reads_a_one_hot_as_vector_input_says(
         assert extractor.features_dim == 10 + (linear_out or 144)  # what the nets' first layer receives
 
 
+def test_zero_task_columns_start_every_instruction_from_the_same_policy(tmp_path: Path) -> None:
+    env = DummyVecEnv([lambda: InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), OneHotVectors("clevr_robot"))])
+    nets = {}
+    for init in ("orthogonal", "zero"):
+        config = RunConfig(env="clevr_robot", method="onehot", total_steps=64, n_envs=1, task_columns_init=init)
+        nets[init] = build_ppo(config, env, state_dim=10, tb_dir=tmp_path).policy.mlp_extractor
+    state = torch.randn(1, 10)
+    two_instructions = torch.cat([torch.cat([state, torch.eye(144)[[i]]], dim=1) for i in (0, 5)])
+    for net in (nets["zero"].policy_net, nets["zero"].value_net):
+        out = net(two_instructions)
+        torch.testing.assert_close(out[0], out[1])  # the instruction changes nothing yet
+        weight = net[0].weight.detach()
+        assert weight[:, 10:].abs().max() == 0
+        # the state's columns as orthogonal as a state-only net's: W^T W = 2 I over the 10 state inputs
+        torch.testing.assert_close(weight[:, :10].T @ weight[:, :10], 2 * torch.eye(10), atol=1e-5, rtol=0)
+    out = nets["orthogonal"].policy_net(two_instructions)
+    assert not torch.allclose(out[0], out[1])  # SB3's init: each instruction starts from its own offset
+
+
 def test_vector_layers_map_the_task_vector_before_the_nets() -> None:
     space = gym.spaces.Box(-np.inf, np.inf, shape=(10 + 16,), dtype=np.float32)
     features = InstructionFeatures(space, state_dim=10, vector_layers=[64, 32])

@@ -166,6 +166,12 @@ class RunConfig(BaseModel):
     vector_layers: list[int] = Field(
         [], description="Tanh layers on the task vector (after the linear layer of raw embeddings), before the nets."
     )
+    task_columns_init: Literal["orthogonal", "zero"] = Field(
+        "orthogonal",
+        description="How the nets' first layer starts on the task vector's inputs: `orthogonal`: SB3's init over "
+        "state and vector alike; `zero`: the state's inputs as a state-only net's and the vector's at zero, so "
+        "every instruction starts from the same policy and learns only what its own inputs add.",
+    )
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     encoder: EncoderOptions = Field(default_factory=EncoderOptions)
     encoder_url: str | None = Field(
@@ -178,7 +184,8 @@ class RunConfig(BaseModel):
     vector_table: str | None = Field(
         None,
         description="JSON file {instruction: vector} fetched once for many runs (an experiment's); instructions "
-        "missing from it are asked of the encoder.",
+        "missing from it are asked of the encoder. A relative path is read from the run folder, so an experiment "
+        "folder can move.",
     )
 
     @model_validator(mode="before")

@@ -8,6 +8,7 @@ succeeded and resumes the others from their checkpoints.
 
 import json
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -151,7 +152,10 @@ class Experiment:
             rid = run_id(method, seed)
             state = self.store.get(rid)
             if state is None:
-                fields = {"vector_table": str(self.vector_path(method).resolve())} if method in vectors else {}
+                # Relative to the run folder, which `RunPaths.vector_table` reads it from: no machine path in a
+                # folder that may be committed or moved.
+                table = os.path.relpath(self.vector_path(method), self.store.dir(rid))
+                fields = {"vector_table": table} if method in vectors else {}
                 config = runs.connection.resolve(self.spec.run_config(method, seed, **fields))
                 runs.submit(config, run_id=rid, vectors=vectors.get(method))
             elif state.status in ("FAILED", "STOPPED"):

@@ -1,9 +1,11 @@
 """The PPO a run trains: SB3's PPO on `[state, vector]` observations, read through `InstructionFeatures`."""
 
+import math
 from pathlib import Path
 
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import VecEnv
 
 from inclet.trainer.config import RunConfig
@@ -36,7 +38,7 @@ def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> P
         # for nets this small (bench/trainer_speed.md says by how much).
         "optimizer_kwargs": {"foreach": True},
     }
-    return PPO(
+    model = PPO(
         "MlpPolicy",
         env,
         learning_rate=p.learning_rate,
@@ -55,3 +57,22 @@ def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> P
         device="cpu",
         verbose=0,
     )
+    if config.task_columns_init == "zero":
+        start_task_columns_at_zero(model.policy, state_dim)
+    return model
+
+
+def start_task_columns_at_zero(policy: ActorCriticPolicy, state_dim: int) -> None:
+    """The policy and value nets' first layers: the state's columns orthogonal as in a state-only net, the task
+    vector's columns zero.
+
+    SB3 spreads its orthogonal init over every input, so with a wide task vector (144 one-hot columns) the state
+    gets a small share of each unit and every instruction starts from its own random offset of the hidden units.
+    """
+    for net in (policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net):
+        first = net[0]
+        state_columns = torch.empty(first.out_features, state_dim)
+        torch.nn.init.orthogonal_(state_columns, gain=math.sqrt(2))  # SB3's gain for these layers
+        with torch.no_grad():
+            first.weight[:, :state_dim] = state_columns
+            first.weight[:, state_dim:] = 0.0

@@ -224,7 +224,7 @@ def _task_vector(
         if known is None:
             raise ValueError(f"a one-hot run codes only {config.env}'s own instructions, not {instruction!r}")
         return OneHotVectors(config.env, config.onehot_columns).vector(instruction, scored.index)
-    table = vectors or (read_json(Path(config.vector_table), {}) if config.vector_table else {})
+    table = vectors or (read_json(paths.vector_table(config.vector_table), {}) if config.vector_table else {})
     raw = table.get(instruction)
     if raw is None:
         with (connection or TrainerSettings().encoder().for_run(config)).client() as client:

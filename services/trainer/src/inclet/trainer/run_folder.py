@@ -73,6 +73,11 @@ class RunPaths:
     def clip(self, split: str) -> Path:
         return self.root / f"clip_{split}.gif"
 
+    def vector_table(self, name: str) -> Path:
+        """The file a run's `vector_table` names: a relative name is the run folder's (an experiment's runs name
+        `../../vectors/<method>.json`, so the experiment's folder can be moved or committed)."""
+        return self.root / name  # an absolute `name` replaces the root
+
     @property
     def stop_request(self) -> Path:
         """Present while someone asks the run to checkpoint and stop; the trainer polls it."""

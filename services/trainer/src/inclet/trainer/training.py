@@ -116,7 +116,7 @@ def vector_provider(
         if vectors is not None:
             provider.load_table(vectors, "the vectors shipped with the run")
         elif config.vector_table:
-            provider.load_table(read_json(Path(config.vector_table)), config.vector_table)
+            provider.load_table(read_json(paths.vector_table(config.vector_table)), config.vector_table)
     provider.prefetch(split_texts(config, "train"))
     if isinstance(provider, EncoderVectors) and config.vector_scaling != "none":
         unit_norm = config.vector_scaling == "unit-norm"
