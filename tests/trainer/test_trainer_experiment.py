@@ -47,9 +47,10 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
         config = json.loads((out / "runs" / run / "config.json").read_text())
         # Named from the run folder, so the experiment's folder can be moved or committed without a machine path.
         assert config["vector_table"] == "../../vectors/inclet.json"
-        assert RunPaths(out / "runs" / run).vector_table(config["vector_table"]).resolve() == (
-            out / "vectors" / "inclet.json"
-        ).resolve()
+        assert (
+            RunPaths(out / "runs" / run).vector_table(config["vector_table"]).resolve()
+            == (out / "vectors" / "inclet.json").resolve()
+        )
         log = (out / "runs" / run / "train.log").read_text()
         # From Ray's object store (put there once for both seeds); no encoder call of its own.
         assert "loaded 144 vectors (dim 16) from the vectors shipped with the run" in log and "fetched" not in log
