@@ -212,11 +212,11 @@ def test_restarted_redis_and_encoder_keep_the_vectors(stack: Stack) -> None:
     state = stack.wait(stack.submit("inclet", seed=1)["id"])
     assert state["latest_evaluation"]["steps"] == 1024
     texts = {s.text for s in ins.instructions("clevr_robot", "all", TASK)}
-    # every vector came out of the restarted Redis's volume: no computation, each of them a Redis hit (the report's
-    # clips ask again for two after training, and those the encoder's fresh in-process cache answers)
+    # every vector came out of the restarted Redis's volume: no computation, each of them a Redis hit, asked once
+    # (the report's clips play with the vectors training fetched)
     assert stack.encoder_metric("inclet_encoder_computed_instructions") == 0
-    hits, in_process = (stack.encoder_metric(f"inclet_encoder_cache_{kind}hits") for kind in ("", "l1_"))
-    assert hits - in_process >= len(texts)
+    assert stack.encoder_metric("inclet_encoder_cache_l1_hits") == 0
+    assert stack.encoder_metric("inclet_encoder_cache_hits") >= len(texts)
 
 
 def test_down_keeps_the_named_volumes(stack: Stack) -> None:

@@ -4,6 +4,7 @@ import io
 import os
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 from PIL import Image
 
 from inclet.envs.instructions import instruction_texts, instructions
-from inclet.shared.client import EncoderError
+from inclet.shared.client import EncoderClient, EncoderError
 from inclet.trainer import render
 from inclet.trainer.cli import build_parser
 from inclet.trainer.commands.render import render_command
@@ -20,7 +21,7 @@ from inclet.trainer.config import PPOConfig, RunConfig
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.render import RenderUnavailable, render_clips, render_episode, tasks
 from inclet.trainer.report import write_report
-from inclet.trainer.run_folder import RunPaths, write_json
+from inclet.trainer.run_folder import RunPaths, read_json, write_json
 from inclet.trainer.runs import RunStore, execute_run
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.training import train
@@ -100,6 +101,27 @@ def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: P
     assert np.array_equal(rendered, trained.vector(TRAIN.text, 0))
     with pytest.raises(EncoderError):  # outside the table: the encoder is asked
         render_episode(tmp_path / "run", "Dance", "red_behind_blue", connection=nowhere)
+
+
+def test_an_encoder_run_asks_for_each_instruction_once_clips_included(
+    tmp_path: Path, tiny_encoder_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The report's clips play with the vectors training fetched, not a second request to the encoder.
+    asked: list[str] = []
+    real_encode = EncoderClient.encode
+
+    def counted(self: EncoderClient, texts: Sequence[str], **options: object) -> list[np.ndarray]:
+        asked.extend(texts)
+        return real_encode(self, texts, **options)
+
+    monkeypatch.setattr(EncoderClient, "encode", counted)
+    store = RunStore(tmp_path / "runs")
+    config = TINY.model_copy(update={"method": "llm-rp"})
+    run_id = store.create(config).id
+    assert execute_run(store, run_id, TrainerSettings().encoder(tiny_encoder_url)) == "SUCCEEDED"
+    clips = read_json(RunPaths(store.dir(run_id)).clips)
+    assert [clip["split"] for clip in clips["clips"]] == ["train", "test"], clips
+    assert sorted(asked) == sorted(instruction_texts("clevr_robot"))  # train, then test, then nothing more
 
 
 def test_the_cli_renders_in_a_fresh_process_that_imported_mujoco_first(run_dir: Path, tmp_path: Path) -> None:

@@ -9,7 +9,8 @@ answer or raises.
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from types import MappingProxyType
 from typing import Any, Literal, Protocol
 
 import gymnasium as gym
@@ -118,6 +119,11 @@ class EncoderVectors:
         if self._table:
             self.dim = len(next(iter(self._table.values())))
         log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, source)
+
+    @property
+    def table(self) -> Mapping[str, np.ndarray]:
+        """Every vector fetched or loaded so far, as the encoder gave it (before standardisation)."""
+        return MappingProxyType(self._table)
 
     def standardize(self, texts: Sequence[str], *, unit_norm: bool = False) -> dict[str, list[float]]:
         """From now on, serve vectors standardised per dimension with the mean and std over `texts`; returns

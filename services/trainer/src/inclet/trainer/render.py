@@ -12,7 +12,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +22,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from PIL import Image, ImageDraw
 from pydantic import ValidationError
 from stable_baselines3 import PPO
@@ -133,7 +134,7 @@ def render_episode(
 
 
 def render_clips(
-    run_dir: Path, connection: EncoderConnection | None = None, vectors: dict[str, list[float]] | None = None
+    run_dir: Path, connection: EncoderConnection | None = None, vectors: Mapping[str, ArrayLike] | None = None
 ) -> dict[str, Any]:
     """GIFs of one train and one test instruction's episode in the run folder, recorded in its `clips.json` for the
     report; when they cannot be rendered, the record says why. `vectors`: the table the run trained with, if any
@@ -214,7 +215,7 @@ def _task_vector(
     scored: ins.Task,
     known: ins.Instruction | None,
     connection: EncoderConnection | None,
-    vectors: dict[str, list[float]] | None,
+    vectors: Mapping[str, ArrayLike] | None,
 ) -> np.ndarray:
     """The vector the run's policy reads for `instruction`, made and scaled as its training made them."""
     if config.method == "oracle":
@@ -253,7 +254,7 @@ def _episode(
     task: str | None,
     seed: int,
     connection: EncoderConnection | None,
-    vectors: dict[str, list[float]] | None,
+    vectors: Mapping[str, ArrayLike] | None,
     width: int,
     height: int,
 ) -> Episode:

@@ -12,12 +12,13 @@ import os
 import secrets
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, Field
 
 from inclet.trainer.config import RunConfig
@@ -215,7 +216,8 @@ def _execute_locked(
                 run_id, status="RUNNING", started_at=now(), error=None, finished_at=None, node=node, pid=os.getpid()
             )
             log.info("run %s on %s (pid %d): %s", run_id, node, os.getpid(), config.model_dump_json())
-            recording = _recording_listener(store, run_id, listener)
+            played: dict[str, np.ndarray] = {}  # the vectors training played with, which the clips reuse
+            recording = _recording_listener(store, run_id, listener, played)
             outcome = train(
                 paths.root,
                 config,
@@ -226,7 +228,7 @@ def _execute_locked(
             )
             if outcome == "SUCCEEDED":
                 recording.stage("rendering clips")  # after training, outside its timings
-                render_clips(paths.root, connection, vectors)
+                render_clips(paths.root, connection, played or vectors)
                 write_report(paths.root)
         except Exception as exc:  # the reason must reach the status, whatever it was
             _record_failure(store, run_id, exc)
@@ -258,8 +260,11 @@ def _logging_to(path: Path) -> Iterator[None]:
         handler.close()
 
 
-def _recording_listener(store: RunStore, run_id: str, listener: RunListener) -> RunListener:
-    """A listener that records each event in the run's `status.json`, then passes it on to `listener`."""
+def _recording_listener(
+    store: RunStore, run_id: str, listener: RunListener, played: dict[str, np.ndarray]
+) -> RunListener:
+    """A listener that records each event in the run's `status.json` (the vectors in `played`), then passes it on
+    to `listener`."""
 
     def stage(name: str) -> None:
         store.update(run_id, stage=name)
@@ -274,7 +279,11 @@ def _recording_listener(store: RunStore, run_id: str, listener: RunListener) -> 
         store.update(run_id, latest_evaluation=eval_summary(record))
         listener.evaluation(record)
 
-    return RunListener(stage=stage, progress=progress, evaluation=evaluation)
+    def vectors(table: Mapping[str, np.ndarray]) -> None:
+        played.update(table)
+        listener.vectors(table)
+
+    return RunListener(stage=stage, progress=progress, evaluation=evaluation, vectors=vectors)
 
 
 def _record_failure(store: RunStore, run_id: str, exc: Exception) -> None:

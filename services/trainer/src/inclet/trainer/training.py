@@ -91,6 +91,8 @@ def train(
         write_json(paths.final_evaluation, evaluator.record_at(model, steps))
         write_atomic(paths.model, model.save)
         listener.progress(steps, config.total_steps, callback.steps_per_s() if remaining > 0 else 0.0)
+        if isinstance(provider, EncoderVectors):
+            listener.vectors(provider.table)
         log.info("finished: %d steps, model saved to %s", steps, paths.model)
         return "SUCCEEDED"
     finally:
