@@ -70,6 +70,8 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
             assert abs(final["mean"] - sum(seeds) / 2) < 1e-9
     markdown = (out / "results.md").read_text()
     assert "| oracle | 2/2 | 1,024 |" in markdown and "| inclet | 2/2 | 1,024 |" in markdown
+    assert all(r["started_at"] <= r["finished_at"] for r in results["runs"])
+    assert "4 finished runs trained from " in markdown and "Minutes per run: oracle-s0 " in markdown
 
     panels = plot_figure3(results, tmp_path / "again.png")
     assert list(panels) == ["train instructions", "test instructions (unseen)"]
@@ -88,6 +90,13 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
     (out / "runs" / "oracle-s1" / "model.zip").unlink()
     for stale in (out / "runs" / "oracle-s1" / "checkpoints").glob("ppo_1024*"):
         stale.unlink()
+    # The results as they stand, nothing trained: the failed run is left out and left as it is.
+    so_far = experiment("--out", str(out), "--results-only", runs_dir=tmp_path)
+    assert so_far.returncode == 0 and "3 of 4 runs finished" in so_far.stdout, so_far.stderr[-3000:]
+    assert json.loads((out / "results.json").read_text())["methods"]["oracle"]["seeds"] == [0]
+    assert status(out, "oracle-s1")["status"] == "FAILED" and not (out / "runs" / "oracle-s1" / "model.zip").exists()
+    named = experiment("--out", str(out), "--results-only", "--seeds", "0", runs_dir=tmp_path)
+    assert named.returncode == 2 and "names a grid" in named.stderr
     resumed = experiment("--out", str(out), *GRID, *SMALL, runs_dir=tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "3 of 4 runs already succeeded; running the other 1" in resumed.stdout
@@ -105,6 +114,9 @@ def test_experiment_refuses_another_grid_in_the_same_folder(tmp_path: Path) -> N
     assert other.returncode == 2 and "holds another experiment" in other.stderr
     bad = experiment("--out", str(tmp_path / "bad"), "--methods", "gpt", "--steps", "512", runs_dir=tmp_path)
     assert bad.returncode == 2 and "gpt" in bad.stderr and "Traceback" not in bad.stderr
+    nothing = experiment("--out", str(tmp_path / "none"), "--results-only", runs_dir=tmp_path)
+    assert nothing.returncode == 2 and "holds no experiment.json" in nothing.stderr
+    assert not (tmp_path / "none").exists()
 
 
 def test_experiment_runs_on_franka_kitchen(tmp_path: Path) -> None:

@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--steps", type=int, help="Steps per run (default: the paper's for the env).")
     experiment.add_argument("--preset", choices=sorted(PRESETS), help="Named run defaults (e.g. paper-table2).")
     experiment.add_argument("--encoder-url", help="Encoder base URL (default: start one when a method needs it).")
+    experiment.add_argument(
+        "--results-only",
+        action="store_true",
+        help="Write results.{json,md} and figure3.png of the runs finished so far, and train nothing (e.g. while "
+        "the grid still trains).",
+    )
     _add_set_option(experiment, "Override a run-config field of every run (JSON values).")
 
     vectors = commands.add_parser(

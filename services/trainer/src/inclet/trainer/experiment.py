@@ -10,6 +10,7 @@ import json
 import math
 import os
 from collections.abc import Callable
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -190,11 +191,15 @@ class Experiment:
         runs = []
         for method, seed in self.spec.grid():
             records = self.evaluations(method, seed)
+            state = self.store.get(run_id(method, seed))
             runs.append(
                 {
                     "method": method,
                     "seed": seed,
-                    "status": self.status(method, seed),
+                    "status": state.status if state else None,
+                    # The run's last spell of training (a resumed run's earlier ones are not counted).
+                    "started_at": state.started_at if state else None,
+                    "finished_at": state.finished_at if state else None,
                     "evaluations": [
                         {"steps": r["steps"], **{s: {k: v for k, v in r[s].items() if k != "per_task"} for s in SPLITS}}
                         for r in records
@@ -279,8 +284,29 @@ def results_markdown(results: dict[str, Any]) -> str:
                 f"{p['steps']:,}: {p['train']['mean']:.2f}/{p['test']['mean']:.2f}" for p in entry["curve"]
             )
             lines.append(f"- {method} (train/test): {points}")
-    lines.append("")
+    lines += ["", *wall_time_lines(results["runs"]), ""]
     return "\n".join(lines)
+
+
+def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:
+    """When the finished runs trained, and how long each took (its last spell: a resumed run's earlier ones are not
+    counted)."""
+    timed = [r for r in runs if r["status"] == "SUCCEEDED" and r.get("started_at") and r.get("finished_at")]
+    if not timed:
+        return []
+    spans = {run_id(r["method"], r["seed"]): (_time(r["started_at"]), _time(r["finished_at"])) for r in timed}
+    first, last = min(s for s, _ in spans.values()), max(f for _, f in spans.values())
+    each = ", ".join(f"{name} {(f - s).total_seconds() / 60:.1f}" for name, (s, f) in spans.items())
+    return [
+        "## Wall time",
+        "",
+        f"{len(timed)} finished runs trained from {first:%Y-%m-%d %H:%M} to {last:%Y-%m-%d %H:%M} UTC "
+        f"({(last - first).total_seconds() / 3600:.2f} h, pauses included). Minutes per run: {each}.",
+    ]
+
+
+def _time(iso: str) -> datetime:
+    return datetime.fromisoformat(iso)
 
 
 def plot_figure3(results: dict[str, Any], path: Path) -> dict[str, list[str]]:

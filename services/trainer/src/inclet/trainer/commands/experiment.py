@@ -15,6 +15,8 @@ from inclet.trainer.settings import TrainerSettings
 
 def experiment_command(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """`inclet-trainer experiment`: the grid, resumable by its folder, then results.{json,md} and figure3.png."""
+    if args.results_only:
+        return _write_results_only(args, overrides)
     check_reachable(cluster_address(settings))  # before minutes of encoding
     try:
         experiment = _open(args, overrides)
@@ -42,6 +44,27 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     paths = experiment.write_results()
     print(f"results: {paths['markdown'].resolve()}\nfigure: {paths['figure'].resolve()}")
     return 1 if failed else 0
+
+
+def _write_results_only(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
+    """The results of an experiment folder as it stands: read, never trained or changed but for its results."""
+    given = (args.env, args.methods, args.seeds, args.steps)
+    if overrides or args.preset or any(v is not None for v in given):
+        problem = "this command names a grid"
+    elif not (args.out / "experiment.json").exists():
+        problem = f"{args.out} holds no experiment.json"
+    elif not any(p.is_dir() for p in (args.out / "runs").glob("*")):
+        problem = f"{args.out} holds no run folders, so its results stay as they are"
+    else:
+        problem = None
+    if problem:
+        print(f"experiment: --results-only reads an experiment folder's runs; {problem}", file=sys.stderr)
+        return 2
+    experiment = Experiment(args.out)
+    paths = experiment.write_results()
+    done = sum(experiment.status(m, s) == "SUCCEEDED" for m, s in experiment.spec.grid())
+    print(f"{done} of {len(experiment.spec.grid())} runs finished\nresults: {paths['markdown'].resolve()}")
+    return 0
 
 
 def _open(args: argparse.Namespace, overrides: dict[str, Any]) -> Experiment:
