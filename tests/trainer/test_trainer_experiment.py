@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from inclet.envs.instructions import instruction_texts
+from inclet.envs.instructions import instruction_texts, instructions
 from inclet.trainer.experiment import Experiment, plot_figure3
 from inclet.trainer.run_folder import RunPaths
 
@@ -128,4 +128,20 @@ def test_experiment_runs_on_franka_kitchen(tmp_path: Path) -> None:
     assert results["experiment"]["env"] == "franka_kitchen"
     config = json.loads((out / "runs" / "oracle-s0" / "config.json").read_text())
     assert config["env"] == "franka_kitchen" and status(out, "oracle-s0")["status"] == "SUCCEEDED"
+    assert [p["steps"] for p in results["methods"]["oracle"]["curve"]] == [0, 512]
+
+
+def test_experiment_runs_on_babyai_and_evaluates_the_held_out_pairs(tmp_path: Path) -> None:
+    out = tmp_path / "babyai"
+    done = experiment("--out", str(out), "--env", "babyai_gotolocal", "--methods", "oracle,onehot", "--seeds", "0",
+                      "--steps", "512", *SMALL, "--set", "eval_episodes=6", runs_dir=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    held_out = {s.task_id for s in instructions("babyai_gotolocal", "test")}
+    for run in ("oracle-s0", "onehot-s0"):
+        assert status(out, run)["status"] == "SUCCEEDED"
+        last = json.loads((out / "runs" / run / "evaluations.json").read_text())[-1]
+        # six test episodes, one per held-out pair; the train episodes only on pairs training sees
+        assert set(last["test"]["per_task"]) == held_out
+        assert set(last["train"]["per_task"]) and not set(last["train"]["per_task"]) & held_out
+    results = json.loads((out / "results.json").read_text())
     assert [p["steps"] for p in results["methods"]["oracle"]["curve"]] == [0, 512]

@@ -11,6 +11,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import inclet.envs  # noqa: F401
 from inclet.envs.instructions import instruction_texts, instructions, tasks
+from inclet.envs.instructions import task as ins_task
 from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.cli import _overrides, build_parser
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
@@ -120,6 +121,18 @@ def test_onehot_indexes_every_distinct_instruction_and_oracle_the_task(env: str)
     assert len(seen) == len(texts)
     for sentence in instructions(env, "all"):
         assert oracle.vector(sentence.text, sentence.task_index).argmax() == sentence.task_index
+
+
+def test_where_whole_tasks_are_held_out_the_oracle_codes_the_parts_of_the_goal() -> None:
+    oracle = OracleVectors("babyai_gotolocal")
+    assert oracle.dim == 6 + 3  # colours, then object types
+    red_key = oracle.vector("go to the red key", ins_task("babyai_gotolocal", "red_key").index)  # a held-out pair
+    red_ball = oracle.vector("go to the red ball", ins_task("babyai_gotolocal", "red_ball").index)
+    blue_key = oracle.vector("go to the blue key", ins_task("babyai_gotolocal", "blue_key").index)
+    assert red_key.sum() == 2 and red_key[0] == 1 and red_key[6 + 2] == 1  # red, key
+    np.testing.assert_array_equal(red_key, red_ball[:6].tolist() + blue_key[6:].tolist())  # parts training saw
+    codes = {tuple(oracle.vector("", t.index)) for t in tasks("babyai_gotolocal")}
+    assert len(codes) == 18  # still one code per task
 
 
 def test_a_train_only_onehot_codes_an_unseen_instruction_as_zeros() -> None:

@@ -17,7 +17,8 @@ import numpy as np
 
 CLEVR_ROBOT = "clevr_robot"
 FRANKA_KITCHEN = "franka_kitchen"
-ENVS = (CLEVR_ROBOT, FRANKA_KITCHEN)
+BABYAI_GOTOLOCAL = "babyai_gotolocal"
+ENVS = (CLEVR_ROBOT, FRANKA_KITCHEN, BABYAI_GOTOLOCAL)
 SPLITS = ("train", "test", "all")
 
 Split = Literal["train", "test", "all"]
@@ -27,8 +28,8 @@ Split = Literal["train", "test", "all"]
 class Task:
     """One goal of an environment.
 
-    ``goal`` is ``(first colour, relation phrase, second colour)`` for CLEVR-Robot and
-    ``(gymnasium-robotics task name,)`` for FrankaKitchen.
+    ``goal`` is ``(first colour, relation phrase, second colour)`` for CLEVR-Robot,
+    ``(gymnasium-robotics task name,)`` for FrankaKitchen and ``(colour, object type)`` for BabyAI GoToLocal.
     """
 
     env: str
@@ -65,6 +66,18 @@ def _catalogue(env: str) -> tuple[tuple[Task, ...], tuple[Instruction, ...]]:
             for t in data["templates"]:
                 text = t["template"].format(first=g["first"], relation=g["relation"], second=g["second"])
                 sentences.append(Instruction(text, g["id"], i, t["split"]))
+    elif env == BABYAI_GOTOLOCAL:
+        # A held-out pair is a task of its own with test missions only: its colour and object are trained apart.
+        held_out = {tuple(pair) for pair in data["test_pairs"]}
+        for colour in data["colours"]:
+            for kind in data["objects"]:
+                task = Task(env, len(tasks), f"{colour}_{kind}", (colour, kind))
+                tasks.append(task)
+                split = "test" if (colour, kind) in held_out else "train"
+                for mission in data["missions"]:
+                    sentences.append(
+                        Instruction(mission.format(colour=colour, object=kind), task.id, task.index, split)
+                    )
     else:
         for i, t in enumerate(data["tasks"]):
             tasks.append(Task(env, i, t["id"], (t["element"],)))
@@ -116,7 +129,10 @@ def novel_phrasings(env: str) -> tuple[Instruction, ...]:
     if env not in ENVS:
         raise ValueError(f"unknown env {env!r}; expected one of {ENVS}")
     text = resources.files("inclet.envs").joinpath("data", "novel_phrasings.json").read_text(encoding="utf-8")
-    data = json.loads(text)[env]
+    phrasings = json.loads(text)
+    if env not in phrasings:
+        raise ValueError(f"{env} has no novel phrasings; those of {sorted(phrasings)} do")
+    data = phrasings[env]
     out: list[Instruction] = []
     for t in tasks(env):
         if env == CLEVR_ROBOT:

@@ -39,16 +39,29 @@ class VectorProvider(Protocol):
 
 
 class OracleVectors:
-    """One-hot of the ground-truth goal (the task index): the upper bound, no language involved."""
+    """The ground-truth goal, no language involved: the upper bound. A one-hot of the task; where the test split
+    holds out whole tasks (BabyAI's colour x object pairs), a one-hot of each part of the goal instead, so that a
+    held-out task is coded by parts training saw."""
 
     def __init__(self, env: str) -> None:
-        self.dim = len(tasks(env))
+        env_tasks = tasks(env)
+        trained = {s.task_id for s in instructions(env, "train")}
+        if all(t.id in trained for t in env_tasks):
+            self._codes = np.eye(len(env_tasks), dtype=np.float32)
+        else:
+            values = [list(dict.fromkeys(t.goal[i] for t in env_tasks)) for i in range(len(env_tasks[0].goal))]
+            offsets = np.cumsum([0] + [len(v) for v in values])
+            self._codes = np.zeros((len(env_tasks), offsets[-1]), dtype=np.float32)
+            for t in env_tasks:
+                for i, part in enumerate(t.goal):
+                    self._codes[t.index, offsets[i] + values[i].index(part)] = 1.0
+        self.dim = self._codes.shape[1]
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
-        return np.eye(self.dim, dtype=np.float32)[task_index]
+        return self._codes[task_index].copy()
 
 
 class OneHotVectors:

@@ -12,14 +12,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from inclet.envs import CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID, instructions
+from inclet.envs import BABYAI_GOTOLOCAL_ID, CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID, instructions
 from inclet.shared.methods import EMBEDDING_METHODS, METHOD_NAMES
 from inclet.shared.methods import LOCAL_METHODS as LOCAL_METHODS  # re-exported: the trainer's modules import it here
 from inclet.shared.schemas import EncodeRequest, default_n
 
 # An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
 EnvName = Annotated[
-    Literal["clevr_robot", "franka_kitchen"],
+    Literal["clevr_robot", "franka_kitchen", "babyai_gotolocal"],
     BeforeValidator(lambda v: ENV_OF_ID.get(v, v) if isinstance(v, str) else v),
 ]
 # Every method, from the one registry (`inclet.shared.methods`), which also says which are LOCAL_METHODS (computed
@@ -29,7 +29,7 @@ METHODS: tuple[str, ...] = METHOD_NAMES
 # The InCLET configuration this project recommends (chosen in bench/representation_levers.md): the main job's
 # method and part of every default grid.
 CHOSEN_METHOD: MethodName = "inclet-grounded-norp"
-GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID}
+GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID, "babyai_gotolocal": BABYAI_GOTOLOCAL_ID}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
 
@@ -122,7 +122,9 @@ class RunConfig(BaseModel):
 
     preset: PresetName = Field("default", description="Named defaults under the explicit fields (`PRESETS`).")
 
-    env: EnvName = Field(description="`clevr_robot` or `franka_kitchen` (Gymnasium ids are accepted too).")
+    env: EnvName = Field(
+        description="`clevr_robot`, `franka_kitchen` or `babyai_gotolocal` (Gymnasium ids are accepted too)."
+    )
     method: MethodName = Field("inclet", description="Task representation: an encoder method, `onehot` or `oracle`.")
     total_steps: int = Field(description="Environment steps to train for (rounded up to whole rollouts).", gt=0)
     seed: int = Field(0, ge=0, description="Seed of PPO, the envs and the evaluation episodes.")

@@ -6,7 +6,7 @@ from typing import Any
 
 from stable_baselines3 import PPO
 
-from inclet.envs.instructions import Split, select_tasks
+from inclet.envs.instructions import Split, instructions, select_tasks
 from inclet.trainer.conditioning import VectorProvider, split_texts
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import make_vec_env
@@ -25,7 +25,11 @@ class Evaluator:
         self.provider = provider
         self.paths = paths
         self.listener = listener
-        self.task_ids = [t.id for t in select_tasks(config.env, config.tasks)]
+        # Per split, the run's tasks that have instructions in it (a held-out task has test ones only).
+        self.task_ids = {
+            split: [t.id for t in select_tasks(config.env, config.tasks) if instructions(config.env, split, t.id)]
+            for split in ("train", "test")
+        }
         self.records: list[dict[str, Any]] = read_json(paths.evaluations, [])
 
     def truncate(self, steps: int) -> None:
@@ -74,7 +78,7 @@ class Evaluator:
             model,
             lambda s, n: make_vec_env(self.config, self.provider, s, n, autoreset=False),
             split,
-            self.task_ids,
+            self.task_ids[split],
             self.config.eval_episodes,
             seed=EVAL_SEED_OFFSET + self.config.seed,
             deterministic=self.config.eval_deterministic,

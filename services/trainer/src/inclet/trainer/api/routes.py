@@ -22,7 +22,9 @@ class RunRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    env: EnvName = Field(description="`clevr_robot` or `franka_kitchen` (Gymnasium ids are accepted too).")
+    env: EnvName = Field(
+        description="`clevr_robot`, `franka_kitchen` or `babyai_gotolocal` (Gymnasium ids are accepted too)."
+    )
     method: MethodName = Field("inclet", description="Task representation (an encoder method, `onehot`, `oracle`).")
     budget: int = Field(gt=0, description="Environment steps per run.")
     seeds: list[int] = Field([0], min_length=1, max_length=32, description="One run per seed.")
