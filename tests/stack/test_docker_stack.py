@@ -131,6 +131,9 @@ def stack() -> Iterator[Stack]:
                 out.write(json.dumps(FACTS, indent=2) + "\n")
 
 
+# The first test pays for the stack's setup (Debian bases, two image builds, start): 450-600 s here, above the
+# suite's 600 s per test on a busy host.
+@pytest.mark.timeout(1500)
 def test_images_run_as_their_users_and_turn_healthy(stack: Stack) -> None:
     compose = stack.compose
     users = {service: compose.exec(service, "id", "-un").strip() for service in SERVICES}
