@@ -10,10 +10,14 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
+def one_nn_labels(train: np.ndarray, train_y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The task of each `x`'s most cosine-similar train vector."""
+    return train_y[np.argmax(_unit(x) @ _unit(train).T, axis=1)]
+
+
 def one_nn_accuracy(train: np.ndarray, train_y: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
     """Share of `x` whose most cosine-similar train vector has the same task."""
-    nearest = np.argmax(_unit(x) @ _unit(train).T, axis=1)
-    return float(np.mean(train_y[nearest] == y))
+    return float(np.mean(one_nn_labels(train, train_y, x) == y))
 
 
 def loo_accuracy(x: np.ndarray, y: np.ndarray) -> float:

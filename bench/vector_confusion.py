@@ -1,0 +1,56 @@
+"""Which tasks a method's vectors confuse: 1-NN (cosine, train-standardised) of each test instruction among the
+train ones, from an experiment's vector table, as a confusion table by goal.
+
+    .venv/bin/python bench/vector_confusion.py bench/results/clevr_fig3_1m/vectors/inclet-grounded-norp.json
+
+For CLEVR-Robot each wrong neighbour is also named by what it gets wrong: a colour, or nothing but the order and
+relation of the same two colours.
+"""
+
+import argparse
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from inclet.envs import instructions as ins
+from inclet.trainer.run_folder import read_json
+from inclet.trainer.standardization import Standardization
+from inclet.trainer.vector_quality.scores import one_nn_labels
+
+
+def clevr_mistake(truth: ins.Task, guess: ins.Task) -> str:
+    """What a wrong neighbour gets wrong. CLEVR-Robot's 8 goals never share an ordered colour pair, so a wrong goal
+    with the same two colours differs in their order and relation."""
+    (a, _, b), (c, _, d) = truth.goal, guess.goal
+    return "the same two colours" if {a, b} == {c, d} else "a colour"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("table", type=Path, help="A vector table {instruction: vector} (an experiment's vectors/).")
+    parser.add_argument("--env", default="clevr_robot")
+    args = parser.parse_args()
+    table = read_json(args.table)
+    sets = {split: ins.instructions(args.env, split) for split in ("train", "test")}
+    vectors = {s: np.array([table[i.text] for i in sets[s]], dtype=np.float64) for s in sets}
+    labels = {s: np.array([i.task_index for i in sets[s]]) for s in sets}
+    scale = Standardization.fit(vectors["train"])
+    guessed = one_nn_labels(scale(vectors["train"]), labels["train"], scale(vectors["test"]))
+    tasks = ins.tasks(args.env)
+    print(f"{args.table}: test 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions\n")
+    print("| test goal | right | nearest train goals when wrong |")
+    print("|---|---|---|")
+    kinds: Counter[str] = Counter()
+    for task in tasks:
+        mine = guessed[labels["test"] == task.index]
+        wrong = Counter(tasks[g].id for g in mine if g != task.index)
+        for g in mine[mine != task.index]:
+            kinds[clevr_mistake(task, tasks[g]) if args.env == ins.CLEVR_ROBOT else "other task"] += 1
+        print(f"| {task.id} | {np.sum(mine == task.index)}/{len(mine)} | "
+              + (", ".join(f"{t} x{n}" for t, n in wrong.most_common()) or "-") + " |")  # fmt: skip
+    print("\nwrong neighbours by what differs: " + (", ".join(f"{k} {n}" for k, n in kinds.most_common()) or "none"))
+
+
+if __name__ == "__main__":
+    main()
