@@ -81,3 +81,14 @@ def test_restart_marks_interrupted_runs_failed_and_submits_pending_ones_again(tm
         assert runs.stop(pending.id).status in ("STOPPED", "RUNNING")
     finally:
         runs.close()
+
+
+def test_a_run_store_can_move_and_its_status_files_name_no_path(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "here")
+    state = store.create(RunConfig(env="clevr_robot", method="oracle", total_steps=512), run_id="oracle-s0")
+    assert state.run_dir == str((tmp_path / "here" / "oracle-s0").resolve())
+    assert "run_dir" not in json.loads((tmp_path / "here" / "oracle-s0" / "status.json").read_text())
+    (tmp_path / "here").rename(tmp_path / "there")  # e.g. an experiment folder committed and checked out elsewhere
+    moved = RunStore(tmp_path / "there").get("oracle-s0")
+    assert moved is not None and moved.status == "PENDING"
+    assert moved.run_dir == str((tmp_path / "there" / "oracle-s0").resolve())

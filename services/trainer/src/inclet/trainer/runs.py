@@ -57,7 +57,7 @@ class RunState(BaseModel):
     created_at: str
     started_at: str | None = None
     finished_at: str | None = None
-    run_dir: str
+    run_dir: str = Field(description="The run folder, where this trainer finds it (not stored: folders can move).")
 
 
 def now() -> str:
@@ -140,7 +140,7 @@ class RunStore:
         return state
 
     def save(self, state: RunState) -> None:
-        write_json(RunPaths(self.dir(state.id)).status, state.model_dump(mode="json"))
+        write_json(RunPaths(self.dir(state.id)).status, state.model_dump(mode="json", exclude={"run_dir"}))
 
     def keep(self, state: RunState) -> None:
         """Remember a state `status.json` could not take: `get` tells it until that file changes."""
@@ -156,7 +156,7 @@ class RunStore:
                 return state
             self._unsaved.pop(run_id, None)  # written since: the file is newer
         data = read_json(path)
-        return RunState.model_validate(data) if data else None
+        return RunState.model_validate({**data, "run_dir": str(self.dir(run_id).resolve())}) if data else None
 
     def config(self, run_id: str) -> RunConfig:
         return RunConfig.model_validate(read_json(RunPaths(self.dir(run_id)).config))

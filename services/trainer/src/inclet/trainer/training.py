@@ -93,7 +93,7 @@ def train(
         listener.progress(steps, config.total_steps, callback.steps_per_s() if remaining > 0 else 0.0)
         if isinstance(provider, EncoderVectors):
             listener.vectors(provider.table)
-        log.info("finished: %d steps, model saved to %s", steps, paths.model)
+        log.info("finished: %d steps, model saved to %s in the run folder", steps, paths.model.name)
         return "SUCCEEDED"
     finally:
         if model is not None and getattr(model, "_logger", None) is not None:
