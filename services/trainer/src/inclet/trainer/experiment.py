@@ -294,7 +294,13 @@ def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:
     timed = [r for r in runs if r["status"] == "SUCCEEDED" and r.get("started_at") and r.get("finished_at")]
     if not timed:
         return []
-    spans = {run_id(r["method"], r["seed"]): (_time(r["started_at"]), _time(r["finished_at"])) for r in timed}
+    spans = {
+        run_id(r["method"], r["seed"]): (
+            datetime.fromisoformat(r["started_at"]),
+            datetime.fromisoformat(r["finished_at"]),
+        )
+        for r in timed
+    }
     first, last = min(s for s, _ in spans.values()), max(f for _, f in spans.values())
     each = ", ".join(f"{name} {(f - s).total_seconds() / 60:.1f}" for name, (s, f) in spans.items())
     return [
@@ -303,10 +309,6 @@ def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:
         f"{len(timed)} finished runs trained from {first:%Y-%m-%d %H:%M} to {last:%Y-%m-%d %H:%M} UTC "
         f"({(last - first).total_seconds() / 3600:.2f} h, pauses included). Minutes per run: {each}.",
     ]
-
-
-def _time(iso: str) -> datetime:
-    return datetime.fromisoformat(iso)
 
 
 def plot_figure3(results: dict[str, Any], path: Path) -> dict[str, list[str]]:
