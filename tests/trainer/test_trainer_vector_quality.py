@@ -62,6 +62,7 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
 
 
 @pytest.mark.parametrize(("args", "message"), [(["--methods", "gpt"], "method"), (["--envs", "atari"], "atari"),
+                                               (["--envs", "babyai_gotolocal"], "babyai_gotolocal has no novel"),
                                                (["--set", "n=0"], "n")])  # fmt: skip
 def test_evaluate_vectors_rejects_bad_options(tmp_path: Path, args: list[str], message: str) -> None:
     command = [str(BIN / "inclet-trainer"), "evaluate-vectors", "--out", str(tmp_path / "q"),

@@ -11,6 +11,7 @@ from inclet.shared.client import EncoderError
 from inclet.shared.schemas import EncodeRequest
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.vector_quality.evaluate import DEFAULT_METHODS, evaluate
+from inclet.trainer.vector_quality.sets import instruction_sets
 
 
 def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace, options: dict[str, Any]) -> int:
@@ -22,6 +23,8 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
         bad_envs = [e for e in args.envs if e not in ENVS]
         if bad_envs:
             raise ValueError(f"unknown envs {bad_envs}; expected some of {list(ENVS)}")
+        for env in args.envs:
+            instruction_sets(env)  # refused before any encoding: an env without novel phrasings has no such set
     except (ValidationError, ValueError, TypeError) as exc:
         print(f"evaluate-vectors: {exc}", file=sys.stderr)
         return 2
