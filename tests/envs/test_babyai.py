@@ -1,17 +1,21 @@
-"""BabyAI GoToLocal: the level's own missions, drawn per split, held-out colour x object pairs, real minigrid."""
+"""BabyAI GoToLocal, the built-in declaration of minigrid's level: its own missions, drawn per split, held-out
+colour x object pairs, real minigrid."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from minigrid.utils.baby_ai_bot import BabyAIBot
 
-import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
-from inclet.envs import BABYAI_GOTOLOCAL_ID
 from inclet.envs import instructions as ins
-from inclet.envs.babyai import STATE_DIM
-from inclet.envs.vector import make_vec
+from inclet.envs.declaration import builtin
+from inclet.envs.declared import DeclaredEnv
+from inclet.envs.vector import ThreadedVecEnv
 
 ENV = ins.BABYAI_GOTOLOCAL
+STATE_DIM = 7 * 7 * 3 + 4  # the egocentric view, and the direction as a one-hot
+
+
+def make(split: str, tasks: list[str] | None = None) -> DeclaredEnv:
+    return DeclaredEnv(builtin(ENV), split, tasks)
 
 
 def test_the_test_split_holds_out_pairs_whose_colour_and_object_training_sees() -> None:
@@ -32,7 +36,7 @@ def test_the_test_split_holds_out_pairs_whose_colour_and_object_training_sees() 
 
 @pytest.mark.parametrize("split", ["train", "test"])
 def test_episodes_start_with_missions_of_their_split_and_repeat_for_a_seed(split: str) -> None:
-    env = gym.make(BABYAI_GOTOLOCAL_ID, split=split)
+    env = make(split)
     texts = {s.text for s in ins.instructions(ENV, split)}
     seen = set()
     for seed in range(60):
@@ -50,10 +54,10 @@ def test_episodes_start_with_missions_of_their_split_and_repeat_for_a_seed(split
 
 
 def test_the_level_reports_success_when_its_own_bot_reaches_the_target() -> None:
-    env = gym.make(BABYAI_GOTOLOCAL_ID, split="test")
+    env = make("test")
     for seed in range(3):
         _, info = env.reset(seed=seed)
-        bot = BabyAIBot(env.unwrapped.level.unwrapped)
+        bot = BabyAIBot(env.env.unwrapped)
         for _ in range(64):
             _, reward, terminated, truncated, info = env.step(bot.replan())
             if terminated or truncated:
@@ -68,21 +72,21 @@ def test_the_level_reports_success_when_its_own_bot_reaches_the_target() -> None
 
 
 def test_options_fix_the_instruction_or_the_task_and_refuse_others() -> None:
-    env = gym.make(BABYAI_GOTOLOCAL_ID, split="train")
+    env = make("train")
     _, info = env.reset(seed=0, options={"instruction": "go to a red key"})  # a held-out pair's, asked for
     assert info["instruction"] == "go to a red key" and info["split"] == "test"
     _, info = env.reset(seed=0, options={"task_id": "green_ball"})
     assert info["task_id"] == "green_ball" and info["split"] == "train"
     with pytest.raises(ValueError, match="not one of this env's tasks"):
         env.reset(options={"instruction": "go to the red door"})
-    with pytest.raises(ValueError, match="no train mission"):
+    with pytest.raises(ValueError, match="no train phrasing"):
         env.reset(options={"task_id": "red_key"})  # held out: test missions only
-    only = gym.make(BABYAI_GOTOLOCAL_ID, split="train", tasks=["blue_box"])
+    only = make("train", ["blue_box"])
     assert {only.reset(seed=s)[1]["task_id"] for s in range(5)} == {"blue_box"}
 
 
 def test_a_threaded_vec_env_steps_it_with_auto_resets() -> None:
-    env = make_vec(BABYAI_GOTOLOCAL_ID, 4, threads=2, split="train", tasks=None)
+    env = ThreadedVecEnv([lambda: make("train")] * 4, threads=2)
     obs = env.reset()
     assert obs.shape == (4, STATE_DIM)
     episodes = 0

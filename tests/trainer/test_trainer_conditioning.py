@@ -27,9 +27,9 @@ class CountingClient(EncoderClient):
         super().__init__(*args, **kwargs)
         self.calls: list[int] = []
 
-    def encode(self, instructions, **options):  # type: ignore[no-untyped-def]
+    def encode_results(self, instructions, **options):  # type: ignore[no-untyped-def]
         self.calls.append(len(instructions))
-        return super().encode(instructions, **options)
+        return super().encode_results(instructions, **options)
 
 
 def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_encoder_url: str) -> None:
@@ -54,6 +54,10 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
     provider.vector(test_text, 0)  # outside the table: fetched once, then served from it
     provider.vector(test_text, 0)
     assert client.calls == [72, 1]
+    traffic = provider.traffic  # what the run's status reports
+    assert traffic["requests"] == 2 and traffic["instructions"] == traffic["distinct"] == 73
+    assert traffic["computed"] + traffic["encoder_cache_hits"] == 73 and traffic["lookups"] == 20 + 20 + 3 + 2
+    assert traffic["seconds"] >= traffic["slowest_s"] > 0
 
 
 def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) -> None:

@@ -11,7 +11,14 @@ from collections.abc import Sequence
 import httpx
 import numpy as np
 
-from inclet.shared.schemas import MAX_BATCH, EncodeRequest, EncodeResponse, InfoResponse, ReadyResponse
+from inclet.shared.schemas import (
+    MAX_BATCH,
+    EncodeRequest,
+    EncodeResponse,
+    EncodeResult,
+    InfoResponse,
+    ReadyResponse,
+)
 
 
 class EncoderError(RuntimeError):
@@ -79,13 +86,17 @@ class EncoderClient:
         body = request.model_dump(exclude_none=True)
         return EncodeResponse.model_validate(self._request("POST", "/encode", json=body))
 
+    def encode_results(self, instructions: Sequence[str], **options: object) -> list[EncodeResult]:
+        """Results (vector, whether the cache served it, ...) for any number of instructions, in order, in as few
+        calls as the batch limit allows."""
+        results: list[EncodeResult] = []
+        for start in range(0, len(instructions), MAX_BATCH):
+            results.extend(self.encode_batch(instructions[start : start + MAX_BATCH], **options).results)
+        return results
+
     def encode(self, instructions: Sequence[str], **options: object) -> list[np.ndarray]:
         """Vectors for any number of instructions, in order, in as few calls as the batch limit allows."""
-        vectors: list[np.ndarray] = []
-        for start in range(0, len(instructions), MAX_BATCH):
-            response = self.encode_batch(instructions[start : start + MAX_BATCH], **options)
-            vectors.extend(np.asarray(r.vector, dtype=np.float32) for r in response.results)
-        return vectors
+        return [np.asarray(r.vector, dtype=np.float32) for r in self.encode_results(instructions, **options)]
 
     def _request(self, method: str, path: str, **kwargs: object) -> dict:
         give_up_at = time.monotonic() + self.deadline_s

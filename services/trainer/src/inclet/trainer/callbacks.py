@@ -6,6 +6,7 @@ Evaluations and checkpoints happen at rollout boundaries, where the policy has b
 import logging
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -44,6 +45,7 @@ class RunCallback(BaseCallback):
         self.trained_steps = trained_steps
         self.stopped = False
         self._last_report = 0.0
+        self._last_traffic: dict[str, Any] | None = None
 
     def _on_training_start(self) -> None:
         self._start_steps = self.num_timesteps
@@ -69,6 +71,10 @@ class RunCallback(BaseCallback):
             self.evaluator(self.model, self.trained_steps)
         if self.trained_steps:
             self._log_rollout()
+        traffic = self.evaluator.provider.traffic
+        if traffic is not None and traffic != self._last_traffic:  # an instruction met live was fetched
+            self._last_traffic = traffic
+            self.listener.traffic(traffic)
 
     def _log_rollout(self) -> None:
         success = self.model.ep_success_buffer

@@ -41,6 +41,16 @@ def _csv(kind: type) -> Any:
     return parse
 
 
+def _env(text: str) -> str | dict[str, Any]:
+    """A built-in env's name, or the declaration in a JSON file (a path ending in .json)."""
+    if not text.endswith(".json"):
+        return text
+    try:
+        return json.loads(Path(text).read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise argparse.ArgumentTypeError(f"cannot read the env declaration {text}: {exc}") from None
+
+
 def _overrides(pairs: list[tuple[list[str], Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for keys, value in pairs:
@@ -73,7 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, help="Port (default: INCLET_TRAINER_PORT or 8100).")
 
     train = commands.add_parser("train", help="Train one run in this process, with a progress bar.")
-    train.add_argument("--env", default="clevr_robot", help="clevr_robot, franka_kitchen or babyai_gotolocal.")
+    train.add_argument(
+        "--env",
+        type=_env,
+        default="clevr_robot",
+        help="clevr_robot, franka_kitchen, babyai_gotolocal, or an env declaration file (ENV.json).",
+    )
     train.add_argument("--method", default="inclet", help="inclet, inclet-last, inclet-norp, llm, llm-rp, ...")
     train.add_argument("--steps", type=int, help="Step budget (default: the paper's for the env).")
     train.add_argument("--resume", metavar="RUN_DIR", type=Path, help="Continue the run in RUN_DIR.")
@@ -84,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
         "experiment", help="A grid of methods x seeds on one env; results.md and figure3.png (resumable)."
     )
     experiment.add_argument("--out", type=Path, required=True, help="Experiment folder (resumes when it exists).")
-    experiment.add_argument("--env", help="clevr_robot (default), franka_kitchen or babyai_gotolocal.")
+    experiment.add_argument(
+        "--env", type=_env, help="clevr_robot (default), franka_kitchen, babyai_gotolocal, or an env declaration file."
+    )
     experiment.add_argument(
         "--methods", type=_csv(str), help="Comma-separated (default: the paper's Figure 3 and the grounded InCLET)."
     )

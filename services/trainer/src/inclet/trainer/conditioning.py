@@ -19,7 +19,8 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from inclet.envs.instructions import Split, instruction_texts, instructions, select_tasks, tasks
+from inclet.envs.declaration import EnvDeclaration, resolve
+from inclet.envs.instructions import Split
 from inclet.shared.client import EncoderClient
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
@@ -29,9 +30,11 @@ log = logging.getLogger("inclet.trainer")
 
 
 class VectorProvider(Protocol):
-    """Maps an episode's instruction to its task vector."""
+    """Maps an episode's instruction to its task vector; `traffic` counts an encoder's requests (None for the
+    vectors computed here)."""
 
     dim: int
+    traffic: dict[str, Any] | None
 
     def prefetch(self, texts: Sequence[str]) -> None: ...
 
@@ -39,14 +42,14 @@ class VectorProvider(Protocol):
 
 
 class OracleVectors:
-    """The ground-truth goal, no language involved: the upper bound. A one-hot of the task; where the test split
-    holds out whole tasks (BabyAI's colour x object pairs), a one-hot of each part of the goal instead, so that a
-    held-out task is coded by parts training saw."""
+    """The ground-truth goal, no language involved: the upper bound. A one-hot of the task; where the tasks name
+    their goals' parts (BabyAI's colour and object), a one-hot of each part instead, so that a task held out of
+    training is coded by parts training saw."""
 
-    def __init__(self, env: str) -> None:
-        env_tasks = tasks(env)
-        trained = {s.task_id for s in instructions(env, "train")}
-        if all(t.id in trained for t in env_tasks):
+    def __init__(self, env: str | EnvDeclaration) -> None:
+        declaration = resolve(env)
+        env_tasks = declaration.task_list()
+        if not declaration.goal_parts:
             self._codes = np.eye(len(env_tasks), dtype=np.float32)
         else:
             values = [list(dict.fromkeys(t.goal[i] for t in env_tasks)) for i in range(len(env_tasks[0].goal))]
@@ -56,6 +59,7 @@ class OracleVectors:
                 for i, part in enumerate(t.goal):
                     self._codes[t.index, offsets[i] + values[i].index(part)] = 1.0
         self.dim = self._codes.shape[1]
+        self.traffic = None
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
@@ -68,11 +72,14 @@ class OneHotVectors:
     """One-hot of the instruction among the env's distinct instruction strings: every train and test string
     (`columns="all"`), or the train strings only, an instruction outside them coded as zeros (`"train"`)."""
 
-    def __init__(self, env: str, columns: Literal["all", "train"] = "all") -> None:
-        texts = instruction_texts(env) if columns == "all" else [s.text for s in instructions(env, "train")]
+    def __init__(self, env: str | EnvDeclaration, columns: Literal["all", "train"] = "all") -> None:
+        declaration = resolve(env)
+        known = declaration.instruction_texts()
+        texts = known if columns == "all" else [s.text for s in declaration.instructions("train")]
         self._index = {text: i for i, text in enumerate(dict.fromkeys(texts))}
-        self._known = set(instruction_texts(env))  # any other text is an error, never a zero vector
+        self._known = set(known)  # any other text is an error, never a zero vector
         self.dim = len(self._index)
+        self.traffic = None
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
@@ -97,6 +104,9 @@ class EncoderVectors:
         self._standardization: Standardization | None = None
         self._client: EncoderClient | None = None
         self._client_pid = 0
+        self._traffic = {"requests": 0, "instructions": 0, "computed": 0, "encoder_cache_hits": 0, "seconds": 0.0}
+        self._slowest_s = 0.0
+        self._lookups = 0
 
     def __getstate__(self) -> dict[str, Any]:
         # The HTTP client (sockets) stays behind; a worker that needs one makes its own.
@@ -114,13 +124,37 @@ class EncoderVectors:
         if not missing:
             return
         start = time.perf_counter()
-        vectors = self._http().encode(missing, **self.options)
-        for text, vector in zip(missing, vectors, strict=True):
+        results = self._http().encode_results(missing, **self.options)
+        for text, result in zip(missing, results, strict=True):
+            vector = np.asarray(result.vector, dtype=np.float32)
             if not np.all(np.isfinite(vector)):
                 raise ValueError(f"encoder returned a non-finite vector for {text!r}")
             self._table[text] = vector
-        self.dim = len(vectors[0])
-        log.info("fetched %d vectors (dim %d) in %.1fs", len(missing), self.dim, time.perf_counter() - start)
+        self.dim = len(results[0].vector)
+        seconds = time.perf_counter() - start
+        hits = sum(r.cached for r in results)
+        self._traffic["requests"] += 1
+        self._traffic["instructions"] += len(missing)
+        self._traffic["encoder_cache_hits"] += hits
+        self._traffic["computed"] += len(missing) - hits
+        self._traffic["seconds"] += seconds
+        self._slowest_s = max(self._slowest_s, seconds)
+        log.info(
+            "fetched %d vectors (dim %d, %d from the encoder's cache) in %.1fs", len(missing), self.dim, hits, seconds
+        )
+
+    @property
+    def traffic(self) -> dict[str, Any]:
+        """What this process asked of the encoder: `requests` (each one batch of instructions it lacked),
+        `instructions` sent, `computed` by the encoder and `encoder_cache_hits`, `seconds` waited, the `slowest_s`
+        request; `lookups` of a vector, `distinct` instructions in hand (loaded from a table or fetched)."""
+        return {
+            **self._traffic,
+            "seconds": round(self._traffic["seconds"], 3),
+            "slowest_s": round(self._slowest_s, 3),
+            "lookups": self._lookups,
+            "distinct": len(self._table),
+        }
 
     def load_table(self, table: dict[str, list[float]], source: str) -> None:
         """Take vectors fetched earlier (`{instruction: vector}`, e.g. an experiment's, shared by its runs)."""
@@ -152,6 +186,7 @@ class EncoderVectors:
         return self._standardization.to_json()
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
+        self._lookups += 1
         if text not in self._table:
             self.prefetch([text])
         vector = self._table[text]
@@ -164,16 +199,17 @@ def build_provider(config: RunConfig, connection: EncoderConnection) -> VectorPr
     """The provider of `config.method`; encoder methods reach the encoder through `connection` (the run's own URL
     and deadline, where it names them, win)."""
     if config.method == "oracle":
-        return OracleVectors(config.env)
+        return OracleVectors(config.declaration)
     if config.method == "onehot":
-        return OneHotVectors(config.env, config.onehot_columns)
+        return OneHotVectors(config.declaration, config.onehot_columns)
     return EncoderVectors(connection.for_run(config), config.encoder_request_options())
 
 
 def split_texts(config: RunConfig, split: Split) -> list[str]:
     """Instructions of the run's tasks in `split`, in catalogue order."""
-    task_ids = {t.id for t in select_tasks(config.env, config.tasks)}
-    return [s.text for s in instructions(config.env, split) if s.task_id in task_ids]
+    declaration = config.declaration
+    task_ids = {t.id for t in declaration.select_tasks(config.tasks)}
+    return [s.text for s in declaration.instructions(split) if s.task_id in task_ids]
 
 
 class InstructionConditioned(gym.Wrapper):

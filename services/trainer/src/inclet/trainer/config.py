@@ -10,18 +10,29 @@ Table 2 values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
 
-from inclet.envs import BABYAI_GOTOLOCAL_ID, CLEVR_ROBOT_ID, ENV_OF_ID, FRANKA_KITCHEN_ID, instructions
+from inclet.envs import ENV_OF_ID
+from inclet.envs.declaration import EnvDeclaration, resolve
 from inclet.shared.methods import EMBEDDING_METHODS, METHOD_NAMES
 from inclet.shared.methods import LOCAL_METHODS as LOCAL_METHODS  # re-exported: the trainer's modules import it here
 from inclet.shared.schemas import EncodeRequest, default_n
 
-# An env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
+# A built-in env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
 EnvName = Annotated[
     Literal["clevr_robot", "franka_kitchen", "babyai_gotolocal"],
     BeforeValidator(lambda v: ENV_OF_ID.get(v, v) if isinstance(v, str) else v),
 ]
+# What a run trains on: a built-in env's name, or any env's declaration (`inclet.envs.declaration`). Told apart by
+# type, so that a bad declaration's errors name its own fields, not the names it is not.
+EnvChoice = Annotated[
+    Annotated[EnvName, Tag("name")] | Annotated[EnvDeclaration, Tag("declaration")],
+    Discriminator(lambda v: "name" if isinstance(v, str) else "declaration"),
+]
+ENV_DESCRIPTION = (
+    "A built-in env (`clevr_robot`, `franka_kitchen`, `babyai_gotolocal`; Gymnasium ids are accepted too), or "
+    "the declaration of any language-conditioned Gymnasium env (README: Your own environment)."
+)
 # Every method, from the one registry (`inclet.shared.methods`), which also says which are LOCAL_METHODS (computed
 # here, no encoder) and EMBEDDING_METHODS (read through a linear layer by default); a Literal for validation.
 MethodName = Literal[METHOD_NAMES]  # type: ignore[valid-type]
@@ -29,14 +40,19 @@ METHODS: tuple[str, ...] = METHOD_NAMES
 # The InCLET configuration this project recommends (chosen in bench/representation_levers.md): the main job's
 # method and part of every default grid.
 CHOSEN_METHOD: MethodName = "inclet-grounded-norp"
-GYM_ID = {"clevr_robot": CLEVR_ROBOT_ID, "franka_kitchen": FRANKA_KITCHEN_ID, "babyai_gotolocal": BABYAI_GOTOLOCAL_ID}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
 
 
-def paper_steps(env: str | None) -> int:
-    """The paper's step budget for `env` (CLEVR-Robot's for an env it did not train on, or none given)."""
-    return PAPER_STEPS.get(env or "clevr_robot", PAPER_STEPS["clevr_robot"])
+def env_label(env: str | dict[str, Any]) -> str:
+    """The name of the env a saved config or grid names: a built-in's name, or its declaration's `name`."""
+    return env if isinstance(env, str) else str(env["name"])
+
+
+def paper_steps(env: Any) -> int:
+    """The paper's step budget for the env named `env` (CLEVR-Robot's for an env it did not train on, a
+    declaration, or none given)."""
+    return PAPER_STEPS.get(env if isinstance(env, str) else "clevr_robot", PAPER_STEPS["clevr_robot"])
 
 
 class PPOConfig(BaseModel):
@@ -122,9 +138,7 @@ class RunConfig(BaseModel):
 
     preset: PresetName = Field("default", description="Named defaults under the explicit fields (`PRESETS`).")
 
-    env: EnvName = Field(
-        description="`clevr_robot`, `franka_kitchen` or `babyai_gotolocal` (Gymnasium ids are accepted too)."
-    )
+    env: EnvChoice = Field(description=ENV_DESCRIPTION)
     method: MethodName = Field("inclet", description="Task representation: an encoder method, `onehot` or `oracle`.")
     total_steps: int = Field(description="Environment steps to train for (rounded up to whole rollouts).", gt=0)
     seed: int = Field(0, ge=0, description="Seed of PPO, the envs and the evaluation episodes.")
@@ -138,6 +152,12 @@ class RunConfig(BaseModel):
         None, ge=1, description="Threads stepping a batched env's physics; unset: one per CPU the run reserved."
     )
     tasks: list[str] | None = Field(None, description="Task ids to train and evaluate on; unset: all.")
+    open_sample_episodes: int = Field(
+        256,
+        ge=1,
+        description="An env declared without tasks (its instructions are open): episodes drawn before training, "
+        "whose instructions are fetched at once and fit the vector scaling; any other is fetched when met.",
+    )
     eval_every: int = Field(100_000, ge=0, description="Steps between evaluations; 0: final evaluation only.")
     eval_episodes: int = Field(40, ge=1, description="Episodes per split and evaluation.")
     eval_deterministic: bool = Field(
@@ -205,16 +225,30 @@ class RunConfig(BaseModel):
             )
         if self.encoder.n is None:  # the encoder's default for the method, written down in config.json
             self.encoder.n = default_n(self.method)
+        declaration = self.declaration
         if self.tasks is not None:
-            known = {t.id for t in instructions.tasks(self.env)}
+            known = {t.id for t in declaration.task_list()}
             unknown = [t for t in self.tasks if t not in known]
             if unknown or not self.tasks:
-                raise ValueError(f"unknown tasks {unknown} for {self.env}; known: {sorted(known)}")
+                raise ValueError(f"unknown tasks {unknown} for {self.env_name}; known: {sorted(known)}")
+        if declaration.open and self.method in ("oracle", "onehot"):
+            raise ValueError(
+                f"{self.method} codes the env's declared tasks and phrasings; {self.env_name} declares none"
+            )
         return self
 
     @property
+    def declaration(self) -> EnvDeclaration:
+        """The env's declaration: the run's own, or the built-in one its name stands for."""
+        return resolve(self.env)
+
+    @property
+    def env_name(self) -> str:
+        return self.declaration.name
+
+    @property
     def gym_id(self) -> str:
-        return GYM_ID[self.env]
+        return self.declaration.gym_id
 
     @property
     def n_steps(self) -> int:

@@ -64,10 +64,11 @@ def evaluate_split(
 ) -> dict[str, Any]:
     """`episodes` episodes on instructions of `split`, side by side in one VecEnv of that many envs
     (`make_envs(split, episodes)`); tasks taken in turn so each gets an equal share; episode `e` is seeded
-    `seed + e`. Each env's first episode counts (a VecEnv that runs its envs once stops stepping them)."""
+    `seed + e`. Each env's first episode counts (a VecEnv that runs its envs once stops stepping them). With no
+    `task_ids` (an env with open instructions) the env draws every episode's task itself, and none is reported."""
     env = make_envs(split, episodes)
     env.seed(seed)
-    env.set_options([{"task_id": task_ids[e % len(task_ids)]} for e in range(episodes)])
+    env.set_options([{"task_id": task_ids[e % len(task_ids)]} if task_ids else {} for e in range(episodes)])
     returns = np.zeros(episodes)
     success = np.zeros(episodes, dtype=bool)
     finished = np.zeros(episodes, dtype=bool)
@@ -84,7 +85,7 @@ def evaluate_split(
         env.close()
     result = summarise(success.tolist(), returns.tolist())
     per_task: dict[str, tuple[list[bool], list[float]]] = defaultdict(lambda: ([], []))
-    for e in range(episodes):
+    for e in range(episodes if task_ids else 0):
         task = per_task[task_ids[e % len(task_ids)]]
         task[0].append(bool(success[e]))
         task[1].append(float(returns[e]))

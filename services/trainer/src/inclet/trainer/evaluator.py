@@ -6,7 +6,7 @@ from typing import Any
 
 from stable_baselines3 import PPO
 
-from inclet.envs.instructions import Split, instructions, select_tasks
+from inclet.envs.instructions import Split
 from inclet.trainer.conditioning import VectorProvider, split_texts
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import make_vec_env
@@ -25,10 +25,14 @@ class Evaluator:
         self.provider = provider
         self.paths = paths
         self.listener = listener
-        # Per split, the run's tasks that have instructions in it (a held-out task has test ones only).
+        declaration = config.declaration
+        # The splits evaluated: train, and test where the env declares test phrasings (an open env has train only).
+        self.splits: tuple[Split, ...] = ("train", "test") if declaration.has_test_split else ("train",)
+        # Per split, the run's tasks that have instructions in it (a held-out task has test ones only); none for
+        # an open env, whose episodes come as the env draws them.
         self.task_ids = {
-            split: [t.id for t in select_tasks(config.env, config.tasks) if instructions(config.env, split, t.id)]
-            for split in ("train", "test")
+            split: [t.id for t in declaration.select_tasks(config.tasks) if declaration.instructions(split, t.id)]
+            for split in self.splits
         }
         self.records: list[dict[str, Any]] = read_json(paths.evaluations, [])
 
@@ -47,27 +51,21 @@ class Evaluator:
         return next(r for r in self.records if r["steps"] == steps)
 
     def __call__(self, model: PPO, steps: int) -> dict[str, Any]:
-        """Evaluate `model` on both splits now, record it as the evaluation at `steps` and tell the listener."""
+        """Evaluate `model` on its splits now, record it as the evaluation at `steps` and tell the listener."""
         self.listener.stage("evaluating")
         start = time.perf_counter()
         record: dict[str, Any] = {"steps": steps, "time": time.time()}
-        for split in ("train", "test"):
+        for split in self.splits:
             record[split] = self._evaluate(model, split)
         self._log_tensorboard(model, record)
         record["seconds"] = time.perf_counter() - start
         self.records.append(record)
         write_json(self.paths.evaluations, self.records)
-        log.info(
-            "eval at %d steps: train success %.2f [%.2f, %.2f], test success %.2f [%.2f, %.2f] (%.1fs)",
-            steps,
-            record["train"]["success_rate"],
-            record["train"]["ci_low"],
-            record["train"]["ci_high"],
-            record["test"]["success_rate"],
-            record["test"]["ci_low"],
-            record["test"]["ci_high"],
-            record["seconds"],
+        scores = ", ".join(
+            f"{split} success {r['success_rate']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+            for split, r in ((s, record[s]) for s in self.splits)
         )
+        log.info("eval at %d steps: %s (%.1fs)", steps, scores, record["seconds"])
         self.listener.evaluation(record)
         self.listener.stage("training")
         return record
@@ -85,7 +83,7 @@ class Evaluator:
         )
 
     def _log_tensorboard(self, model: PPO, record: dict[str, Any]) -> None:
-        for split in ("train", "test"):
+        for split in self.splits:
             model.logger.record(f"eval/{split}_success_rate", record[split]["success_rate"])
             model.logger.record(f"eval/{split}_mean_return", record[split]["mean_return"])
             for task_id, result in record[split]["per_task"].items():

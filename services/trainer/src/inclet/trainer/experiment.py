@@ -16,18 +16,22 @@ from typing import Any
 
 import numpy as np
 import ray
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from tqdm import tqdm
 
+from inclet.envs.declaration import EnvDeclaration, resolve
 from inclet.trainer.config import (
     CHOSEN_METHOD,
+    ENV_DESCRIPTION,
     LOCAL_METHODS,
-    EnvName,
+    EnvChoice,
     MethodName,
     RunConfig,
+    env_label,
     merge_overrides,
     refuse_owned_fields,
 )
+from inclet.trainer.env_factory import check_env
 from inclet.trainer.run_folder import RunPaths, read_json, write_json
 from inclet.trainer.runs import RunState, RunStore
 from inclet.trainer.scheduler import FINISHED, RayRuns
@@ -60,7 +64,7 @@ class ExperimentSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    env: EnvName = "clevr_robot"
+    env: EnvChoice = Field("clevr_robot", description=ENV_DESCRIPTION)
     methods: list[MethodName] = Field(default_factory=lambda: list(DEFAULT_METHODS), min_length=1)
     seeds: list[int] = Field(default_factory=lambda: list(DEFAULT_SEEDS), min_length=1)
     total_steps: int = Field(gt=0)
@@ -71,6 +75,19 @@ class ExperimentSpec(BaseModel):
     def _no_second_say(cls, value: dict[str, Any]) -> dict[str, Any]:
         owners = {"env": "env", "method": "methods", "total_steps": "total_steps", "seed": "seeds"}
         return refuse_owned_fields(value, owners)
+
+    @model_validator(mode="after")
+    def _has_test_split(self) -> "ExperimentSpec":
+        if not self.env_declaration.has_test_split:
+            raise ValueError(
+                f"{self.env_declaration.name} declares no test phrasings: an experiment compares success on "
+                "instructions held out of training (train single runs with `inclet-trainer train`)"
+            )
+        return self
+
+    @property
+    def env_declaration(self) -> EnvDeclaration:
+        return resolve(self.env)
 
     def run_config(self, method: str, seed: int, **fields: Any) -> RunConfig:
         # One physics thread, so one CPU, per run: a grid then trains as many runs at once as there are cores, and
@@ -103,6 +120,8 @@ class Experiment:
             )
         for method, seed in spec.grid():
             spec.run_config(method, seed)  # every run's config must validate before anything starts
+        if saved is None:  # a new experiment: its declared env must fit before its folder is written
+            check_env(spec.run_config(*spec.grid()[0]))
         self.spec = spec
         folder.mkdir(parents=True, exist_ok=True)
         write_json(folder / "experiment.json", spec.model_dump(mode="json"))
@@ -263,7 +282,7 @@ def _cell(stat: dict[str, Any]) -> str:
 def results_markdown(results: dict[str, Any]) -> str:
     spec = results["experiment"]
     lines = [
-        f"# Experiment: {spec['env']}, {spec['total_steps']:,} steps per run",
+        f"# Experiment: {env_label(spec['env'])}, {spec['total_steps']:,} steps per run",
         "",
         f"Methods {', '.join(spec['methods'])}; seeds {', '.join(map(str, spec['seeds']))}. Success rate at each "
         "run's final evaluation: mean +- std over seeds, and the 95% t-interval of the mean.",
@@ -338,7 +357,7 @@ def plot_figure3(results: dict[str, Any], path: Path) -> dict[str, list[str]]:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("success rate")
     axes[0].legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{results['experiment']['env']}: success rate, mean +- std over seeds")
+    fig.suptitle(f"{env_label(results['experiment']['env'])}: success rate, mean +- std over seeds")
     fig.tight_layout()
     fig.savefig(path)
     panels = {ax.get_title(): [line.get_label() for line in ax.get_lines()] for ax in axes}

@@ -184,9 +184,9 @@ def _load_run(run_dir: Path) -> tuple[RunConfig, RunPaths, PPO]:
         config = RunConfig.model_validate(data)
     except ValidationError as exc:  # pydantic's own message runs over many lines
         raise ValueError(f"{paths.config} is not a config this trainer reads: {exc.errors()[0]['msg']}") from None
-    if config.env not in _VIEWS:
-        # Its scene renders at ~1 s a frame on a CPU here, 280 frames an episode.
-        raise ValueError(f"rendering {config.env} is not supported: only {', '.join(_VIEWS)}")
+    if not isinstance(config.env, str) or config.env not in _VIEWS:
+        # FrankaKitchen's scene renders at ~1 s a frame on a CPU here, 280 frames an episode.
+        raise ValueError(f"rendering {config.env_name} is not supported: only {', '.join(_VIEWS)}")
     checkpoint = paths.latest_checkpoint()
     if checkpoint is None:
         raise ValueError(f"run {run_dir.name} has no checkpoint yet: nothing to watch")
@@ -220,11 +220,11 @@ def _task_vector(
     """The vector the run's policy reads for `instruction`, made and scaled as its training made them."""
     if config.method == "oracle":
         # The goal the instruction names; outside the catalogue only the scored task can stand for it.
-        return OracleVectors(config.env).vector(instruction, known.task_index if known else scored.index)
+        return OracleVectors(config.declaration).vector(instruction, known.task_index if known else scored.index)
     if config.method == "onehot":
         if known is None:
             raise ValueError(f"a one-hot run codes only {config.env}'s own instructions, not {instruction!r}")
-        return OneHotVectors(config.env, config.onehot_columns).vector(instruction, scored.index)
+        return OneHotVectors(config.declaration, config.onehot_columns).vector(instruction, scored.index)
     table = vectors or (read_json(paths.vector_table(config.vector_table), {}) if config.vector_table else {})
     raw = table.get(instruction)
     if raw is None:

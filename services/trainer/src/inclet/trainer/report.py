@@ -12,6 +12,7 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
+from inclet.trainer.config import env_label  # noqa: E402
 from inclet.trainer.run_folder import RunPaths, read_json  # noqa: E402
 
 
@@ -42,7 +43,7 @@ class Reference:
 
 def experiment_command(grid: dict[str, Any]) -> str:
     """The `inclet-trainer experiment` arguments of a grid (an `experiment.json`), without its `--out`."""
-    words = ["inclet-trainer experiment", f"--env {grid['env']}", f"--methods {','.join(grid['methods'])}"]
+    words = ["inclet-trainer experiment", f"--env {env_label(grid['env'])}", f"--methods {','.join(grid['methods'])}"]
     words += [f"--seeds {','.join(map(str, grid['seeds']))}", f"--steps {grid['total_steps']}"]
     words += [f"--set {key}={_cli_value(value)}" for key, value in _flat(grid.get("overrides", {}))]
     return " ".join(words)
@@ -71,6 +72,8 @@ def plot_learning_curve(records: list[dict[str, Any]], path: Path, title: str) -
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     steps = [r["steps"] for r in records]
     for split, colour in (("train", "tab:blue"), ("test", "tab:orange")):
+        if split not in records[0]:  # an env with open instructions has no test split
+            continue
         rate = [r[split]["success_rate"] for r in records]
         ax.plot(steps, rate, marker="o", color=colour, label=SPLIT_LABEL[split])
         ax.fill_between(
@@ -104,7 +107,7 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, references:
     config = read_json(paths.config)
     records = read_json(paths.evaluations, [])
     final = read_json(paths.final_evaluation) or (records[-1] if records else None)
-    title = f"{config['env']} / {config['method']} / seed {config['seed']}"
+    title = f"{env_label(config['env'])} / {config['method']} / seed {config['seed']}"
     if records:
         plot_learning_curve(records, paths.learning_curve, title)
     lines = [f"# Training report: {title}", "", *_settings_lines(config, final, extra or {})]
@@ -113,6 +116,9 @@ def write_report(run_dir: Path, extra: dict[str, str] | None = None, references:
         if references:
             lines += _reference_lines(config["method"], final, references)
         lines += _per_task_lines(final)
+    traffic = (read_json(paths.status) or {}).get("encoder_traffic")
+    if traffic:
+        lines += _traffic_lines(traffic)
     if records:
         lines += _curve_lines(records, paths.learning_curve.name)
     clips = read_json(paths.clips)
@@ -143,8 +149,13 @@ def _final_lines(final: dict[str, Any]) -> list[str]:
         "",
         "| split | success rate | mean return |",
         "|---|---|---|",
-        *(f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in ("train", "test")),
+        *(f"| {SPLIT_LABEL[s]} | {_pct(final[s])} | {final[s]['mean_return']:.1f} |" for s in _splits(final)),
     ]
+
+
+def _splits(record: dict[str, Any]) -> list[str]:
+    """The splits an evaluation has: train, and test unless the env has open instructions."""
+    return [s for s in ("train", "test") if s in record]
 
 
 def _reference_lines(method: str, final: dict[str, Any], references: Sequence[Reference]) -> list[str]:
@@ -170,11 +181,30 @@ def _reference_lines(method: str, final: dict[str, Any], references: Sequence[Re
 
 
 def _per_task_lines(final: dict[str, Any]) -> list[str]:
+    per_split = [final[s]["per_task"] for s in _splits(final)]
+    task_ids = list(dict.fromkeys(t for per_task in per_split for t in per_task))  # held-out tasks: test only
+    if not task_ids:
+        return []
     lines = ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
-    for task_id, result in final["train"]["per_task"].items():
-        test = final["test"]["per_task"].get(task_id)
-        lines.append(f"| {task_id} | {_pct(result)} | {_pct(test) if test else '-'} |")
+    for task_id in task_ids:
+        cells = [
+            _pct(final[s]["per_task"][task_id]) if task_id in final.get(s, {}).get("per_task", {}) else "-"
+            for s in ("train", "test")
+        ]
+        lines.append(f"| {task_id} | {cells[0]} | {cells[1]} |")
     return [*lines, ""]
+
+
+def _traffic_lines(traffic: dict[str, Any]) -> list[str]:
+    return [
+        "## Encoder traffic",
+        "",
+        f"{traffic['distinct']} distinct instructions in hand; {traffic['instructions']} sent in "
+        f"{traffic['requests']} requests ({traffic['computed']} computed, {traffic['encoder_cache_hits']} from the "
+        f"encoder's cache), {traffic['seconds']:.1f} s waited (slowest request {traffic['slowest_s']:.1f} s); "
+        f"{traffic['lookups']} vector lookups by episodes.",
+        "",
+    ]
 
 
 def _curve_lines(records: list[dict[str, Any]], figure: str) -> list[str]:
@@ -185,7 +215,7 @@ def _curve_lines(records: list[dict[str, Any]], figure: str) -> list[str]:
         "",
         "| steps | train success | test success |",
         "|---|---|---|",
-        *(f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test'])} |" for r in records),
+        *(f"| {r['steps']} | {_pct(r['train'])} | {_pct(r['test']) if 'test' in r else '-'} |" for r in records),
         "",
     ]
 

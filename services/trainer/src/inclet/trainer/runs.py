@@ -50,6 +50,12 @@ class RunState(BaseModel):
     eta_s: float | None = Field(None, description="Seconds left at the current speed.")
     stage: str | None = Field(None, description="What the run is doing now (fetching vectors, training, ...).")
     latest_evaluation: dict[str, Any] | None = Field(None, description="Summary of the newest evaluation.")
+    encoder_traffic: dict[str, Any] | None = Field(
+        None,
+        description="An encoder method's requests so far: `requests`, `instructions` sent, `computed` by the "
+        "encoder and `encoder_cache_hits`, `seconds` waited and the `slowest_s` request, `lookups` of a vector "
+        "and `distinct` instructions met.",
+    )
     error: str | None = Field(None, description="Why the run failed.")
     resumable: bool = Field(False, description="A checkpoint exists to resume from.")
     node: str | None = Field(None, description="Host that trains or trained the run (with its Ray node id on Ray).")
@@ -66,7 +72,7 @@ def now() -> str:
 
 def eval_summary(record: dict[str, Any]) -> dict[str, Any]:
     keep = ("episodes", "success_rate", "ci_low", "ci_high", "mean_return")
-    return {"steps": record["steps"], **{s: {k: record[s][k] for k in keep} for s in ("train", "test")}}
+    return {"steps": record["steps"], **{s: {k: record[s][k] for k in keep} for s in ("train", "test") if s in record}}
 
 
 class RunBusy(Exception):
@@ -119,7 +125,7 @@ class RunStore:
     def create(self, config: RunConfig, run_id: str | None = None) -> RunState:
         """A new PENDING run; `run_id` names its folder (default: time, env, method, seed and a random tag)."""
         run_id = run_id or (
-            f"{datetime.now(UTC):%Y%m%d-%H%M%S}-{config.env}-{config.method}-s{config.seed}-{secrets.token_hex(3)}"
+            f"{datetime.now(UTC):%Y%m%d-%H%M%S}-{config.env_name}-{config.method}-s{config.seed}-{secrets.token_hex(3)}"
         )
         run_dir = self.dir(run_id)
         run_dir.mkdir(parents=True)
@@ -129,7 +135,7 @@ class RunStore:
         state = RunState(
             id=run_id,
             status="PENDING",
-            env=config.env,
+            env=config.env_name,
             method=config.method,
             seed=config.seed,
             total_steps=config.total_steps,
@@ -283,7 +289,11 @@ def _recording_listener(
         played.update(table)
         listener.vectors(table)
 
-    return RunListener(stage=stage, progress=progress, evaluation=evaluation, vectors=vectors)
+    def traffic(counts: dict[str, Any]) -> None:
+        store.update(run_id, encoder_traffic=counts)
+        listener.traffic(counts)
+
+    return RunListener(stage=stage, progress=progress, evaluation=evaluation, vectors=vectors, traffic=traffic)
 
 
 def _record_failure(store: RunStore, run_id: str, exc: Exception) -> None:

@@ -23,7 +23,7 @@ from inclet.trainer.checkpoints import load_checkpoint, save_checkpoint
 from inclet.trainer.conditioning import EncoderVectors, VectorProvider, build_provider, split_texts
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
-from inclet.trainer.env_factory import make_train_env
+from inclet.trainer.env_factory import make_train_env, sample_instructions
 from inclet.trainer.environment_record import environment_record
 from inclet.trainer.evaluator import Evaluator
 from inclet.trainer.listener import RunListener
@@ -93,6 +93,7 @@ def train(
         listener.progress(steps, config.total_steps, callback.steps_per_s() if remaining > 0 else 0.0)
         if isinstance(provider, EncoderVectors):
             listener.vectors(provider.table)
+            listener.traffic(provider.traffic)
         log.info("finished: %d steps, model saved to %s in the run folder", steps, paths.model.name)
         return "SUCCEEDED"
     finally:
@@ -112,15 +113,19 @@ def vector_provider(
     config: RunConfig, connection: EncoderConnection, vectors: dict[str, list[float]] | None, paths: RunPaths
 ) -> VectorProvider:
     """The run's vector provider, every train instruction's vector in hand, standardised as `vector_scaling` says
-    (its statistics saved in the run folder)."""
+    (its statistics saved in the run folder). For an env without declared tasks, "every train instruction" is
+    those of `open_sample_episodes` episodes drawn with the run's seed: they fit the scaling, and an instruction
+    met later is fetched when met (`VecInstructionConditioned`), scaled by the same statistics."""
     provider = build_provider(config, connection)
     if isinstance(provider, EncoderVectors):
         if vectors is not None:
             provider.load_table(vectors, "the vectors shipped with the run")
         elif config.vector_table:
             provider.load_table(read_json(paths.vector_table(config.vector_table)), config.vector_table)
-    provider.prefetch(split_texts(config, "train"))
+    # An open env's instructions cannot be listed: those of its first episodes stand for them.
+    train_texts = sample_instructions(config) if config.declaration.open else split_texts(config, "train")
+    provider.prefetch(train_texts)
     if isinstance(provider, EncoderVectors) and config.vector_scaling != "none":
         unit_norm = config.vector_scaling == "unit-norm"
-        write_json(paths.vector_scaling, provider.standardize(split_texts(config, "train"), unit_norm=unit_norm))
+        write_json(paths.vector_scaling, provider.standardize(train_texts, unit_norm=unit_norm))
     return provider

@@ -6,9 +6,18 @@ import httpx
 from fastapi import APIRouter, HTTPException, Query, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from inclet.envs.declared import DeclarationError
 from inclet.shared.schemas import ErrorResponse
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
-from inclet.trainer.config import EnvName, MethodName, RunConfig, merge_overrides, refuse_owned_fields
+from inclet.trainer.config import (
+    ENV_DESCRIPTION,
+    EnvChoice,
+    MethodName,
+    RunConfig,
+    merge_overrides,
+    refuse_owned_fields,
+)
+from inclet.trainer.env_factory import check_env
 from inclet.trainer.run_folder import RunPaths
 from inclet.trainer.runs import RunBusy, RunState
 from inclet.trainer.settings import TrainerSettings
@@ -22,9 +31,7 @@ class RunRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    env: EnvName = Field(
-        description="`clevr_robot`, `franka_kitchen` or `babyai_gotolocal` (Gymnasium ids are accepted too)."
-    )
+    env: EnvChoice = Field(description=ENV_DESCRIPTION)
     method: MethodName = Field("inclet", description="Task representation (an encoder method, `onehot`, `oracle`).")
     budget: int = Field(gt=0, description="Environment steps per run.")
     seeds: list[int] = Field([0], min_length=1, max_length=32, description="One run per seed.")
@@ -56,6 +63,15 @@ def _config(request: RunRequest, seed: int, settings: TrainerSettings) -> RunCon
     return settings.encoder().resolve(config)
 
 
+def _check_declared_env(config: RunConfig) -> None:
+    """A 422 saying what does not fit, when the request's own env declaration does not fit its env."""
+    try:
+        check_env(config)
+    except DeclarationError as exc:
+        error = {"type": "env_declaration", "loc": ["body", "env"], "msg": str(exc), "input": config.env_name}
+        raise HTTPException(422, [error]) from None
+
+
 def _check_encoder(url: str) -> None:
     try:
         httpx.get(url.rstrip("/") + "/healthz", timeout=5).raise_for_status()
@@ -81,6 +97,7 @@ _BUSY = {409: {"model": ErrorResponse, "description": "Another process still wri
 def create_runs(request: RunRequest, manager: ManagerDep, settings: SettingsDep) -> list[RunState]:
     """One run per seed, each handed to Ray: it trains once a node has the CPUs it reserves (PENDING until then)."""
     configs = [_config(request, seed, settings) for seed in request.seeds]
+    _check_declared_env(configs[0])  # the seeds share the env
     if request.check_encoder:
         for url in {c.encoder_url for c in configs if c.encoder_url}:
             _check_encoder(url)

@@ -24,7 +24,8 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
         print(f"experiment: {exc}", file=sys.stderr)
         return 2
     spec = experiment.spec
-    print(f"experiment {args.out}: {spec.env}, {spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each")
+    grid = f"{spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each"
+    print(f"experiment {args.out}: {spec.env_declaration.name}, {grid}")
     needs_encoder = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
     with encoder_unless_given(args.encoder_url, args.out / "encoder.log", needs_encoder, {}) as started:
         connection = settings.encoder(started or args.encoder_url)

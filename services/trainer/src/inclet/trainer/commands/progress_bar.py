@@ -21,12 +21,13 @@ class ProgressBar(RunListener):
         self.bar.update(max(0, min(steps, total) - self.bar.n))
 
     def _evaluation(self, record: dict[str, Any]) -> None:
-        train, test = record["train"], record["test"]
-        self.bar.write(
-            f"eval @ {record['steps']} steps: success on train instructions {train['success_rate']:.2f} "
-            f"[{train['ci_low']:.2f}, {train['ci_high']:.2f}], on test instructions {test['success_rate']:.2f} "
-            f"[{test['ci_low']:.2f}, {test['ci_high']:.2f}]"
+        scores = ", ".join(
+            f"on {split} instructions {record[split]['success_rate']:.2f} "
+            f"[{record[split]['ci_low']:.2f}, {record[split]['ci_high']:.2f}]"
+            for split in ("train", "test")
+            if split in record
         )
+        self.bar.write(f"eval @ {record['steps']} steps: success {scores}")
 
     def close(self) -> None:
         self.bar.close()

@@ -6,6 +6,7 @@ from typing import Any
 
 from inclet.trainer.commands.terminal_run import run_in_terminal
 from inclet.trainer.config import RunConfig, merge_overrides, paper_steps
+from inclet.trainer.env_factory import check_env
 from inclet.trainer.run_folder import RunPaths, read_json
 from inclet.trainer.runs import RunBusy, RunStore, run_lock
 from inclet.trainer.settings import TrainerSettings
@@ -20,7 +21,11 @@ def train_command(settings: TrainerSettings, args: argparse.Namespace, overrides
             print(f"train: {exc}", file=sys.stderr)
             return 2
     else:
-        store, run_id = _new_run(settings, args, overrides)
+        try:
+            store, run_id = _new_run(settings, args, overrides)
+        except ValueError as exc:  # pydantic's ValidationError and a declaration that does not fit its env
+            print(f"train: {exc}", file=sys.stderr)
+            return 2
     return 0 if run_in_terminal(store, run_id, settings) != "FAILED" else 1
 
 
@@ -34,6 +39,7 @@ def _new_run(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     if args.preset:
         base["preset"] = args.preset
     config = settings.encoder(args.encoder_url).resolve(RunConfig.model_validate(merge_overrides(base, overrides)))
+    check_env(config)
     store = RunStore(settings.runs_dir)
     return store, store.create(config).id
 

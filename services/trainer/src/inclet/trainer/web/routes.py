@@ -265,7 +265,7 @@ def _act(request: Request, manager: RayRuns, run_id: str, action: Callable[[str]
 @pages.get("/runs/{run_id}/watch")
 def watch_page(request: Request, run_id: str, manager: ManagerDep) -> Response:
     state = _run(manager, run_id)
-    return render(request, "watch.html", {"state": state, **watch.choices(manager.store.config(run_id).env)})
+    return render(request, "watch.html", {"state": state, **watch.choices(manager.store.config(run_id).declaration)})
 
 
 @pages.post("/runs/{run_id}/watch")
@@ -281,7 +281,8 @@ def play(
 ) -> Response:
     """One episode, rendered: the typed instruction when there is one, else the picked one."""
     state = _run(manager, run_id)
-    env = manager.store.config(run_id).env
+    config = manager.store.config(run_id)
+    env = config.env_name
     text = custom.strip() or instruction
     try:
         context = watch.episode_view(manager.store.dir(run_id), env, text, task or None, seed, settings.encoder())
@@ -289,7 +290,7 @@ def play(
         context = {"error": f"Could not play it: {exc}"}
     if is_htmx(request):
         return render(request, "_episode.html", context)
-    page = {"state": state, **watch.choices(env), **context}
+    page = {"state": state, **watch.choices(config.declaration), **context}
     return render(request, "watch.html", page, 422 if "error" in context else 200)
 
 

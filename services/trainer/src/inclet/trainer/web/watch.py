@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from inclet.envs import instructions
+from inclet.envs.declaration import EnvDeclaration
 from inclet.trainer import render
 from inclet.trainer.connection import EncoderConnection
 
@@ -13,11 +14,11 @@ from inclet.trainer.connection import EncoderConnection
 DIRECTIONS = ("right", "behind", "left", "in front", "behind-right", "behind-left", "front-left", "front-right")
 
 
-def choices(env: str) -> dict[str, Any]:
+def choices(declaration: EnvDeclaration) -> dict[str, Any]:
     """The env's instructions by split, and its tasks (what a typed instruction can be scored against)."""
     return {
-        "splits": {split: [i.text for i in instructions.instructions(env, split)] for split in ("train", "test")},
-        "tasks": render.tasks(env),
+        "splits": {split: [i.text for i in declaration.instructions(split)] for split in ("train", "test")},
+        "tasks": [t.id for t in declaration.task_list()],
     }
 
 

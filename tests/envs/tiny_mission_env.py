@@ -1,0 +1,67 @@
+"""A tiny language-conditioned env that knows nothing of this project: each episode writes its own mission, in
+its observation, and says in its info whether the agent reached the side the mission names.
+
+A corridor of 7 cells; the agent starts in the middle and steps left (0) or right (1); an episode ends at either
+end (reward 1 at the named side) or after 12 steps.
+"""
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+MISSIONS = {
+    "left": ["go left", "walk to the left end", "head to the left"],
+    "right": ["go right", "walk to the right end", "head to the right"],
+}
+SIZE = 7
+
+
+class GoToSide(gym.Env):
+    def __init__(self, max_steps: int = 12) -> None:
+        self.max_steps = max_steps
+        self.observation_space = spaces.Dict(
+            {
+                "position": spaces.Box(0.0, SIZE - 1.0, shape=(1,), dtype=np.float32),
+                "last_move": spaces.Discrete(3),  # none, left, right
+                "mission": spaces.Text(64),
+            }
+        )
+        self.action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        self.side = ("left", "right")[int(self.np_random.integers(2))]
+        phrasings = MISSIONS[self.side]
+        self.mission = phrasings[int(self.np_random.integers(len(phrasings)))]
+        self.position, self.last_move, self.steps = SIZE // 2, 0, 0
+        return self._obs(), {"reached_goal": False}
+
+    def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
+        self.position += 1 if int(action) == 1 else -1
+        self.last_move = 2 if int(action) == 1 else 1
+        self.steps += 1
+        at_end = self.position in (0, SIZE - 1)
+        reached = at_end and (self.position == 0) == (self.side == "left")
+        truncated = not at_end and self.steps >= self.max_steps
+        return self._obs(), float(reached), at_end, truncated, {"reached_goal": reached}
+
+    def _obs(self) -> dict:
+        position = np.array([self.position], dtype=np.float32)
+        return {"position": position, "last_move": self.last_move, "mission": self.mission}
+
+
+def declaration(**changes: Any) -> dict[str, Any]:
+    """This env's declaration: the trainer's contract, written as a user would (the held-out phrasing is the third
+    of each side)."""
+    return {
+        "name": "go_to_side",
+        "gym_id": "tests.envs.tiny_mission_env:GoToSide",
+        "instruction": {"observation": "mission"},
+        "success": {"info": "reached_goal"},
+        "state": ["position", "last_move"],
+        "state_scale": {"position": [SIZE - 1.0]},
+        "tasks": [{"id": side, "train": texts[:2], "test": texts[2:]} for side, texts in MISSIONS.items()],
+        **changes,
+    }
