@@ -53,6 +53,15 @@ def test_success_by_reward_and_an_open_instruction_set() -> None:
         env.reset(options={"task_id": "left"})
 
 
+def test_an_open_instruction_set_holds_out_the_missions_a_pattern_matches() -> None:
+    decl = EnvDeclaration.model_validate(declaration(tasks=[], held_out=["right"]))
+    assert decl.has_test_split and decl.split_of_mission("go right") == "test"
+    train = set(episode_missions(DeclaredEnv(decl, "train"), 30))
+    test = set(episode_missions(DeclaredEnv(decl, "test"), 30))
+    assert train == set(MISSIONS["left"]) and test == set(MISSIONS["right"])
+    assert DeclaredEnv(decl, "test").reset(seed=0)[1]["split"] == "test"
+
+
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
@@ -81,6 +90,8 @@ def test_a_declaration_that_does_not_fit_its_env_is_refused_with_the_reason(chan
         ({"tasks": [{"id": "a", "test": ["go"]}]}, "no task has a train phrasing"),
         ({"state_scale": {"speed": [2.0]}}, "state_scale names fields outside state"),
         ({"colour": "red"}, "Extra inputs are not permitted"),
+        ({"held_out": ["right"]}, "declared tasks are split by their phrasings"),
+        ({"tasks": [], "held_out": ["(unclosed"]}, "is not a regular expression"),
     ],
 )
 def test_a_malformed_declaration_fails_validation(changes: dict, message: str) -> None:

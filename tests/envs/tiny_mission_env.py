@@ -5,6 +5,8 @@ A corridor of 7 cells; the agent starts in the middle and steps left (0) or righ
 end (reward 1 at the named side) or after 12 steps.
 """
 
+import os
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -16,6 +18,12 @@ MISSIONS = {
     "right": ["go right", "walk to the right end", "head to the right"],
 }
 SIZE = 7
+# What another process (the CLI, the service, its Ray workers) needs in its environment to import this module.
+IMPORTABLE = {
+    "PYTHONPATH": os.pathsep.join(
+        filter(None, [str(Path(__file__).resolve().parents[2]), os.environ.get("PYTHONPATH")])
+    )
+}
 
 
 class GoToSide(gym.Env):

@@ -15,12 +15,10 @@ import pytest
 
 from inclet.envs.declaration import EnvDeclaration
 from tests.conftest import running_service
-from tests.envs.tiny_mission_env import declaration
+from tests.envs.tiny_mission_env import IMPORTABLE, declaration
 from tests.trainer.test_trainer_service import AUTH, SMALL, TOKEN, finished, wait_for
 
 BIN = Path(sys.executable).parent
-REPO = Path(__file__).resolve().parents[2]
-PYTHONPATH = {"PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
 SMALL_ARGS = [arg for key, value in {
     "n_envs": 2, "ppo.batch_size": 64, "ppo.n_minibatches": 8, "eval_every": 512, "eval_episodes": 4,
     "checkpoint_every": 512,
@@ -29,7 +27,7 @@ TRAIN_PHRASINGS, TEST_PHRASINGS = 4, 2
 
 
 def cli(*args: str, runs_dir: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, **PYTHONPATH, "INCLET_TRAINER_RUNS_DIR": str(runs_dir)}
+    env = {**os.environ, **IMPORTABLE, "INCLET_TRAINER_RUNS_DIR": str(runs_dir)}
     return subprocess.run([str(BIN / "inclet-trainer"), *args], env=env, capture_output=True, text=True, timeout=300)
 
 
@@ -102,7 +100,7 @@ def trainer(tiny_encoder_url: str, tmp_path_factory: pytest.TempPathFactory) -> 
         "INCLET_TRAINER_RUNS_DIR": str(runs_dir),
         "INCLET_TRAINER_ENCODER_URL": tiny_encoder_url,
         "INCLET_TRAINER_API_TOKEN": TOKEN,
-        **PYTHONPATH,
+        **IMPORTABLE,
     }
     with running_service("inclet-trainer", env) as url, httpx.Client(base_url=url, headers=AUTH, timeout=60) as client:
         yield client, runs_dir

@@ -9,6 +9,7 @@ from pathlib import Path
 from inclet.envs.instructions import instruction_texts, instructions
 from inclet.trainer.experiment import Experiment, plot_figure3
 from inclet.trainer.run_folder import RunPaths
+from tests.envs.tiny_mission_env import IMPORTABLE, MISSIONS, declaration
 
 BIN = Path(sys.executable).parent
 SMALL = [
@@ -19,8 +20,8 @@ GRID = ["--methods", "oracle,inclet", "--seeds", "0,1", "--steps", "1024"]
 RUNS = ["oracle-s0", "oracle-s1", "inclet-s0", "inclet-s1"]
 
 
-def experiment(*args: str, runs_dir: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "INCLET_TRAINER_RUNS_DIR": str(runs_dir)}
+def experiment(*args: str, runs_dir: Path, **env_vars: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "INCLET_TRAINER_RUNS_DIR": str(runs_dir), **env_vars}
     command = [str(BIN / "inclet-trainer"), "experiment", *args]
     return subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
 
@@ -145,3 +146,20 @@ def test_experiment_runs_on_babyai_and_evaluates_the_held_out_pairs(tmp_path: Pa
         assert set(last["train"]["per_task"]) and not set(last["train"]["per_task"]) & held_out
     results = json.loads((out / "results.json").read_text())
     assert [p["steps"] for p in results["methods"]["oracle"]["curve"]] == [0, 512]
+
+
+def test_experiment_on_an_open_declared_env_meets_held_out_missions_live(tmp_path: Path, tiny_encoder_url: str) -> None:
+    env_file = tmp_path / "go_to_side.json"
+    env_file.write_text(json.dumps(declaration(tasks=[], held_out=["right"])))  # every "right" mission held out
+    out = tmp_path / "open"
+    done = experiment("--out", str(out), "--env", str(env_file), "--methods", "llm-rp", "--seeds", "0", "--steps",
+                      "1024", "--encoder-url", tiny_encoder_url, *SMALL, runs_dir=tmp_path, **IMPORTABLE)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert set(json.loads((out / "vectors" / "llm-rp.json").read_text())) == set(MISSIONS["left"])  # the sample's
+    run = status(out, "llm-rp-s0")
+    assert run["status"] == "SUCCEEDED" and run["env"] == "go_to_side"
+    # The held-out missions came up in the test evaluations and were fetched then, once each.
+    assert run["encoder_traffic"]["instructions"] == len(MISSIONS["right"]) and run["encoder_traffic"]["distinct"] == 6
+    last = json.loads((out / "runs" / "llm-rp-s0" / "evaluations.json").read_text())[-1]
+    assert last["test"]["episodes"] == 4 and last["test"]["per_task"] == {}
+    assert json.loads((out / "results.json").read_text())["experiment"]["env"]["name"] == "go_to_side"

@@ -12,6 +12,7 @@ CLEVR-Robot, FrankaKitchen and BabyAI GoToLocal are declarations too (:func:`bui
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from functools import cache, cached_property
 from pathlib import Path
@@ -94,6 +95,11 @@ class EnvDeclaration(_Strict):
         default_factory=list,
         description="The tasks and their phrasings; none: the instruction set is open, every episode trains.",
     )
+    held_out: list[str] = Field(
+        default_factory=list,
+        description="For an env declared without tasks: regular expressions; a mission that matches one is a test "
+        'mission, held out of training (e.g. `["purple"]`: every mission that names purple), the others train.',
+    )
     samples_split: bool = Field(
         False,
         description="The env's constructor takes `split` and `tasks`, and its reset the options `task_id` and "
@@ -116,6 +122,13 @@ class EnvDeclaration(_Strict):
             raise ValueError("no task has a train phrasing")
         if len({None if t.goal is None else len(t.goal) for t in self.tasks}) > 1:
             raise ValueError("every task gives a goal of the same number of parts, or none does")
+        if self.held_out and self.tasks:
+            raise ValueError("held_out splits an open instruction set; declared tasks are split by their phrasings")
+        for pattern in self.held_out:
+            try:
+                re.compile(pattern)
+            except re.error as exc:
+                raise ValueError(f"held_out: {pattern!r} is not a regular expression: {exc}") from None
         unknown = set(self.state_scale) - set(self.state or self.state_scale)
         if unknown:
             raise ValueError(f"state_scale names fields outside state: {sorted(unknown)}")
@@ -141,7 +154,11 @@ class EnvDeclaration(_Strict):
 
     @property
     def has_test_split(self) -> bool:
-        return any(t.test for t in self.tasks)
+        return any(t.test for t in self.tasks) or bool(self.held_out)
+
+    def split_of_mission(self, text: str) -> str:
+        """An open env's mission's split: `test` when a `held_out` pattern matches it, else `train`."""
+        return "test" if any(re.search(pattern, text) for pattern in self.held_out) else "train"
 
     @property
     def goal_parts(self) -> bool:

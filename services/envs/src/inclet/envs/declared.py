@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import io
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -121,21 +121,22 @@ class DeclaredEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        wanted = self._wanted(options or {})
+        accepts, wanted = self._accepts(options or {})
+        text = ""
         for _ in range(self.declaration.max_resets):
             # Some levels print each layout they reject (BabyAI: an unreachable object).
             with contextlib.redirect_stdout(io.StringIO()):
                 obs, info = self.env.reset(seed=int(self.np_random.integers(2**31)))
             text = self._read_instruction(obs, info)
-            if wanted is None or text in wanted:
+            if accepts(text):
                 self._text = text
                 self._instruction = self._by_text.get(text)
                 self._task = self.declaration.task(self._instruction.task_id) if self._instruction else None
                 self._succeeded = False
                 return self._state(obs), self._info(False)
         raise RuntimeError(
-            f"{self.declaration.gym_id} drew no instruction of {sorted(wanted or ())[:3]}... in "
-            f"{self.declaration.max_resets} resets (its last: {text!r})"
+            f"{self.declaration.gym_id} drew no instruction of {wanted} in {self.declaration.max_resets} resets "
+            f"(its last: {text!r})"
         )
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -152,27 +153,29 @@ class DeclaredEnv(gym.Env):
     def close(self) -> None:
         self.env.close()
 
-    def _wanted(self, options: dict[str, Any]) -> set[str] | None:
-        """The instructions an episode may start with; None: any (an open declaration)."""
+    def _accepts(self, options: dict[str, Any]) -> tuple[Callable[[str], bool], str]:
+        """Which instructions an episode may start with, and those words for an error."""
+        split = options.get("split", self.split)
         if self.declaration.open:
             if options.get("instruction") is not None or options.get("task_id") is not None:
                 raise ValueError("an env declared without tasks cannot fix an episode's instruction or task")
-            return None
+            if split == "all" or not self.declaration.held_out:
+                return (lambda text: True), "any"
+            return (lambda text: self.declaration.split_of_mission(text) == split), f"the {split} split"
         ids = {t.id for t in self.tasks}
         if "instruction" in options:
             text = options["instruction"]
             if text not in self._by_text or self._by_text[text].task_id not in ids:
                 raise ValueError(f"instruction {text!r} is not one of this env's tasks")
-            return {text}
+            return {text}.__contains__, repr(text)
         if "task_id" in options:
             if options["task_id"] not in ids:
                 raise ValueError(f"task {options['task_id']!r} is not one of this env's tasks")
             ids = {options["task_id"]}
-        split = options.get("split", self.split)
         texts = {s.text for s in self.declaration.instructions(split) if s.task_id in ids}
         if not texts:
             raise ValueError(f"no {split} phrasing for the tasks {sorted(ids)}")
-        return texts
+        return texts.__contains__, f"{sorted(texts)[:3]}..."
 
     def _read_instruction(self, obs: Any, info: dict[str, Any]) -> str:
         source = self.declaration.instruction
@@ -204,7 +207,7 @@ class DeclaredEnv(gym.Env):
             "task_index": task.index if task else -1,
             "goal": task.goal if task else None,
             "instruction": self._text,
-            "split": self._instruction.split if self._instruction else self.split,
+            "split": self._instruction.split if self._instruction else self.declaration.split_of_mission(self._text),
             "is_success": is_success,
         }
 

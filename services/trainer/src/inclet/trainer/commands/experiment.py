@@ -26,7 +26,9 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     spec = experiment.spec
     grid = f"{spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each"
     print(f"experiment {args.out}: {spec.env_declaration.name}, {grid}")
-    needs_encoder = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
+    # An env with open instructions meets new ones while its runs train: they ask the encoder then.
+    missing = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
+    needs_encoder = missing or (spec.env_declaration.open and bool(experiment.encoder_methods()))
     with encoder_unless_given(args.encoder_url, args.out / "encoder.log", needs_encoder, {}) as started:
         connection = settings.encoder(started or args.encoder_url)
         try:

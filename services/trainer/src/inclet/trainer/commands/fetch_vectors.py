@@ -5,6 +5,7 @@ from tqdm import tqdm
 from inclet.trainer.conditioning import split_texts
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.env_factory import sample_instructions
 
 # Instructions per request: the bar moves often, and a cold instruction's decoding costs far more than a request's
 # overhead (bench/encoder_latency.md), so chunking costs little.
@@ -12,8 +13,12 @@ CHUNK = 12
 
 
 def fetch_vectors(config: RunConfig, connection: EncoderConnection) -> dict[str, list[float]]:
-    """Every instruction of the run (train, then test) through the encoder, in chunks under a progress bar."""
-    texts = split_texts(config, "train") + split_texts(config, "test")
+    """Every instruction of the run (train, then test) through the encoder, in chunks under a progress bar; for an
+    env with open instructions, those of the episodes that fit its scaling (`sample_instructions`)."""
+    if config.declaration.open:
+        texts = sample_instructions(config)
+    else:
+        texts = split_texts(config, "train") + split_texts(config, "test")
     table: dict[str, list[float]] = {}
     with (
         connection.for_run(config).client() as client,
