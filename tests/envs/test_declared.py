@@ -28,6 +28,18 @@ def test_a_declared_env_gives_a_flat_state_and_the_standard_info() -> None:
     assert terminated and reward == 1.0 and info["is_success"] is True  # the env's own info key, read
 
 
+def test_a_categorical_field_can_be_coded_as_one_hots() -> None:
+    decl = EnvDeclaration.model_validate(declaration(state_scale={}, state_onehot={"position": [7]}))
+    env = DeclaredEnv(decl, "train")
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.shape == (7 + 3,) and obs[:7].tolist() == [0, 0, 0, 1, 0, 0, 0]
+    obs, *_ = env.step(1)
+    assert obs[:7].argmax() == 4 and obs[:7].sum() == 1
+    wrong = EnvDeclaration.model_validate(declaration(state_scale={}, state_onehot={"position": [7, 2]}))
+    with pytest.raises(DeclarationError, match="last axis has 2 entries"):
+        DeclaredEnv(wrong)
+
+
 def test_episodes_are_redrawn_until_their_instruction_is_of_the_split() -> None:
     decl = EnvDeclaration.model_validate(declaration())
     train = set(episode_missions(DeclaredEnv(decl, "train"), 40))
@@ -89,6 +101,7 @@ def test_a_declaration_that_does_not_fit_its_env_is_refused_with_the_reason(chan
         ({"tasks": [{"id": "a", "train": ["go"]}, {"id": "b", "train": ["go"]}]}, "belongs to both 'a' and 'b'"),
         ({"tasks": [{"id": "a", "test": ["go"]}]}, "no task has a train phrasing"),
         ({"state_scale": {"speed": [2.0]}}, "state_scale names fields outside state"),
+        ({"state_onehot": {"position": [7]}}, "scaled or one-hot, not both"),
         ({"colour": "red"}, "Extra inputs are not permitted"),
         ({"held_out": ["right"]}, "declared tasks are split by their phrasings"),
         ({"tasks": [], "held_out": ["(unclosed"]}, "is not a regular expression"),

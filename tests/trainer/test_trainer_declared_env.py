@@ -59,6 +59,8 @@ def test_the_cli_trains_a_declared_env_each_instruction_encoded_once(tmp_path: P
     assert traffic["requests"] == 2 and traffic["computed"] + traffic["encoder_cache_hits"] == traffic["instructions"]
     assert traffic["lookups"] > traffic["distinct"]  # many episodes, no new request
     (run_dir,) = runs.iterdir()
+    report = (run_dir / "report.md").read_text()
+    assert "## Encoder traffic" in report and "6 distinct instructions in hand; 6 sent in 2 requests" in report
     saved = json.loads((run_dir / "config.json").read_text())["env"]  # the run carries its env: it can resume
     assert EnvDeclaration.model_validate(saved) == EnvDeclaration.model_validate(declaration())
 

@@ -30,6 +30,12 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _exactly_one(model: _Strict, first: str, second: str) -> Any:
+    if (getattr(model, first) is None) == (getattr(model, second) is None):
+        raise ValueError(f'give exactly one of "{first}" or "{second}"')
+    return model
+
+
 class InstructionSource(_Strict):
     """Where an episode's instruction is: ``{"info": key}`` (the reset info) or ``{"observation": key}`` (a field
     of a dict observation)."""
@@ -39,9 +45,7 @@ class InstructionSource(_Strict):
 
     @model_validator(mode="after")
     def _one(self) -> InstructionSource:
-        if (self.info is None) == (self.observation is None):
-            raise ValueError('give exactly one of "info" or "observation"')
-        return self
+        return _exactly_one(self, "info", "observation")
 
 
 class SuccessRule(_Strict):
@@ -53,9 +57,7 @@ class SuccessRule(_Strict):
 
     @model_validator(mode="after")
     def _one(self) -> SuccessRule:
-        if (self.info is None) == (self.reward_above is None):
-            raise ValueError('give exactly one of "info" or "reward_above"')
-        return self
+        return _exactly_one(self, "info", "reward_above")
 
 
 class TaskDeclaration(_Strict):
@@ -90,6 +92,11 @@ class EnvDeclaration(_Strict):
         default_factory=dict,
         description="Divide a state field by these (one number, or one per entry of its last axis), e.g. BabyAI's "
         "image channels by their largest values.",
+    )
+    state_onehot: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="Code a state field's entries as one-hots instead: the number of values of each entry of its "
+        "last axis, e.g. BabyAI's image cells `[11, 6, 3]` (object, colour, door state).",
     )
     tasks: list[TaskDeclaration] = Field(
         default_factory=list,
@@ -129,9 +136,13 @@ class EnvDeclaration(_Strict):
                 re.compile(pattern)
             except re.error as exc:
                 raise ValueError(f"held_out: {pattern!r} is not a regular expression: {exc}") from None
-        unknown = set(self.state_scale) - set(self.state or self.state_scale)
-        if unknown:
-            raise ValueError(f"state_scale names fields outside state: {sorted(unknown)}")
+        for option in ("state_scale", "state_onehot"):
+            unknown = set(getattr(self, option)) - set(self.state or getattr(self, option))
+            if unknown:
+                raise ValueError(f"{option} names fields outside state: {sorted(unknown)}")
+        both = set(self.state_scale) & set(self.state_onehot)
+        if both or any(n < 1 for sizes in self.state_onehot.values() for n in sizes):
+            raise ValueError(f"state_onehot sizes are positive; a field is scaled or one-hot, not both: {sorted(both)}")
         return self
 
     # --- the catalogue, in the shape inclet.envs.instructions gives the built-ins' ------------------------------

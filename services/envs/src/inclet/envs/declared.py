@@ -102,9 +102,9 @@ class DeclaredEnv(gym.Env):
         self.env = make_env(declaration)
         inner = self.env.observation_space
         self._fields = state_fields(declaration, inner)
-        parts = [inner[f] for f in self._fields] if self._fields is not None else [inner]
-        self._scales = [self._scale(f) for f in (self._fields or [None])]
-        dim = sum(spaces.flatdim(p) for p in parts)
+        encoders = [self._encoder(f, inner[f]) for f in self._fields] if self._fields else [self._encoder(None, inner)]
+        self._encoders = [encode for _, encode in encoders]
+        dim = sum(size for size, _ in encoders)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = self.env.action_space
         self._by_text = {s.text: s for s in declaration.instructions()}
@@ -113,9 +113,26 @@ class DeclaredEnv(gym.Env):
         self._task: Task | None = None
         self._succeeded = False
 
-    def _scale(self, field: str | None) -> np.ndarray | None:
+    def _encoder(self, field: str | None, space: spaces.Space) -> tuple[int, Callable[[Any], np.ndarray]]:
+        """The size of a state part and what flattens it: one-hots per entry of the last axis (`state_onehot`),
+        else Gymnasium's flattening, divided by `state_scale`."""
+        sizes = self.declaration.state_onehot.get(field) if field is not None else None
+        if sizes is not None:
+            if not isinstance(space, spaces.Box) or space.shape[-1:] != (len(sizes),):
+                raise DeclarationError(
+                    f"state_onehot: {field!r} must be a Box whose last axis has {len(sizes)} entries, not {space}"
+                )
+            return _onehot_encoder(space.shape, np.asarray(sizes))
         scale = self.declaration.state_scale.get(field) if field is not None else None
-        return None if scale is None else np.asarray(scale, dtype=np.float32)
+        divisor = None if scale is None else np.asarray(scale, dtype=np.float32)
+
+        def encode(value: Any) -> np.ndarray:
+            flat = np.asarray(spaces.flatten(space, value), dtype=np.float32)
+            if divisor is None:
+                return flat
+            return (flat.reshape(-1, divisor.size) / divisor).ravel()
+
+        return spaces.flatdim(space), encode
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -190,15 +207,9 @@ class DeclaredEnv(gym.Env):
         return text
 
     def _state(self, obs: Any) -> np.ndarray:
-        inner = self.env.observation_space
-        parts = []
-        for field, scale in zip(self._fields or [None], self._scales, strict=True):
-            space, value = (inner[field], obs[field]) if field is not None else (inner, obs)
-            flat = np.asarray(spaces.flatten(space, value), dtype=np.float32)
-            if scale is not None:
-                flat = (flat.reshape(-1, scale.shape[-1]) / scale).ravel() if scale.size > 1 else flat / scale
-            parts.append(flat)
-        return np.concatenate(parts)
+        if self._fields is None:
+            return self._encoders[0](obs)
+        return np.concatenate([encode(obs[field]) for field, encode in zip(self._fields, self._encoders, strict=True)])
 
     def _info(self, is_success: bool) -> dict[str, Any]:
         task = self._task
@@ -210,6 +221,22 @@ class DeclaredEnv(gym.Env):
             "split": self._instruction.split if self._instruction else self.declaration.split_of_mission(self._text),
             "is_success": is_success,
         }
+
+
+def _onehot_encoder(shape: tuple[int, ...], sizes: np.ndarray) -> tuple[int, Callable[[Any], np.ndarray]]:
+    """Each entry of the last axis (a category, e.g. a grid cell's object, colour and state) as a one-hot of its
+    size; values past the size count as its last."""
+    cells = int(np.prod(shape[:-1]))
+    offsets = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    width = int(sizes.sum())
+
+    def encode(value: Any) -> np.ndarray:
+        codes = np.clip(np.asarray(value, dtype=np.int64).reshape(cells, sizes.size), 0, sizes - 1)
+        out = np.zeros((cells, width), dtype=np.float32)
+        out[np.arange(cells)[:, None], offsets + codes] = 1.0
+        return out.ravel()
+
+    return cells * width, encode
 
 
 _STANDARD_INFO = ("instruction", "task_id", "task_index", "split")
