@@ -22,6 +22,7 @@ from inclet.trainer.policy import InstructionFeatures
 from inclet.trainer.ppo import build_ppo
 from inclet.trainer.report import experiment_command
 from inclet.trainer.standardization import Standardization
+from tests.envs.tiny_mission_env import declaration
 
 
 def test_config_defaults_are_the_measured_ones() -> None:
@@ -281,3 +282,12 @@ def test_a_runs_n_is_the_encoders_default_for_its_method_written_down() -> None:
     grounded = RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded-norp")
     assert grounded.encoder.n == 10 and grounded.model_dump()["encoder"]["n"] == 10
     assert RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded", encoder={"n": 3}).encoder.n == 3
+
+
+def test_an_env_declaration_fills_unset_run_settings_with_its_measured_defaults() -> None:
+    env = declaration(run_defaults={"ppo": {"pi_layers": [8]}, "n_envs": 8})
+    config = RunConfig(env=env, method="oracle", total_steps=100)
+    assert config.ppo.pi_layers == [8] and config.n_envs == 8 and config.ppo.vf_layers == [32, 64, 64]
+    explicit = RunConfig(env=env, method="oracle", total_steps=100, ppo={"pi_layers": [4]}, preset="paper-table2")
+    assert explicit.ppo.pi_layers == [4] and explicit.n_envs == 16  # the run's own settings, then its preset's, win
+    assert RunConfig.model_validate_json(config.model_dump_json()) == config  # config.json holds them resolved

@@ -114,6 +114,11 @@ class EnvDeclaration(_Strict):
         "Otherwise the trainer redraws an episode until its instruction is one of the split's.",
     )
     max_resets: int = Field(2_000, ge=1, description="Redraws allowed for an episode of the wanted split.")
+    run_defaults: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Run settings this env trains best with (any run-config field, e.g. `{\"ppo\": {\"pi_layers\": "
+        "[256, 256]}}`): they fill what a run leaves unset, under its preset's.",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> EnvDeclaration:

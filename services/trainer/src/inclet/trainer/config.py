@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
 
 from inclet.envs import ENV_OF_ID
-from inclet.envs.declaration import EnvDeclaration, resolve
+from inclet.envs.declaration import EnvDeclaration, builtin, resolve
 from inclet.shared.methods import EMBEDDING_METHODS, METHOD_NAMES
 from inclet.shared.methods import LOCAL_METHODS as LOCAL_METHODS  # re-exported: the trainer's modules import it here
 from inclet.shared.schemas import EncodeRequest, default_n
@@ -213,9 +213,12 @@ class RunConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _apply_preset(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("preset") in PRESETS:
-            return merge_overrides(PRESETS[data["preset"]], data)
-        return data
+        """Fill what `data` leaves out: from its preset, then from its env's measured defaults (`run_defaults`)."""
+        if not isinstance(data, dict):
+            return data
+        if data.get("preset") in PRESETS:
+            data = merge_overrides(PRESETS[data["preset"]], data)
+        return merge_overrides(_env_run_defaults(data.get("env")), data)
 
     @model_validator(mode="after")
     def _check(self) -> "RunConfig":
@@ -263,6 +266,16 @@ class RunConfig(BaseModel):
 
     def encoder_request_options(self) -> dict[str, Any]:
         return {"method": self.method, **self.encoder.model_dump()}
+
+
+def _env_run_defaults(env: Any) -> dict[str, Any]:
+    """The run settings an env declares it trains best with; none where `env` is not (yet) a valid env."""
+    try:
+        if isinstance(env, str):
+            return builtin(ENV_OF_ID.get(env, env)).run_defaults
+        return (env if isinstance(env, EnvDeclaration) else EnvDeclaration.model_validate(env)).run_defaults
+    except (ValueError, TypeError):  # the field's own validation says what is wrong
+        return {}
 
 
 def merge_overrides(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
