@@ -11,7 +11,7 @@ from inclet.envs.declared import DeclaredEnv
 from inclet.envs.vector import ThreadedVecEnv
 
 ENV = ins.BABYAI_GOTOLOCAL
-STATE_DIM = 7 * 7 * 3 + 4  # the egocentric view, and the direction as a one-hot
+STATE_DIM = 7 * 7 * (11 + 6 + 3) + 4  # each cell's object, colour and state, and the direction, as one-hots
 
 
 def make(split: str, tasks: list[str] | None = None) -> DeclaredEnv:
@@ -45,6 +45,7 @@ def test_episodes_start_with_missions_of_their_split_and_repeat_for_a_seed(split
         assert ins.task(ENV, info["task_id"]).index == info["task_index"]
         assert obs.shape == (STATE_DIM,) and obs.dtype == np.float32 and obs.min() >= 0 and obs.max() <= 1
         assert obs[-4:].sum() == 1  # the direction, one-hot
+        assert (obs[:-4].reshape(49, 20).sum(axis=1) == 3).all()  # a cell: one object, one colour, one state
         seen.add(info["task_id"])
     assert len(seen) == (12 if split == "train" else 6)  # every task of the split comes up
     first, again = env.reset(seed=7), env.reset(seed=7)

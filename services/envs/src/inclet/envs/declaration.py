@@ -116,7 +116,7 @@ class EnvDeclaration(_Strict):
     max_resets: int = Field(2_000, ge=1, description="Redraws allowed for an episode of the wanted split.")
     run_defaults: dict[str, Any] = Field(
         default_factory=dict,
-        description="Run settings this env trains best with (any run-config field, e.g. `{\"ppo\": {\"pi_layers\": "
+        description='Run settings this env trains best with (any run-config field, e.g. `{"ppo": {"pi_layers": '
         "[256, 256]}}`): they fill what a run leaves unset, under its preset's.",
     )
 
@@ -212,6 +212,11 @@ class EnvDeclaration(_Strict):
         return list(dict.fromkeys(s.text for s in self._catalogue[1]))
 
 
+# Measured on GoToLocal's oracle (bench/babyai.md): CLEVR-Robot's small nets and step size learn a grid world's
+# one-hot view slower than wide nets at the step size of SB3's default.
+BABYAI_RUN_DEFAULTS = {"ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256], "learning_rate": 3e-4}}
+
+
 def load(path: str | Path) -> EnvDeclaration:
     """The declaration in a JSON file (raises `ValueError` with the reason)."""
     try:
@@ -251,7 +256,8 @@ def builtin(env: str) -> EnvDeclaration:
             instruction=InstructionSource(observation="mission"),
             success=SuccessRule(reward_above=0.0),
             state=["image", "direction"],
-            state_scale={"image": [10.0, 5.0, 2.0]},  # object, colour and door-state indices at most
+            state_onehot={"image": [11, 6, 3]},  # each cell's object, colour and door state (bench/babyai.md)
             tasks=tasks,
+            run_defaults=BABYAI_RUN_DEFAULTS,
         )
     return EnvDeclaration(name=env, gym_id=GYM_ID_OF_ENV[env], tasks=tasks, samples_split=True)
