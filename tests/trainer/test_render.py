@@ -13,6 +13,7 @@ from PIL import Image
 
 from inclet.envs.instructions import instruction_texts, instructions
 from inclet.shared.client import EncoderClient, EncoderError
+from inclet.shared.schemas import EncodeResult
 from inclet.trainer import render
 from inclet.trainer.cli import build_parser
 from inclet.trainer.commands.render import render_command
@@ -108,13 +109,13 @@ def test_an_encoder_run_asks_for_each_instruction_once_clips_included(
 ) -> None:
     # The report's clips play with the vectors training fetched, not a second request to the encoder.
     asked: list[str] = []
-    real_encode = EncoderClient.encode
+    real_encode = EncoderClient.encode_results  # every way of the client to the encoder goes through it
 
-    def counted(self: EncoderClient, texts: Sequence[str], **options: object) -> list[np.ndarray]:
+    def counted(self: EncoderClient, texts: Sequence[str], **options: object) -> list[EncodeResult]:
         asked.extend(texts)
         return real_encode(self, texts, **options)
 
-    monkeypatch.setattr(EncoderClient, "encode", counted)
+    monkeypatch.setattr(EncoderClient, "encode_results", counted)
     store = RunStore(tmp_path / "runs")
     config = TINY.model_copy(update={"method": "llm-rp"})
     run_id = store.create(config).id

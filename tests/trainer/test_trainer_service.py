@@ -125,8 +125,8 @@ def test_inclet_run_end_to_end(trainer: httpx.Client) -> None:
 
     logs = trainer.get(f"/runs/{run['id']}/logs", params={"tail": 1000}).json()["lines"]
     text = "\n".join(logs)
-    assert "fetched 72 vectors (dim 16)" in text  # the train split in one batched prefetch, k=16
-    assert "fetched 72 vectors" in text.split("fetched 72 vectors (dim 16)", 1)[1]  # then the test split
+    assert "fetched 72 vectors (dim 16, " in text  # the train split in one batched prefetch, k=16
+    assert "fetched 72 vectors" in text.split("fetched 72 vectors (dim 16, ", 1)[1]  # then the test split
     assert "finished: 2048 steps" in text
 
 
