@@ -104,9 +104,9 @@ class EncoderVectors:
         self._standardization: Standardization | None = None
         self._client: EncoderClient | None = None
         self._client_pid = 0
-        self._traffic = {"requests": 0, "instructions": 0, "computed": 0, "encoder_cache_hits": 0, "seconds": 0.0}
-        self._slowest_s = 0.0
-        self._lookups = 0
+        self._traffic: dict[str, Any] = dict.fromkeys(
+            ("requests", "instructions", "computed", "encoder_cache_hits", "lookups"), 0
+        ) | {"seconds": 0.0, "slowest_s": 0.0}
 
     def __getstate__(self) -> dict[str, Any]:
         # The HTTP client (sockets) stays behind; a worker that needs one makes its own.
@@ -138,7 +138,7 @@ class EncoderVectors:
         self._traffic["encoder_cache_hits"] += hits
         self._traffic["computed"] += len(missing) - hits
         self._traffic["seconds"] += seconds
-        self._slowest_s = max(self._slowest_s, seconds)
+        self._traffic["slowest_s"] = max(self._traffic["slowest_s"], seconds)
         log.info(
             "fetched %d vectors (dim %d, %d from the encoder's cache) in %.1fs", len(missing), self.dim, hits, seconds
         )
@@ -148,13 +148,8 @@ class EncoderVectors:
         """What this process asked of the encoder: `requests` (each one batch of instructions it lacked),
         `instructions` sent, `computed` by the encoder and `encoder_cache_hits`, `seconds` waited, the `slowest_s`
         request; `lookups` of a vector, `distinct` instructions in hand (loaded from a table or fetched)."""
-        return {
-            **self._traffic,
-            "seconds": round(self._traffic["seconds"], 3),
-            "slowest_s": round(self._slowest_s, 3),
-            "lookups": self._lookups,
-            "distinct": len(self._table),
-        }
+        rounded = {key: round(self._traffic[key], 3) for key in ("seconds", "slowest_s")}
+        return {**self._traffic, **rounded, "distinct": len(self._table)}
 
     def load_table(self, table: dict[str, list[float]], source: str) -> None:
         """Take vectors fetched earlier (`{instruction: vector}`, e.g. an experiment's, shared by its runs)."""
@@ -186,7 +181,7 @@ class EncoderVectors:
         return self._standardization.to_json()
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
-        self._lookups += 1
+        self._traffic["lookups"] += 1
         if text not in self._table:
             self.prefetch([text])
         vector = self._table[text]

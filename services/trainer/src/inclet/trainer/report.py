@@ -181,16 +181,13 @@ def _reference_lines(method: str, final: dict[str, Any], references: Sequence[Re
 
 
 def _per_task_lines(final: dict[str, Any]) -> list[str]:
-    per_split = [final[s]["per_task"] for s in _splits(final)]
-    task_ids = list(dict.fromkeys(t for per_task in per_split for t in per_task))  # held-out tasks: test only
+    per_task = {s: final[s]["per_task"] for s in _splits(final)}
+    task_ids = dict.fromkeys(t for tasks in per_task.values() for t in tasks)  # a held-out task: test only
     if not task_ids:
         return []
     lines = ["", "### Per task", "", "| task | train success | test success |", "|---|---|---|"]
     for task_id in task_ids:
-        cells = [
-            _pct(final[s]["per_task"][task_id]) if task_id in final.get(s, {}).get("per_task", {}) else "-"
-            for s in ("train", "test")
-        ]
+        cells = [_pct(per_task[s][task_id]) if task_id in per_task.get(s, {}) else "-" for s in ("train", "test")]
         lines.append(f"| {task_id} | {cells[0]} | {cells[1]} |")
     return [*lines, ""]
 
