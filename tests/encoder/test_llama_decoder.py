@@ -101,8 +101,10 @@ def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch
     from inclet.encoder.core import prompts
 
     monkeypatch.setattr(hf, "WIDE_WRITE_ROWS", wide_rows)  # 2: rows go from a token a step to written at once
-    # this machine's kernels: a row has the same bits in any block of 4 (bfloat16: 1) to 32 rows
-    assert smollm2_lm._merge_forwards
+    # Forwards are merged exactly where this machine's kernels give a row the same bits in any block of rows (as
+    # MKL's float32 and oneDNN's native bfloat16 do; emulated bfloat16 does not), and run apart elsewhere: the
+    # outcome below must hold either way.
+    assert smollm2_lm._merge_forwards == smollm2_lm.sampler.rows_independent
 
     def generate(instructions: list[str], per: int = 4) -> list:
         return smollm2_lm.generate(
@@ -127,8 +129,12 @@ def test_batches_are_merged_only_where_the_result_cannot_change(smollm2_loaded):
     assert TransformersLM(smollm2_loaded, decoder="transformers")._groups(prompts) == [[0, 1], [2]]
     shared = TransformersLM(smollm2_loaded, decoder="transformers", share_batches=True)
     assert shared._groups(prompts) == [[0, 1, 2]] and shared.sampler_id.endswith("-shared")
-    merging = TransformersLM(smollm2_loaded, share_batches=True, generation_dtype=torch.bfloat16)  # shares anyway
-    assert merging._merge_forwards and not merging.share_batches and merging._groups(prompts) == [[0, 1], [2]]
+    for dtype in (torch.float32, torch.bfloat16):
+        llama = TransformersLM(smollm2_loaded, share_batches=True, generation_dtype=dtype)
+        if llama.sampler.rows_independent:  # merged forwards share the products anyway: batches stay apart
+            assert llama._merge_forwards and not llama.share_batches and llama._groups(prompts) == [[0, 1], [2]]
+        else:  # this machine's kernels round by block size: sharing is the only way to batch them
+            assert not llama._merge_forwards and llama.share_batches and llama._groups(prompts) == [[0, 1, 2]]
 
 
 def test_where_kernels_round_by_block_size_batches_run_apart(monkeypatch):
