@@ -2,7 +2,8 @@
 its observation, and says in its info whether the agent reached the side the mission names.
 
 A corridor of 7 cells; the agent starts in the middle and steps left (0) or right (1); an episode ends at either
-end (reward 1 at the named side) or after 12 steps.
+end (reward 1 at the named side) or after 12 steps. `render_mode="rgb_array"` draws the corridor: the named end
+green, the agent red.
 """
 
 import os
@@ -18,6 +19,7 @@ MISSIONS = {
     "right": ["go right", "walk to the right end", "head to the right"],
 }
 SIZE = 7
+CELL = 16  # pixels a cell is drawn with
 # What another process (the CLI, the service, its Ray workers) needs in its environment to import this module.
 IMPORTABLE = {
     "PYTHONPATH": os.pathsep.join(
@@ -27,8 +29,11 @@ IMPORTABLE = {
 
 
 class GoToSide(gym.Env):
-    def __init__(self, max_steps: int = 12) -> None:
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, max_steps: int = 12, render_mode: str | None = None) -> None:
         self.max_steps = max_steps
+        self.render_mode = render_mode
         self.observation_space = spaces.Dict(
             {
                 "position": spaces.Box(0.0, SIZE - 1.0, shape=(1,), dtype=np.float32),
@@ -54,6 +59,13 @@ class GoToSide(gym.Env):
         reached = at_end and (self.position == 0) == (self.side == "left")
         truncated = not at_end and self.steps >= self.max_steps
         return self._obs(), float(reached), at_end, truncated, {"reached_goal": reached}
+
+    def render(self) -> np.ndarray:
+        frame = np.full((CELL, SIZE * CELL, 3), 255, dtype=np.uint8)
+        goal = 0 if self.side == "left" else SIZE - 1
+        frame[:, goal * CELL : (goal + 1) * CELL] = (0, 160, 0)
+        frame[4:-4, self.position * CELL + 4 : (self.position + 1) * CELL - 4] = (200, 0, 0)
+        return frame
 
     def _obs(self) -> dict:
         position = np.array([self.position], dtype=np.float32)

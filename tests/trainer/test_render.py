@@ -97,7 +97,7 @@ def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: P
     trained = EncoderVectors(nowhere, config.encoder_request_options())  # what training fed the policy
     trained.load_table(table, "the table")
     trained.standardize(split_texts(config, "train"), unit_norm=True)
-    scored, known = render._resolve_task("clevr_robot", TRAIN.text, None)
+    scored, known = render._resolve_task(config.declaration, TRAIN.text, None)
     rendered = render._task_vector(config, RunPaths(tmp_path / "run"), TRAIN.text, scored, known, nowhere, None)
     assert np.array_equal(rendered, trained.vector(TRAIN.text, 0))
     with pytest.raises(EncoderError):  # outside the table: the encoder is asked
@@ -202,3 +202,25 @@ def test_without_gl_the_cli_fails_cleanly_and_the_report_says_so(
     report = write_report(copy).read_text()
     (line,) = [line for line in report.splitlines() if line.startswith("No clips: ")]
     assert "cannot render offscreen" in line and not (copy / "clip_train.gif").exists()
+
+
+def test_babyai_plays_in_its_own_frames_named_actions_and_all(tmp_path: Path) -> None:
+    """A declared env renders through its own `rgb_array` frames: the built-in BabyAI GoToLocal, here, the policy
+    told a held-out mission, the episode scored on its task and named in minigrid's actions."""
+    config = TINY.model_copy(update={"env": "babyai_gotolocal", "total_steps": 512})
+    assert train(tmp_path, config) == "SUCCEEDED"
+    test = instructions("babyai_gotolocal", "test")[0]
+    first = render_episode(tmp_path, test.text, seed=1, width=128, height=128)
+    assert first.task == test.task_id and first.split == "test" and first.instruction == test.text
+    assert all(f.shape == (128, 128, 3) and f.dtype == np.uint8 for f in first.frames)
+    assert len(first.frames) == len(first.actions) + 1 and len(np.unique(first.frames[0].reshape(-1, 3), axis=0)) > 4
+    minigrid_actions = {"left", "right", "forward", "pickup", "drop", "toggle", "done"}
+    assert set(first.action_labels) <= minigrid_actions and len(first.action_labels) == len(first.actions)
+    again = render_episode(tmp_path, test.text, seed=1, width=128, height=128)
+    assert first.actions == again.actions and all(
+        np.array_equal(a, b) for a, b in zip(first.frames, again.frames, strict=True)
+    )
+    other = render_episode(tmp_path, test.text, seed=2, width=128, height=128)
+    assert not np.array_equal(other.frames[0], first.frames[0])  # the seed lays out the room
+    clips = render_clips(tmp_path)["clips"]
+    assert [c["split"] for c in clips] == ["train", "test"] and all(c["frames"] > 1 for c in clips)

@@ -15,7 +15,7 @@ import pytest
 
 from inclet.envs.declaration import EnvDeclaration
 from tests.conftest import running_service
-from tests.envs.tiny_mission_env import IMPORTABLE, declaration
+from tests.envs.tiny_mission_env import IMPORTABLE, MISSIONS, declaration
 from tests.trainer.test_trainer_service import AUTH, SMALL, TOKEN, finished, wait_for
 
 BIN = Path(sys.executable).parent
@@ -63,6 +63,14 @@ def test_the_cli_trains_a_declared_env_each_instruction_encoded_once(tmp_path: P
     assert "## Encoder traffic" in report and "6 distinct instructions in hand; 6 sent in 2 requests" in report
     saved = json.loads((run_dir / "config.json").read_text())["env"]  # the run carries its env: it can resume
     assert EnvDeclaration.model_validate(saved) == EnvDeclaration.model_validate(declaration())
+    # The env's own frames make the report's clips: a train and a test phrasing, each an episode to its end.
+    clips = json.loads((run_dir / "clips.json").read_text())["clips"]
+    assert [(c["split"], c["instruction"]) for c in clips] == [("train", "go left"), ("test", "head to the right")]
+    assert all(c["frames"] >= 4 and (run_dir / c["file"]).stat().st_size > 0 for c in clips)
+    watched = cli("render", str(run_dir), "--instruction", "walk to the right end", "--out", str(tmp_path / "e.gif"),
+                  runs_dir=runs)  # fmt: skip
+    assert watched.returncode == 0, watched.stderr
+    assert "on task right (a train instruction)" in watched.stdout and (tmp_path / "e.gif").stat().st_size > 0
 
 
 def test_an_open_env_meets_its_instructions_live(tmp_path: Path, tiny_encoder_url: str) -> None:
@@ -78,6 +86,17 @@ def test_an_open_env_meets_its_instructions_live(tmp_path: Path, tiny_encoder_ur
     traffic = status["encoder_traffic"]
     # Two episodes fit the scaling; the other missions came up in rollouts and were fetched then, once each.
     assert traffic["distinct"] == traffic["instructions"] == 6 and traffic["requests"] > 1
+    # No tasks to pick from: the clip and a watched episode play the missions the env draws.
+    (run_dir,) = runs.iterdir()
+    (clip,) = json.loads((run_dir / "clips.json").read_text())["clips"]  # no held-out missions: no test clip
+    assert clip["split"] == "train" and clip["task"] is None and clip["instruction"] in sum(MISSIONS.values(), [])
+    out = tmp_path / "own.gif"
+    watched = cli("render", str(run_dir), "--seed", "3", "--out", str(out), "--encoder-url", tiny_encoder_url,
+                  runs_dir=runs)  # fmt: skip
+    assert watched.returncode == 0, watched.stderr
+    assert "on its own mission '" in watched.stdout and out.stat().st_size > 0
+    told = cli("render", str(run_dir), "--instruction", "go left", "--task", "left", runs_dir=runs)
+    assert told.returncode == 1 and "declared without tasks" in told.stderr
 
 
 @pytest.mark.parametrize(

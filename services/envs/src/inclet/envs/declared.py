@@ -87,19 +87,27 @@ class DeclaredEnv(gym.Env):
     """The declared env on `split`, restricted to `tasks` (all when None).
 
     ``reset`` draws the env's episodes until the instruction is one of the split's phrasings of those tasks
-    (``options`` may fix ``task_id`` or ``instruction``); an open declaration (no tasks) takes every episode.
-    The state is the declared observation fields flattened (discrete ones as one-hots) and scaled.
+    (``options`` may fix ``task_id`` or ``instruction``); an open declaration (no tasks) takes every episode of
+    the split, or only those of a given ``instruction``. The state is the declared observation fields flattened
+    (discrete ones as one-hots) and scaled. ``render_mode="rgb_array"`` renders the env's own frames.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, declaration: EnvDeclaration, split: Split = "train", tasks: Sequence[str] | None = None) -> None:
+    def __init__(
+        self,
+        declaration: EnvDeclaration,
+        split: Split = "train",
+        tasks: Sequence[str] | None = None,
+        render_mode: str | None = None,
+    ) -> None:
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
         self.declaration = declaration
         self.split = split
         self.tasks = declaration.select_tasks(tasks)
-        self.env = make_env(declaration)
+        self.render_mode = render_mode
+        self.env = make_env(declaration, **({"render_mode": render_mode} if render_mode else {}))
         inner = self.env.observation_space
         self._fields = state_fields(declaration, inner)
         encoders = [self._encoder(f, inner[f]) for f in self._fields] if self._fields else [self._encoder(None, inner)]
@@ -167,6 +175,9 @@ class DeclaredEnv(gym.Env):
             self._succeeded = bool(info[rule.info])
         return self._state(obs), float(reward), bool(terminated), bool(truncated), self._info(self._succeeded)
 
+    def render(self) -> np.ndarray | None:
+        return self.env.render()  # type: ignore[return-value]
+
     def close(self) -> None:
         self.env.close()
 
@@ -174,8 +185,11 @@ class DeclaredEnv(gym.Env):
         """Which instructions an episode may start with, and those words for an error."""
         split = options.get("split", self.split)
         if self.declaration.open:
-            if options.get("instruction") is not None or options.get("task_id") is not None:
-                raise ValueError("an env declared without tasks cannot fix an episode's instruction or task")
+            if options.get("task_id") is not None:
+                raise ValueError("an env declared without tasks has no task to fix an episode's goal by")
+            if options.get("instruction") is not None:  # the env's own missions: drawn until it comes
+                text = options["instruction"]
+                return {text}.__contains__, repr(text)
             if split == "all" or not self.declaration.held_out:
                 return (lambda text: True), "any"
             return (lambda text: self.declaration.split_of_mission(text) == split), f"the {split} split"

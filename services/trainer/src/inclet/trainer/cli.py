@@ -134,7 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     render = commands.add_parser("render", help="Watch a trained run: one episode of its policy as an animated GIF.")
     render.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="The run folder (its latest checkpoint plays).")
-    render.add_argument("--instruction", required=True, help="What the policy is told, e.g. a catalogue instruction.")
+    render.add_argument(
+        "--instruction",
+        help="What the policy is told, e.g. a catalogue instruction (required, but in an env declared without tasks, "
+        "which plays the mission its seed draws).",
+    )
     render.add_argument(
         "--task", help="Task id to score against (default: the instruction's own; required outside the catalogue)."
     )

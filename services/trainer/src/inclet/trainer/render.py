@@ -1,8 +1,9 @@
 """Watch a trained policy: one episode of a run's latest checkpoint, rendered offscreen to frames and a GIF.
 
 The policy plays as the run's evaluation plays it (greedy or sampled, `eval_deterministic`), its sampled actions
-drawn from a generator seeded with the episode's seed, so a seed always gives the same frames. MuJoCo renders on
-the CPU through Mesa (EGL by default, `MUJOCO_GL`); rendering is for demos and reports, never during training.
+drawn from a generator seeded with the episode's seed, so a seed always gives the same frames. CLEVR-Robot's scene
+is rendered by MuJoCo on the CPU through Mesa (EGL by default, `MUJOCO_GL`); a declared env (BabyAI, a user's)
+by its own `render_mode="rgb_array"`. Rendering is for demos and reports, never during training.
 """
 
 import importlib
@@ -12,7 +13,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,8 @@ from stable_baselines3 import PPO
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
 from inclet.envs import ENV_OF_ID
 from inclet.envs import instructions as ins
+from inclet.envs.declaration import EnvDeclaration
+from inclet.envs.declared import DeclaredEnv
 from inclet.shared.client import EncoderError
 from inclet.trainer.conditioning import OneHotVectors, OracleVectors, split_texts
 from inclet.trainer.config import RunConfig
@@ -71,10 +74,11 @@ class Episode:
     """One rendered episode: frame 0 is the start, frame i the scene after action i."""
 
     instruction: str
-    task: str  # the goal the episode is scored against (the env's task id)
+    task: str | None  # the goal the episode is scored against (the env's task id); None: an open env's own
     split: str | None  # "train", "test" or None for an instruction outside the env's catalogue
     frames: list[np.ndarray]  # H x W x 3 uint8
     actions: list[int]
+    action_labels: list[str]  # what each action does, in the env's words
     rewards: list[float]
     success: bool
     episode_return: float
@@ -113,7 +117,7 @@ def tasks(env_name: str) -> list[str]:
 
 def render_episode(
     run_dir: Path,
-    instruction: str,
+    instruction: str | None,
     task: str | None = None,
     *,
     seed: int = 0,
@@ -122,7 +126,9 @@ def render_episode(
     height: int = 240,
 ) -> Episode:
     """One episode of the latest checkpoint of the run in `run_dir`, conditioned on `instruction`, scored against
-    `task` (default: the instruction's own task; required for an instruction outside the env's catalogue).
+    `task` (default: the instruction's own task; required for an instruction outside the env's catalogue). An env
+    declared without tasks plays its own episodes: of `instruction` (drawn until it comes), or when None, the
+    first its `seed` draws.
 
     Encoder methods take the vector from the run's `vector_table` when it has the instruction, else from the
     encoder through `connection` (default: the run's own encoder URL and deadline, the environment's token).
@@ -144,17 +150,15 @@ def render_clips(
     try:
         config, _, policy = _load_run(paths.root)
         link = connection.for_run(config) if connection else None  # the encoder the run trained with
-        # The first task's train instruction and the last task's test one: two different goals to watch.
-        chosen = [("train", split_texts(config, "train")[0]), ("test", split_texts(config, "test")[-1])]
         clips = []
-        for split, text in chosen:
+        for split, text in _clip_instructions(config):
             width, height = CLIP_SIZE
-            episode = _episode(config, paths, policy, text, None, config.seed, link, vectors, width, height)
+            episode = _episode(config, paths, policy, text, None, config.seed, link, vectors, width, height, split)
             paths.clip(split).write_bytes(episode.gif())
             clips.append(
                 {
                     "split": split,
-                    "instruction": text,
+                    "instruction": episode.instruction,
                     "task": episode.task,
                     "file": paths.clip(split).name,
                     "success": episode.success,
@@ -172,6 +176,17 @@ def render_clips(
     return record
 
 
+def _clip_instructions(config: RunConfig) -> list[tuple[str, str | None]]:
+    """The first task's train instruction and the last task's test one: two different goals to watch. An env
+    without tasks: an episode it draws on each split (None)."""
+    declaration = config.declaration
+    splits = ["train", "test"] if declaration.has_test_split else ["train"]
+    if declaration.open:
+        return [(split, None) for split in splits]
+    texts = {split: split_texts(config, split) for split in splits}
+    return [(split, texts[split][0 if split == "train" else -1]) for split in splits if texts[split]]
+
+
 # --- the run, the task and the vector ---------------------------------------------------------------------------
 
 
@@ -184,35 +199,49 @@ def _load_run(run_dir: Path) -> tuple[RunConfig, RunPaths, PPO]:
         config = RunConfig.model_validate(data)
     except ValidationError as exc:  # pydantic's own message runs over many lines
         raise ValueError(f"{paths.config} is not a config this trainer reads: {exc.errors()[0]['msg']}") from None
-    if not isinstance(config.env, str) or config.env not in _VIEWS:
+    if config.env_name not in _VIEWS and config.declaration.samples_split:
         # FrankaKitchen's scene renders at ~1 s a frame on a CPU here, 280 frames an episode.
-        raise ValueError(f"rendering {config.env_name} is not supported: only {', '.join(_VIEWS)}")
+        raise ValueError(
+            f"rendering {config.env_name} is not supported: only {', '.join(_VIEWS)} and declared envs that render "
+            "rgb_array frames"
+        )
     checkpoint = paths.latest_checkpoint()
     if checkpoint is None:
         raise ValueError(f"run {run_dir.name} has no checkpoint yet: nothing to watch")
     return config, paths, PPO.load(checkpoint[0], device="cpu")
 
 
-def _resolve_task(env: str, instruction: str, task: str | None) -> tuple[ins.Task, ins.Instruction | None]:
-    """The task to score against and the catalogue entry of `instruction` (None outside the catalogue)."""
-    known = next((s for s in ins.instructions(env) if s.text == instruction), None)
-    choices = ", ".join(tasks(env))
+def _resolve_task(
+    declaration: EnvDeclaration, instruction: str | None, task: str | None
+) -> tuple[ins.Task | None, ins.Instruction | None]:
+    """The task to score against and the catalogue entry of `instruction` (None outside the catalogue); an open
+    env has neither: its episode's own mission is the goal."""
+    env = declaration.name
+    if declaration.open:
+        if task is not None:
+            raise ValueError(f"{env} is declared without tasks: its episodes are scored on their own missions")
+        return None, None
+    if instruction is None:
+        raise ValueError(f"pick one of {env}'s instructions to play")
+    known = next((s for s in declaration.instructions() if s.text == instruction), None)
+    ids = [t.id for t in declaration.task_list()]
     if task is None:
         if known is None:
             raise ValueError(
-                f"{instruction!r} is not one of {env}'s instructions: pick a task to score it against, one of {choices}"
+                f"{instruction!r} is not one of {env}'s instructions: pick a task to score it against, one of "
+                f"{', '.join(ids)}"
             )
         task = known.task_id
-    elif task not in tasks(env):
-        raise ValueError(f"unknown task {task!r} for {env}; choose one of {choices}")
-    return ins.task(env, task), known
+    elif task not in ids:
+        raise ValueError(f"unknown task {task!r} for {env}; choose one of {', '.join(ids)}")
+    return declaration.task(task), known
 
 
 def _task_vector(
     config: RunConfig,
     paths: RunPaths,
     instruction: str,
-    scored: ins.Task,
+    scored: ins.Task | None,
     known: ins.Instruction | None,
     connection: EncoderConnection | None,
     vectors: Mapping[str, ArrayLike] | None,
@@ -220,10 +249,12 @@ def _task_vector(
     """The vector the run's policy reads for `instruction`, made and scaled as its training made them."""
     if config.method == "oracle":
         # The goal the instruction names; outside the catalogue only the scored task can stand for it.
+        assert scored is not None  # oracle and one-hot runs have tasks (the config refuses open envs)
         return OracleVectors(config.declaration).vector(instruction, known.task_index if known else scored.index)
     if config.method == "onehot":
+        assert scored is not None
         if known is None:
-            raise ValueError(f"a one-hot run codes only {config.env}'s own instructions, not {instruction!r}")
+            raise ValueError(f"a one-hot run codes only {config.env_name}'s own instructions, not {instruction!r}")
         return OneHotVectors(config.declaration, config.onehot_columns).vector(instruction, scored.index)
     table = vectors or (read_json(paths.vector_table(config.vector_table), {}) if config.vector_table else {})
     raw = table.get(instruction)
@@ -250,61 +281,122 @@ def _episode(
     config: RunConfig,
     paths: RunPaths,
     policy: PPO,
-    instruction: str,
+    instruction: str | None,
     task: str | None,
     seed: int,
     connection: EncoderConnection | None,
     vectors: Mapping[str, ArrayLike] | None,
     width: int,
     height: int,
+    split: str = "all",
 ) -> Episode:
-    scored, known = _resolve_task(config.env, instruction, task)
-    vector = _task_vector(config, paths, instruction, scored, known, connection, vectors)
+    scored, known = _resolve_task(config.declaration, instruction, task)
     expected = int(policy.observation_space.shape[0])
     frames: list[np.ndarray] = []
     actions: list[int] = []
     rewards: list[float] = []
     render_s = 0.0
     info: dict[str, Any] = {"is_success": False}
-    env = gym.make(config.gym_id, split="all")  # every task, whichever the run trained on
-    try:
-        state_dim = int(np.prod(env.observation_space.shape))
+    with _PLAYING, torch.random.fork_rng(devices=[]), _scene(config, split, height, width) as scene:
+        torch.manual_seed(seed)
+        if scored is None:  # an open env: its own mission, the one asked for or the seed's
+            options = {} if instruction is None else {"instruction": instruction}
+        else:  # the task asked for; the policy is told `instruction`, whichever phrasing the env drew
+            options = {"task_id": scored.id}
+        obs, reset_info = scene.env.reset(seed=seed, options=options)
+        instruction = instruction if instruction is not None else reset_info["instruction"]
+        vector = _task_vector(config, paths, instruction, scored, known, connection, vectors)
+        state_dim = int(np.prod(scene.env.observation_space.shape))
         if state_dim + len(vector) != expected:
             raise ValueError(f"the vector has {len(vector)} dimensions, the run's policy reads {expected - state_dim}")
-        with _PLAYING, torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            renderer, camera, data = _renderer(env, config.env, height, width)
-            try:
-                obs, _ = env.reset(seed=seed, options={"task_id": scored.id})
-                done = False
-                while True:
-                    start = time.perf_counter()
-                    renderer.update_scene(data, camera=camera)
-                    frames.append(renderer.render())
-                    render_s += time.perf_counter() - start
-                    if done:
-                        break
-                    observation = np.concatenate((obs, vector))
-                    action, _ = policy.predict(observation, deterministic=config.eval_deterministic)
-                    obs, reward, terminated, truncated, info = env.step(int(action))
-                    actions.append(int(action))
-                    rewards.append(float(reward))
-                    done = terminated or truncated
-            finally:
-                renderer.close()  # left to the garbage collector, mujoco's GL context prints an AttributeError at exit
-    finally:
-        env.close()
+        done = False
+        while True:
+            start = time.perf_counter()
+            frames.append(scene.frame())
+            render_s += time.perf_counter() - start
+            if done:
+                break
+            action, _ = policy.predict(np.concatenate((obs, vector)), deterministic=config.eval_deterministic)
+            obs, reward, terminated, truncated, info = scene.env.step(int(action))
+            actions.append(int(action))
+            rewards.append(float(reward))
+            done = terminated or truncated
     return Episode(
         instruction=instruction,
-        task=scored.id,
-        split=known.split if known else None,
+        task=scored.id if scored else None,
+        split=known.split if known else (config.declaration.split_of_mission(instruction) if scored is None else None),
         frames=frames,
         actions=actions,
+        action_labels=[scene.label(a) for a in actions],
         rewards=rewards,
         success=bool(info["is_success"]),
         episode_return=float(sum(rewards)),
         render_ms_per_frame=1000 * render_s / len(frames),
     )
+
+
+@dataclass
+class _Scene:
+    """The env an episode plays in, what renders its current frame, and what an action does in words."""
+
+    env: gym.Env
+    frame: Callable[[], np.ndarray]
+    label: Callable[[int], str]
+
+
+# CLEVR-Robot's action a pushes ball a // 8 in direction a % 8 (behind = +y, left of = -x).
+_CLEVR_DIRECTIONS = ("right", "behind", "left", "in front", "behind-right", "behind-left", "front-left", "front-right")
+
+
+@contextmanager
+def _scene(config: RunConfig, split: str, height: int, width: int) -> Iterator[_Scene]:
+    """CLEVR-Robot with every task, seen by MuJoCo's camera; else the declared env on `split`, by its own frames."""
+    if config.env_name in _VIEWS:
+        env = gym.make(config.gym_id, split="all")  # every task, whichever the run trained on
+        try:
+            renderer, camera, data = _renderer(env, config.env_name, height, width)
+            try:
+
+                def frame() -> np.ndarray:
+                    renderer.update_scene(data, camera=camera)
+                    return renderer.render()
+
+                colours = ins.clevr_colours()
+                yield _Scene(env, frame, lambda a: f"push {colours[a // 8]} {_CLEVR_DIRECTIONS[a % 8]}")
+            finally:
+                renderer.close()  # left to the garbage collector, mujoco's GL context prints an AttributeError at exit
+        finally:
+            env.close()
+        return
+    declared = DeclaredEnv(config.declaration, split, render_mode="rgb_array")  # type: ignore[arg-type]
+    try:
+        # Gymnasium's envs name their actions where they have names (minigrid: an IntEnum of turns and moves).
+        names = getattr(declared.env.unwrapped, "actions", None)
+
+        def label(action: int) -> str:
+            try:
+                return names(action).name.replace("_", " ") if names is not None else str(action)  # type: ignore[misc]
+            except (TypeError, ValueError):
+                return str(action)
+
+        yield _Scene(declared, lambda: _env_frame(declared, height, width), label)
+    finally:
+        declared.close()
+
+
+def _env_frame(env: DeclaredEnv, height: int, width: int) -> np.ndarray:
+    """The env's own rgb_array frame, fitted into `width` x `height` with its proportions kept (black bars)."""
+    frame = env.render()
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3:
+        raise RenderUnavailable(f"{env.declaration.gym_id} rendered no rgb_array frame (got {type(frame).__name__})")
+    image = Image.fromarray(np.ascontiguousarray(frame[..., :3], dtype=np.uint8))
+    scale = min(width / image.width, height / image.height)
+    size = (max(1, round(image.width * scale)), max(1, round(image.height * scale)))
+    # Nearest keeps a grid world's cells sharp when enlarged; a box filter keeps thin lines when shrunk.
+    image = image.resize(size, Image.Resampling.NEAREST if scale >= 1 else Image.Resampling.BOX)
+    canvas = Image.new("RGB", (width, height))
+    canvas.paste(image, ((width - size[0]) // 2, (height - size[1]) // 2))
+    return np.asarray(canvas)
 
 
 def _renderer(env: gym.Env, env_name: str, height: int, width: int) -> tuple[Any, mujoco.MjvCamera, mujoco.MjData]:

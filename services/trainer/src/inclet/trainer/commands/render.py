@@ -24,7 +24,8 @@ def render_command(settings: TrainerSettings, args: argparse.Namespace) -> int:
         return 1
     verdict = "success" if episode.success else "no success"
     split = f"a {episode.split} instruction" if episode.split else "an instruction outside the catalogue"
-    print(f"{verdict} on task {episode.task} ({split}), return {episode.episode_return:.2f}")
+    goal = f"task {episode.task}" if episode.task else f"its own mission {episode.instruction!r}"
+    print(f"{verdict} on {goal} ({split}), return {episode.episode_return:.2f}")
     print(f"{len(episode.frames)} frames ({len(episode.actions)} steps), {episode.render_ms_per_frame:.1f} ms a frame")
     print(f"wrote {args.out}")
     return 0

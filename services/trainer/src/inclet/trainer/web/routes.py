@@ -279,13 +279,13 @@ def play(
     task: Annotated[str, Form()] = "",
     seed: Annotated[int, Form(ge=0)] = 0,
 ) -> Response:
-    """One episode, rendered: the typed instruction when there is one, else the picked one."""
+    """One episode, rendered: the typed instruction when there is one, else the picked one (else, in an env without
+    tasks, the mission the seed draws)."""
     state = _run(manager, run_id)
     config = manager.store.config(run_id)
-    env = config.env_name
-    text = custom.strip() or instruction
+    text = custom.strip() or instruction or None  # none: an open env's own mission
     try:
-        context = watch.episode_view(manager.store.dir(run_id), env, text, task or None, seed, settings.encoder())
+        context = watch.episode_view(manager.store.dir(run_id), text, task or None, seed, settings.encoder())
     except (ValueError, EncoderError, RenderUnavailable) as exc:
         context = {"error": f"Could not play it: {exc}"}
     if is_htmx(request):
