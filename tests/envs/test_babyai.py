@@ -98,3 +98,29 @@ def test_a_threaded_vec_env_steps_it_with_auto_resets() -> None:
             assert infos[i]["split"] == "train" and infos[i]["terminal_observation"].shape == (STATE_DIM,)
     assert episodes >= 4  # 64-step episodes at most
     env.close()
+
+
+def test_the_pickuploc_example_fits_its_level_and_its_oracle_reads_every_mission() -> None:
+    """The worked example of the README, as a user runs it: an open set of PickupLoc missions, purple held out."""
+    from pathlib import Path
+
+    from inclet.envs.declaration import load
+    from inclet.envs.declared import probe
+
+    path = Path(__file__).resolve().parents[2] / "examples" / "envs" / "babyai_pickuploc.json"
+    decl = load(path)
+    assert decl.open and decl.has_test_split
+    readme = (path.parents[2] / "README.md").read_text()
+    assert "```json\n" + path.read_text() + "```" in readme  # the README shows the file as it is
+    probe(decl)
+    missions = {split: set() for split in ("train", "test")}
+    for split in missions:
+        env = DeclaredEnv(decl, split)
+        for seed in range(40):
+            missions[split].add(env.reset(seed=seed)[1]["instruction"])
+    assert all("purple" in m for m in missions["test"]) and not any("purple" in m for m in missions["train"])
+    for mission in missions["train"] | missions["test"]:
+        colour, kind, place = decl.mission_goal(mission)
+        assert kind is not None or " object" in mission, mission  # every mission names its object's type or none
+        assert (colour is None) == (not any(c in mission for c in decl.mission_parts["colour"])), mission
+        assert (place is None) == (" you" not in mission and " your " not in mission), mission

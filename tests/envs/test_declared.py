@@ -74,6 +74,15 @@ def test_an_open_instruction_set_holds_out_the_missions_a_pattern_matches() -> N
     assert DeclaredEnv(decl, "test").reset(seed=0)[1]["split"] == "test"
 
 
+def test_mission_parts_read_the_first_whole_word_of_each_part() -> None:
+    parts = {"colour": ["red", "green"], "object": ["ball", "box"], "place": ["on your left", "left"]}
+    decl = EnvDeclaration.model_validate(declaration(tasks=[], mission_parts=parts))
+    assert decl.mission_goal("pick up the green box on your left") == ("green", "box", "on your left")
+    assert decl.mission_goal("pick up a ball") == (None, "ball", None)  # "a" names no colour
+    assert decl.mission_goal("put the red boxes by the green ball") == ("red", "ball", None)  # whole words, first
+    assert decl.mission_goal("turn left") == (None, None, "left")
+
+
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
@@ -105,6 +114,8 @@ def test_a_declaration_that_does_not_fit_its_env_is_refused_with_the_reason(chan
         ({"colour": "red"}, "Extra inputs are not permitted"),
         ({"held_out": ["right"]}, "declared tasks are split by their phrasings"),
         ({"tasks": [], "held_out": ["(unclosed"]}, "is not a regular expression"),
+        ({"mission_parts": {"side": ["left"]}}, "declared tasks give their goals' parts"),
+        ({"tasks": [], "mission_parts": {"side": []}}, "each part lists non-empty words"),
     ],
 )
 def test_a_malformed_declaration_fails_validation(changes: dict, message: str) -> None:

@@ -150,10 +150,14 @@ def test_experiment_runs_on_babyai_and_evaluates_the_held_out_pairs(tmp_path: Pa
 
 def test_experiment_on_an_open_declared_env_meets_held_out_missions_live(tmp_path: Path, tiny_encoder_url: str) -> None:
     env_file = tmp_path / "go_to_side.json"
-    env_file.write_text(json.dumps(declaration(tasks=[], held_out=["right"])))  # every "right" mission held out
+    # Every "right" mission held out; the oracle reads each mission's side.
+    env_file.write_text(
+        json.dumps(declaration(tasks=[], held_out=["right"], mission_parts={"side": ["left", "right"]}))
+    )
     out = tmp_path / "open"
-    done = experiment("--out", str(out), "--env", str(env_file), "--methods", "llm-rp", "--seeds", "0", "--steps",
-                      "1024", "--encoder-url", tiny_encoder_url, *SMALL, runs_dir=tmp_path, **IMPORTABLE)  # fmt: skip
+    done = experiment("--out", str(out), "--env", str(env_file), "--methods", "oracle,llm-rp", "--seeds", "0",
+                      "--steps", "1024", "--encoder-url", tiny_encoder_url, *SMALL, runs_dir=tmp_path,
+                      **IMPORTABLE)  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     assert set(json.loads((out / "vectors" / "llm-rp.json").read_text())) == set(MISSIONS["left"])  # the sample's
     run = status(out, "llm-rp-s0")
@@ -162,4 +166,6 @@ def test_experiment_on_an_open_declared_env_meets_held_out_missions_live(tmp_pat
     assert run["encoder_traffic"]["instructions"] == len(MISSIONS["right"]) and run["encoder_traffic"]["distinct"] == 6
     last = json.loads((out / "runs" / "llm-rp-s0" / "evaluations.json").read_text())[-1]
     assert last["test"]["episodes"] == 4 and last["test"]["per_task"] == {}
-    assert json.loads((out / "results.json").read_text())["experiment"]["env"]["name"] == "go_to_side"
+    results = json.loads((out / "results.json").read_text())
+    assert results["experiment"]["env"]["name"] == "go_to_side"
+    assert status(out, "oracle-s0")["status"] == "SUCCEEDED" and set(results["methods"]) == {"oracle", "llm-rp"}

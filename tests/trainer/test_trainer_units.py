@@ -291,3 +291,17 @@ def test_an_env_declaration_fills_unset_run_settings_with_its_measured_defaults(
     explicit = RunConfig(env=env, method="oracle", total_steps=100, ppo={"pi_layers": [4]}, preset="paper-table2")
     assert explicit.ppo.pi_layers == [4] and explicit.n_envs == 16  # the run's own settings, then its preset's, win
     assert RunConfig.model_validate_json(config.model_dump_json()) == config  # config.json holds them resolved
+
+
+def test_an_open_envs_oracle_codes_the_parts_its_declaration_names() -> None:
+    open_env = declaration(tasks=[])
+    with pytest.raises(ValidationError, match="oracle codes the env's declared tasks"):
+        RunConfig(env=open_env, method="oracle", total_steps=100)
+    parts = {"side": ["left", "right"], "pace": ["walk", "head"]}
+    config = RunConfig(env={**open_env, "mission_parts": parts}, method="oracle", total_steps=100)
+    with pytest.raises(ValidationError, match="onehot codes the env's declared tasks"):
+        RunConfig(env={**open_env, "mission_parts": parts}, method="onehot", total_steps=100)
+    oracle = OracleVectors(config.declaration)
+    assert oracle.dim == 3 + 3  # each part's words and a slot for "names none"
+    assert oracle.vector("walk to the left end", -1).tolist() == [1, 0, 0, 1, 0, 0]
+    assert oracle.vector("go right", -1).tolist() == [0, 1, 0, 0, 0, 1]

@@ -107,6 +107,12 @@ class EnvDeclaration(_Strict):
         description="For an env declared without tasks: regular expressions; a mission that matches one is a test "
         'mission, held out of training (e.g. `["purple"]`: every mission that names purple), the others train.',
     )
+    mission_parts: dict[str, list[str]] = Field(
+        default_factory=dict,
+        description="For an env declared without tasks: the words of each part of a mission (e.g. colour, object, "
+        "place); the oracle codes which word of each part a mission names, or that it names none. Matched as whole "
+        "words, the one that comes first in the mission.",
+    )
     samples_split: bool = Field(
         False,
         description="The env's constructor takes `split` and `tasks`, and its reset the options `task_id` and "
@@ -136,6 +142,11 @@ class EnvDeclaration(_Strict):
             raise ValueError("every task gives a goal of the same number of parts, or none does")
         if self.held_out and self.tasks:
             raise ValueError("held_out splits an open instruction set; declared tasks are split by their phrasings")
+        if self.mission_parts and self.tasks:
+            raise ValueError("mission_parts codes an open instruction set; declared tasks give their goals' parts")
+        empty = [part for part, words in self.mission_parts.items() if not words or not all(w.strip() for w in words)]
+        if empty:
+            raise ValueError(f"mission_parts: each part lists non-empty words; {empty} do not")
         for pattern in self.held_out:
             try:
                 re.compile(pattern)
@@ -176,6 +187,10 @@ class EnvDeclaration(_Strict):
         """An open env's mission's split: `test` when a `held_out` pattern matches it, else `train`."""
         return "test" if any(re.search(pattern, text) for pattern in self.held_out) else "train"
 
+    def mission_goal(self, text: str) -> tuple[str | None, ...]:
+        """The word of each of `mission_parts` that `text` names first (None: it names none)."""
+        return tuple(_first_word(words, text) for words in self.mission_parts.values())
+
     @property
     def goal_parts(self) -> bool:
         """The tasks name their goals' parts."""
@@ -210,6 +225,11 @@ class EnvDeclaration(_Strict):
         if self.name in ins.ENVS and self == builtin(self.name):
             return ins.instruction_texts(self.name)
         return list(dict.fromkeys(s.text for s in self._catalogue[1]))
+
+
+def _first_word(words: Sequence[str], text: str) -> str | None:
+    found = [(m.start(), -len(w), w) for w in words if (m := re.search(rf"\b{re.escape(w)}\b", text))]
+    return min(found)[2] if found else None
 
 
 # Measured on GoToLocal's oracle (bench/babyai.md): CLEVR-Robot's small nets and step size learn a grid world's

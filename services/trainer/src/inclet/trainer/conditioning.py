@@ -44,28 +44,42 @@ class VectorProvider(Protocol):
 class OracleVectors:
     """The ground-truth goal, no language involved: the upper bound. A one-hot of the task; where the tasks name
     their goals' parts (BabyAI's colour and object), a one-hot of each part instead, so that a task held out of
-    training is coded by parts training saw."""
+    training is coded by parts training saw. An open env with `mission_parts` (no tasks): each part of the
+    mission, parsed, as a one-hot of its words and one slot for "names none"."""
 
     def __init__(self, env: str | EnvDeclaration) -> None:
         declaration = resolve(env)
-        env_tasks = declaration.task_list()
-        if not declaration.goal_parts:
-            self._codes = np.eye(len(env_tasks), dtype=np.float32)
+        self._declaration = declaration
+        self._codes: np.ndarray | None = None
+        if declaration.mission_parts:
+            self._words = list(declaration.mission_parts.values())
+            self.dim = sum(len(words) + 1 for words in self._words)
         else:
-            values = [list(dict.fromkeys(t.goal[i] for t in env_tasks)) for i in range(len(env_tasks[0].goal))]
-            offsets = np.cumsum([0] + [len(v) for v in values])
-            self._codes = np.zeros((len(env_tasks), offsets[-1]), dtype=np.float32)
-            for t in env_tasks:
-                for i, part in enumerate(t.goal):
-                    self._codes[t.index, offsets[i] + values[i].index(part)] = 1.0
-        self.dim = self._codes.shape[1]
+            env_tasks = declaration.task_list()
+            if not declaration.goal_parts:
+                self._codes = np.eye(len(env_tasks), dtype=np.float32)
+            else:
+                values = [list(dict.fromkeys(t.goal[i] for t in env_tasks)) for i in range(len(env_tasks[0].goal))]
+                offsets = np.cumsum([0] + [len(v) for v in values])
+                self._codes = np.zeros((len(env_tasks), offsets[-1]), dtype=np.float32)
+                for t in env_tasks:
+                    for i, part in enumerate(t.goal):
+                        self._codes[t.index, offsets[i] + values[i].index(part)] = 1.0
+            self.dim = self._codes.shape[1]
         self.traffic = None
 
     def prefetch(self, texts: Sequence[str]) -> None:
         pass
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
-        return self._codes[task_index].copy()
+        if self._codes is not None:
+            return self._codes[task_index].copy()
+        vector = np.zeros(self.dim, dtype=np.float32)
+        offset = 0
+        for words, word in zip(self._words, self._declaration.mission_goal(text), strict=True):
+            vector[offset + (words.index(word) if word is not None else len(words))] = 1.0
+            offset += len(words) + 1
+        return vector
 
 
 class OneHotVectors:

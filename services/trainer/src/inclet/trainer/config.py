@@ -234,9 +234,11 @@ class RunConfig(BaseModel):
             unknown = [t for t in self.tasks if t not in known]
             if unknown or not self.tasks:
                 raise ValueError(f"unknown tasks {unknown} for {self.env_name}; known: {sorted(known)}")
-        if declaration.open and self.method in ("oracle", "onehot"):
+        parsed_oracle = self.method == "oracle" and declaration.mission_parts
+        if declaration.open and self.method in ("oracle", "onehot") and not parsed_oracle:
             raise ValueError(
-                f"{self.method} codes the env's declared tasks and phrasings; {self.env_name} declares none"
+                f"{self.method} codes the env's declared tasks and phrasings (or, for the oracle, its "
+                f"mission_parts); {self.env_name} declares none"
             )
         return self
 

@@ -248,11 +248,12 @@ def _task_vector(
 ) -> np.ndarray:
     """The vector the run's policy reads for `instruction`, made and scaled as its training made them."""
     if config.method == "oracle":
-        # The goal the instruction names; outside the catalogue only the scored task can stand for it.
-        assert scored is not None  # oracle and one-hot runs have tasks (the config refuses open envs)
-        return OracleVectors(config.declaration).vector(instruction, known.task_index if known else scored.index)
+        # The goal the instruction names; outside the catalogue only the scored task can stand for it (an open
+        # env's oracle parses the mission itself).
+        index = known.task_index if known else (scored.index if scored else -1)
+        return OracleVectors(config.declaration).vector(instruction, index)
     if config.method == "onehot":
-        assert scored is not None
+        assert scored is not None  # one-hot runs have tasks (the config refuses open envs)
         if known is None:
             raise ValueError(f"a one-hot run codes only {config.env_name}'s own instructions, not {instruction!r}")
         return OneHotVectors(config.declaration, config.onehot_columns).vector(instruction, scored.index)
