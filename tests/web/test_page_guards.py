@@ -81,6 +81,15 @@ def test_posts_from_another_origin_do_nothing(client: TestClient) -> None:
     assert list((client.app.state.settings.runs_dir).iterdir()) == []
 
 
+def test_a_pasted_env_declaration_is_the_runs_env_and_its_misfit_is_a_message(client: TestClient) -> None:
+    form = {"env": "clevr_robot", "method": "oracle", "budget": "512"}
+    declaration = {"name": "mine", "gym_id": "NoSuchLevel-v9", "tasks": [{"id": "a", "train": ["go"]}]}
+    for pasted, message in ((json.dumps(declaration), "is not a registered Gymnasium id"), ("{", "declaration: not")):
+        response = client.post("/ui/runs", data={**form, "declaration": pasted}, headers=SAME_SITE)
+        assert response.status_code == 422 and message in response.text, response.text
+    assert list((client.app.state.settings.runs_dir).iterdir()) == []
+
+
 def test_login_goes_back_to_our_pages_only() -> None:
     assert safe_next("/ui/runs/abc") == "/ui/runs/abc"
     for elsewhere in ("https://attacker.example/", "//attacker.example/ui/", "/runs", None):

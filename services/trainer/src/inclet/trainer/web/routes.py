@@ -178,12 +178,21 @@ def start_runs(
     budget: FormText,
     seeds: Annotated[str, Form()] = "0",
     overrides: Annotated[str, Form()] = "",
+    declaration: Annotated[str, Form()] = "",
 ) -> Response:
-    """The JSON API's `POST /runs`, validation and all, from the form's fields."""
+    """The JSON API's `POST /runs`, validation and all, from the form's fields (a pasted env declaration in place
+    of the picked env)."""
     started: list[RunState] = []
     errors: list[str] = []
     try:
-        body = {"env": env, "method": method, "budget": budget, "seeds": _seeds(seeds), "overrides": _json(overrides)}
+        chosen_env = _json(declaration, "declaration") if declaration.strip() else env
+        body = {
+            "env": chosen_env,
+            "method": method,
+            "budget": budget,
+            "seeds": _seeds(seeds),
+            "overrides": _json(overrides, "overrides"),
+        }
         started = create_runs(RunRequest.model_validate(body), manager, settings)
     except ValidationError as exc:
         errors = _messages(exc.errors(include_url=False))
@@ -202,11 +211,11 @@ def _seeds(text: str) -> list[int]:
         raise ValueError(f"seeds: give whole numbers separated by commas, not {text!r}") from None
 
 
-def _json(text: str) -> Any:
+def _json(text: str, field: str) -> Any:
     try:
         return json.loads(text) if text.strip() else {}
     except json.JSONDecodeError as exc:
-        raise ValueError(f"overrides: not JSON ({exc})") from None
+        raise ValueError(f"{field}: not JSON ({exc})") from None
 
 
 def _run(manager: RayRuns, run_id: str) -> RunState:
