@@ -169,3 +169,22 @@ def test_stop_and_resume_call_the_manager_and_say_what_it_said(tmp_path: Path) -
         assert "STOPPED" in stopped.text and 'id="resume"' in stopped.text and "every 2s" not in stopped.text
         busy = client.post(f"/ui/runs/{run.id}/resume", headers=SAME_SITE)
         assert busy.status_code == 200 and "being written by another process" in busy.text
+
+
+def test_an_open_env_run_plays_its_own_missions_on_the_watch_page(client: TestClient) -> None:
+    """An env declared without tasks (its oracle reading each mission's side): nothing to pick, the seed's own
+    mission plays, rendered through the env's own frames."""
+    from inclet.trainer.training import train
+    from tests.envs.tiny_mission_env import MISSIONS, declaration
+
+    env = declaration(tasks=[], mission_parts={"side": ["left", "right"]})
+    config = RunConfig(env=env, method="oracle", total_steps=256, n_envs=2, eval_every=0, eval_episodes=2,
+                       ppo={"batch_size": 64, "n_minibatches": 4, "n_epochs": 1})  # fmt: skip
+    store = client.app.state.manager.store
+    run_id = store.create(config).id
+    assert train(store.dir(run_id), config) == "SUCCEEDED"
+    page = client.get(f"/ui/runs/{run_id}/watch")
+    assert page.status_code == 200 and "The env draws its own missions" in page.text and 'name="task"' not in page.text
+    played = client.post(f"/ui/runs/{run_id}/watch", data={"instruction": "", "seed": "2"}, headers=SAME_SITE)
+    assert played.status_code == 200 and "Scored on the env's own mission" in played.text
+    assert "data:image/gif;base64," in played.text and any(m in played.text for m in sum(MISSIONS.values(), []))
