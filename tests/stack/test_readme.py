@@ -143,7 +143,8 @@ def row_id(row: dict[str, str]) -> str:
 def test_results_table_matches_committed_results(row: dict[str, str]) -> None:
     folder, method = code(row["result"]), code(row["method"])
     results = read(RESULTS / folder / "results.json")
-    assert row["env"] == results["experiment"]["env"], (folder, row["env"])
+    env = results["experiment"]["env"]  # a built-in env's name, or a declared env's declaration
+    assert row["env"] == (env["name"] if isinstance(env, dict) else env), (folder, row["env"])
     assert method in results["methods"], f"{folder} has no {method!r}; it has {sorted(results['methods'])}"
     final = results["methods"][method]["final"]
     assert int(row["steps"].replace(",", "")) == final["steps"], (folder, method, row["steps"], final["steps"])
