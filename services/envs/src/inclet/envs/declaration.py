@@ -5,8 +5,9 @@ A declaration says which env to make (a Gymnasium id from any installed package,
 episode's instruction is (an ``info`` key, or an observation field such as BabyAI's ``mission``), how success
 shows (an ``info`` key, or a step reward above a threshold), which observation parts form the state, and,
 where the user has them, the tasks with their train and test phrasings: splits, the oracle, the one-hot and
-the per-task reports need those. :func:`inclet.envs.declared.make_declared` makes the env it describes;
-CLEVR-Robot, FrankaKitchen and BabyAI GoToLocal are declarations too (:func:`builtin`).
+the per-task reports need those; an open set may instead name held-out patterns and the parts of its missions
+(for the oracle). :class:`inclet.envs.declared.DeclaredEnv` makes the env it describes; CLEVR-Robot,
+FrankaKitchen and BabyAI GoToLocal are declarations too (:func:`builtin`).
 """
 
 from __future__ import annotations
