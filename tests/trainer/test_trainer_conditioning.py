@@ -2,6 +2,7 @@
 
 import os
 import pickle
+import threading
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +14,10 @@ from inclet.shared.client import EncoderClient, EncoderUnavailable
 from inclet.trainer.conditioning import EncoderVectors, InstructionConditioned
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
-from tests.conftest import free_port
+from inclet.trainer.env_factory import make_vec_env
+from tests.conftest import free_port, wait_until
+from tests.envs.tiny_mission_env import MISSIONS
+from tests.envs.tiny_mission_env import declaration as mission_declaration
 
 OPTIONS = {"method": "inclet", "k": 16, "n": 5, "seed": 0, "projection_seed": 0}
 
@@ -105,3 +109,68 @@ def test_hidden_size_embeddings_get_the_linear_layer_unless_the_run_says_otherwi
     for method in ("inclet", "inclet-grounded", "llm-rp", "onehot", "oracle"):
         assert linear_dim(method) is None
         assert linear_dim(method, vector_input="linear", linear_dim=8) == 8
+
+
+class HeldClient(EncoderClient):
+    """A real client whose requests wait until the test lets them go."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.release = threading.Event()
+        self.calls: list[list[str]] = []
+
+    def encode_results(self, instructions, **options):  # type: ignore[no-untyped-def]
+        self.calls.append(list(instructions))
+        assert self.release.wait(60), "the test never released the request"
+        return super().encode_results(instructions, **options)
+
+
+@pytest.mark.parametrize("vec_env", ["batched", "dummy", "subproc"])
+def test_an_episode_met_with_a_cold_instruction_is_redrawn_while_its_vector_is_fetched(
+    tiny_encoder_url: str, vec_env: str
+) -> None:
+    config = RunConfig(env=mission_declaration(tasks=[]), method="llm-rp", total_steps=1, vec_env=vec_env)
+    provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
+    cold = "head to the right"
+    provider.prefetch([text for texts in MISSIONS.values() for text in texts if text != cold])
+    held = HeldClient(tiny_encoder_url)
+    provider._worker_client = held
+    env = make_vec_env(config, provider, "train", 4, live="redraw")
+    env.seed(0)
+    try:
+        obs = env.reset()
+        meetings = 0
+        for _ in range(60):  # the fetch is held: every env steps on with a mission in hand
+            assert cold not in env.instructions
+            for row, text in zip(obs, env.instructions, strict=True):
+                np.testing.assert_array_equal(row[env.state_dim :], provider.vector(text, -1))
+            obs, _, dones, _ = env.step(np.random.default_rng(len(held.calls)).integers(2, size=4))
+            meetings += int(dones.sum())
+        assert held.calls == [[cold]] and provider.traffic["deferred"] >= 1 and meetings > 0
+        held.release.set()
+        wait_until(lambda: provider.ready(cold), what="the deferred vector")
+        for _ in range(200):  # now it is played like any other
+            obs, _, _, _ = env.step(np.ones(4, dtype=int))
+            if cold in env.instructions:
+                break
+        assert cold in env.instructions
+        row = obs[env.instructions.index(cold)]
+        np.testing.assert_array_equal(row[env.state_dim :], provider.vector(cold, -1))
+        traffic = provider.traffic
+        assert traffic["instructions"] == traffic["distinct"] == 6 and traffic["requests"] == 2
+        assert traffic["background_s"] > 0
+    finally:
+        env.close()
+        provider.close()
+
+
+def test_a_background_fetch_that_fails_fails_the_rollout(tiny_encoder_url: str) -> None:
+    provider = EncoderVectors(link(f"http://127.0.0.1:{free_port()}", deadline_s=0.5), OPTIONS)
+    provider.load_table({"go left": [0.5, 0.5]}, "a test")
+    provider.defer(["go right"])
+    wait_until(lambda: provider._failure is not None, what="the failed fetch")
+    with pytest.raises(EncoderUnavailable):
+        provider.ready("go left")
+    with pytest.raises(EncoderUnavailable):
+        provider.prefetch(["go right"])
+    provider.close()

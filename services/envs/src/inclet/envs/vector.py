@@ -109,6 +109,12 @@ class InProcessVecEnv(VecEnv):
             infos[i] = info
         return self._obs.copy(), rewards, dones, infos
 
+    def restart(self, index: int) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start env ``index``'s next episode now, dropping the one it has begun (and not yet stepped): a wrapper
+        that will not play that episode draws another. Its first observation and reset info."""
+        self._obs[index], self.reset_infos[index] = self._reset_env(index, None, {})
+        return self._obs[index].copy(), self.reset_infos[index]
+
     def _parallel(self, work: Callable[[np.ndarray], None]) -> None:
         if self._pool is None:
             work(self._chunks[0])

@@ -1,15 +1,18 @@
 """Instruction conditioning: a vector per instruction, and the wrappers that append it to the state.
 
 Vector tables are filled in the run's process (one batched encoder call per split), so the rollout loop never
-waits on the network; the VecEnv wrapper, in that same process whatever steps the envs, asks for the instructions
-it meets outside the table in one batch per step. Never a zero or stale vector: a provider returns the encoder's
-answer or raises.
+waits on the network; the VecEnv wrapper, in that same process whatever steps the envs, meets the instructions
+outside the table (an open env's missions) in one of two ways: it redraws those episodes while their vectors are
+fetched in the background (`live="redraw"`), or waits for them, one batch per step (`"wait"`). Never a zero or stale
+vector: a provider returns the encoder's answer or raises.
 """
 
 import logging
 import os
+import threading
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from types import MappingProxyType
 from typing import Any, Literal, Protocol
 
@@ -17,10 +20,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from inclet.envs.declaration import EnvDeclaration, resolve
 from inclet.envs.instructions import Split
+from inclet.envs.vector import InProcessVecEnv
 from inclet.shared.client import EncoderClient
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
@@ -36,12 +40,35 @@ class VectorProvider(Protocol):
     dim: int
     traffic: dict[str, Any] | None
 
-    def prefetch(self, texts: Sequence[str]) -> None: ...
+    def prefetch(self, texts: Sequence[str]) -> None:
+        """Have the vectors of `texts` in hand, waiting for them."""
+
+    def ready(self, text: str) -> bool:
+        """Whether `vector(text, ...)` answers without waiting."""
+
+    def defer(self, texts: Sequence[str]) -> None:
+        """The caller redraws the episodes of `texts` (not `ready`): fetch their vectors in the background."""
 
     def vector(self, text: str, task_index: int) -> np.ndarray: ...
 
 
-class OracleVectors:
+class _ComputedVectors:
+    """A provider whose vectors are computed here, from the text or the task: every one is always ready."""
+
+    dim: int
+    traffic = None
+
+    def prefetch(self, texts: Sequence[str]) -> None:
+        pass
+
+    def ready(self, text: str) -> bool:
+        return True
+
+    def defer(self, texts: Sequence[str]) -> None:
+        pass
+
+
+class OracleVectors(_ComputedVectors):
     """The ground-truth goal, no language involved: the upper bound. A one-hot of the task; where the tasks name
     their goals' parts (BabyAI's colour and object), a one-hot of each part instead, so that a task held out of
     training is coded by parts training saw. An open env with `mission_parts` (no tasks): each part of the
@@ -66,10 +93,6 @@ class OracleVectors:
                     for i, part in enumerate(t.goal):
                         self._codes[t.index, offsets[i] + values[i].index(part)] = 1.0
             self.dim = self._codes.shape[1]
-        self.traffic = None
-
-    def prefetch(self, texts: Sequence[str]) -> None:
-        pass
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
         if self._codes is not None:
@@ -82,7 +105,7 @@ class OracleVectors:
         return vector
 
 
-class OneHotVectors:
+class OneHotVectors(_ComputedVectors):
     """One-hot of the instruction among the env's distinct instruction strings: every train and test string
     (`columns="all"`), or the train strings only, an instruction outside them coded as zeros (`"train"`)."""
 
@@ -93,10 +116,6 @@ class OneHotVectors:
         self._index = {text: i for i, text in enumerate(dict.fromkeys(texts))}
         self._known = set(known)  # any other text is an error, never a zero vector
         self.dim = len(self._index)
-        self.traffic = None
-
-    def prefetch(self, texts: Sequence[str]) -> None:
-        pass
 
     def vector(self, text: str, task_index: int) -> np.ndarray:
         if text not in self._known:
@@ -108,7 +127,9 @@ class OneHotVectors:
 
 
 class EncoderVectors:
-    """Vectors from the encoder service over HTTP, each distinct instruction fetched once per process."""
+    """Vectors from the encoder service over HTTP, each distinct instruction fetched once per process: waited for
+    (`prefetch`, `vector`) or fetched in the background (`defer`), on one worker thread that batches whatever has
+    been deferred since its last request."""
 
     def __init__(self, connection: EncoderConnection, options: dict[str, Any]) -> None:
         self.connection = connection
@@ -119,12 +140,29 @@ class EncoderVectors:
         self._client: EncoderClient | None = None
         self._client_pid = 0
         self._traffic: dict[str, Any] = dict.fromkeys(
-            ("requests", "instructions", "computed", "encoder_cache_hits", "lookups"), 0
-        ) | {"seconds": 0.0, "slowest_s": 0.0}
+            ("requests", "instructions", "computed", "encoder_cache_hits", "lookups", "deferred"), 0
+        ) | {"seconds": 0.0, "slowest_s": 0.0, "background_s": 0.0}
+        self._start_background()
+
+    def _start_background(self) -> None:
+        self._changed = threading.Condition()  # guards the four below
+        self._queued: dict[str, None] = {}  # deferred, not yet sent
+        self._in_flight: set[str] = set()  # deferred, not yet in the table
+        self._draining = False
+        self._failure: BaseException | None = None
+        self._worker: ThreadPoolExecutor | None = None
+        self._worker_client: EncoderClient | None = None
 
     def __getstate__(self) -> dict[str, Any]:
-        # The HTTP client (sockets) stays behind; a worker that needs one makes its own.
-        return {**self.__dict__, "_client": None, "_client_pid": 0}
+        # The HTTP clients (sockets), the worker and its lock stay behind; a copy starts its own.
+        state = {**self.__dict__, "_client": None, "_client_pid": 0}
+        for key in ("_changed", "_queued", "_in_flight", "_draining", "_failure", "_worker", "_worker_client"):
+            state.pop(key)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._start_background()
 
     def _http(self) -> EncoderClient:
         if self._client is None or self._client_pid != os.getpid():  # a forked worker must not share sockets
@@ -133,37 +171,105 @@ class EncoderVectors:
         return self._client
 
     def prefetch(self, texts: Sequence[str]) -> None:
-        """Fetch every instruction not yet in the table, batched (raises `EncoderError` after the deadline)."""
-        missing = [t for t in dict.fromkeys(texts) if t not in self._table]
-        if not missing:
+        """Fetch every instruction not yet in the table, batched, and wait for those being fetched in the
+        background (raises `EncoderError` after the deadline, or what a background fetch raised)."""
+        wanted = [t for t in dict.fromkeys(texts) if t not in self._table]
+        if not wanted:
             return
         start = time.perf_counter()
-        results = self._http().encode_results(missing, **self.options)
-        for text, result in zip(missing, results, strict=True):
-            vector = np.asarray(result.vector, dtype=np.float32)
+        with self._changed:
+            self._changed.wait_for(lambda: self._failure is not None or not self._in_flight.intersection(wanted))
+        self._raise_background_failure()
+        missing = [t for t in wanted if t not in self._table]
+        if missing:
+            self._fetch(missing, self._http())
+        self._traffic["seconds"] += time.perf_counter() - start
+
+    def ready(self, text: str) -> bool:
+        self._raise_background_failure()
+        return text in self._table
+
+    def defer(self, texts: Sequence[str]) -> None:
+        self._raise_background_failure()
+        self._traffic["deferred"] += len(texts)
+        with self._changed:
+            new = [t for t in dict.fromkeys(texts) if t not in self._table and t not in self._in_flight]
+            self._queued.update(dict.fromkeys(new))
+            self._in_flight.update(new)
+            if new and not self._draining:
+                self._draining = True
+                if self._worker is None:
+                    self._worker = ThreadPoolExecutor(1, "inclet-encoder")
+                self._worker.submit(self._drain)
+
+    def _drain(self) -> None:
+        """On the worker thread: send what is queued, one request at a time, until nothing is."""
+        if self._worker_client is None:
+            self._worker_client = self.connection.client()
+        while True:
+            with self._changed:
+                batch = list(self._queued)
+                self._queued.clear()
+                if not batch:
+                    self._draining = False
+                    return
+            start = time.perf_counter()
+            try:
+                self._fetch(batch, self._worker_client)
+            except BaseException as failure:  # the rollout re-raises it at its next look (`ready`, `prefetch`)
+                with self._changed:
+                    self._failure = failure
+                    self._draining = False
+                    self._changed.notify_all()
+                return
+            with self._changed:
+                self._in_flight.difference_update(batch)
+                self._traffic["background_s"] += time.perf_counter() - start
+                self._changed.notify_all()
+
+    def _raise_background_failure(self) -> None:
+        if self._failure is not None:
+            raise self._failure
+
+    def _fetch(self, texts: list[str], client: EncoderClient) -> None:
+        start = time.perf_counter()
+        results = client.encode_results(texts, **self.options)
+        vectors = [np.asarray(result.vector, dtype=np.float32) for result in results]
+        for text, vector in zip(texts, vectors, strict=True):
             if not np.all(np.isfinite(vector)):
                 raise ValueError(f"encoder returned a non-finite vector for {text!r}")
-            self._table[text] = vector
-        self.dim = len(results[0].vector)
         seconds = time.perf_counter() - start
         hits = sum(r.cached for r in results)
-        self._traffic["requests"] += 1
-        self._traffic["instructions"] += len(missing)
-        self._traffic["encoder_cache_hits"] += hits
-        self._traffic["computed"] += len(missing) - hits
-        self._traffic["seconds"] += seconds
-        self._traffic["slowest_s"] = max(self._traffic["slowest_s"], seconds)
+        with self._changed:
+            self._table.update(zip(texts, vectors, strict=True))
+            self.dim = len(vectors[0])
+            self._traffic["requests"] += 1
+            self._traffic["instructions"] += len(texts)
+            self._traffic["encoder_cache_hits"] += hits
+            self._traffic["computed"] += len(texts) - hits
+            self._traffic["slowest_s"] = max(self._traffic["slowest_s"], seconds)
         log.info(
-            "fetched %d vectors (dim %d, %d from the encoder's cache) in %.1fs", len(missing), self.dim, hits, seconds
+            "fetched %d vectors (dim %d, %d from the encoder's cache) in %.1fs", len(texts), self.dim, hits, seconds
         )
+
+    def close(self) -> None:
+        """Stop the background worker (a request in flight ends within the connection's deadline)."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=False, cancel_futures=True)
+            self._worker = None
 
     @property
     def traffic(self) -> dict[str, Any]:
         """What this process asked of the encoder: `requests` (each one batch of instructions it lacked),
-        `instructions` sent, `computed` by the encoder and `encoder_cache_hits`, `seconds` waited, the `slowest_s`
-        request; `lookups` of a vector, `distinct` instructions in hand (loaded from a table or fetched)."""
-        rounded = {key: round(self._traffic[key], 3) for key in ("seconds", "slowest_s")}
-        return {**self._traffic, **rounded, "distinct": len(self._table)}
+        `instructions` sent, `computed` by the encoder and `encoder_cache_hits`, `seconds` the run waited for
+        vectors, the `slowest_s` request; `deferred` episodes redrawn while their instruction was fetched in the
+        background, `background_s` those fetches took; `lookups` of a vector, `distinct` instructions in hand
+        (loaded from a table or fetched)."""
+        with self._changed:
+            counts = dict(self._traffic)
+            distinct = len(self._table)
+        rounded = {key: round(counts[key], 3) for key in ("seconds", "slowest_s", "background_s")}
+        return {**counts, **rounded, "distinct": distinct}
 
     def load_table(self, table: dict[str, list[float]], source: str) -> None:
         """Take vectors fetched earlier (`{instruction: vector}`, e.g. an experiment's, shared by its runs)."""
@@ -249,24 +355,35 @@ class InstructionConditioned(gym.Wrapper):
 class VecInstructionConditioned(VecEnvWrapper):
     """The same for a VecEnv: each env's vector is chosen from its reset info (SB3's `reset_infos`), the vectors of
     envs starting an episode together fetched in one batched request, and a finished episode's
-    `terminal_observation` keeps the vector it was played with."""
+    `terminal_observation` keeps the vector it was played with.
 
-    def __init__(self, venv: VecEnv, provider: VectorProvider) -> None:
+    An episode whose instruction's vector is not in hand: `live="wait"` waits for it (the rollout stops for the
+    request); `"redraw"` has the provider fetch it in the background and starts that env's episode afresh, up to
+    `MAX_REDRAWS` times a step (then it waits), so the other envs and the redrawn one step on at once. A redrawn
+    episode has taken no step: nothing of it reaches the learner.
+    """
+
+    MAX_REDRAWS = 8
+
+    def __init__(self, venv: VecEnv, provider: VectorProvider, *, live: Literal["wait", "redraw"] = "wait") -> None:
         if provider.dim <= 0:
             raise ValueError("the provider's dimension is unknown: prefetch its instructions first")
         self.provider = provider
+        self.live = live
         self.state_dim = int(np.prod(venv.observation_space.shape))
         space = spaces.Box(-np.inf, np.inf, shape=(self.state_dim + provider.dim,), dtype=np.float32)
         super().__init__(venv, observation_space=space)
         self._vectors = np.zeros((venv.num_envs, provider.dim), dtype=np.float32)
+        self.instructions: list[str | None] = [None] * venv.num_envs  # what each env's episode follows
 
     def reset(self) -> np.ndarray:
-        obs = self.venv.reset()
-        self._choose(range(self.num_envs))
-        return self._observe(obs)
+        states = self._states(self.venv.reset())
+        self._choose(range(self.num_envs), states)
+        return self._observe(states)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
+        states = self._states(obs)
         restarted = []
         for i in np.flatnonzero(dones):
             terminal = infos[i].get("terminal_observation")
@@ -275,17 +392,41 @@ class VecInstructionConditioned(VecEnvWrapper):
                     (np.asarray(terminal, dtype=np.float32).ravel(), self._vectors[i])
                 )
                 restarted.append(int(i))
-        self._choose(restarted)
-        return self._observe(obs), rewards, dones, infos
+        self._choose(restarted, states)
+        return self._observe(states), rewards, dones, infos
 
-    def _choose(self, indices: Sequence[int]) -> None:
-        reset_infos = self.unwrapped.reset_infos
-        episodes = [(i, reset_infos[i]["instruction"], reset_infos[i]["task_index"]) for i in indices]
+    def _choose(self, indices: Sequence[int], states: np.ndarray) -> None:
+        if self.live == "redraw":
+            for _ in range(self.MAX_REDRAWS):
+                cold = [i for i in indices if not self.provider.ready(self._reset_info(i)["instruction"])]
+                if not cold:
+                    break
+                self.provider.defer([self._reset_info(i)["instruction"] for i in cold])
+                for i in cold:
+                    states[i] = self._restart(i)
+        episodes = [(i, self._reset_info(i)["instruction"], self._reset_info(i)["task_index"]) for i in indices]
         if episodes:
             self.provider.prefetch([text for _, text, _ in episodes])
         for i, text, task_index in episodes:
             self._vectors[i] = self.provider.vector(text, task_index)
+            self.instructions[i] = text
 
-    def _observe(self, obs: np.ndarray) -> np.ndarray:
-        states = np.asarray(obs, dtype=np.float32).reshape(self.num_envs, self.state_dim)
+    def _reset_info(self, index: int) -> dict[str, Any]:
+        return self.venv.reset_infos[index]  # current for an env that has just reset (a SubprocVecEnv's others lag)
+
+    def _restart(self, index: int) -> np.ndarray:
+        """Env `index`'s next episode, in place of the one it has just begun; its state."""
+        if isinstance(self.venv, InProcessVecEnv):
+            obs, _ = self.venv.restart(index)
+        else:
+            ((obs, info),) = self.venv.env_method("reset", indices=[index])
+            reset_infos = list(self.venv.reset_infos)  # a SubprocVecEnv's is a tuple
+            reset_infos[index] = info
+            self.venv.reset_infos = reset_infos
+        return np.asarray(obs, dtype=np.float32).ravel()
+
+    def _states(self, obs: VecEnvObs) -> np.ndarray:
+        return np.array(obs, dtype=np.float32).reshape(self.num_envs, self.state_dim)
+
+    def _observe(self, states: np.ndarray) -> np.ndarray:
         return np.concatenate((states, self._vectors), axis=1)

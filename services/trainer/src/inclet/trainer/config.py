@@ -158,6 +158,13 @@ class RunConfig(BaseModel):
         description="An env declared without tasks (its instructions are open): episodes drawn before training, "
         "whose instructions are fetched at once and fit the vector scaling; any other is fetched when met.",
     )
+    live_instructions: Literal["redraw", "wait"] = Field(
+        "redraw",
+        description="A training episode whose instruction has no vector yet (an open env's mission met in a "
+        "rollout): `redraw`: its env draws another episode while the vector is fetched in the background, so the "
+        "rollout never waits on the encoder (which episodes are redrawn then depends on the encoder's speed: the "
+        "run is not bit-reproducible); `wait`: the rollout waits for the vector. Evaluation always waits.",
+    )
     eval_every: int = Field(100_000, ge=0, description="Steps between evaluations; 0: final evaluation only.")
     eval_episodes: int = Field(40, ge=1, description="Episodes per split and evaluation.")
     eval_deterministic: bool = Field(

@@ -2,6 +2,7 @@
 
 import os
 import sys
+from typing import Literal
 
 import gymnasium as gym
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
@@ -31,7 +32,13 @@ def env_threads(config: RunConfig) -> int:
 
 
 def make_vec_env(
-    config: RunConfig, provider: VectorProvider, split: Split, num_envs: int, *, autoreset: bool = True
+    config: RunConfig,
+    provider: VectorProvider,
+    split: Split,
+    num_envs: int,
+    *,
+    autoreset: bool = True,
+    live: Literal["wait", "redraw"] = "wait",
 ) -> VecEnv:
     """`num_envs` envs of the run's env on `split`, observing `[state, vector]`.
 
@@ -39,7 +46,8 @@ def make_vec_env(
     one forked process per env (for a user's env that is not thread-safe); `dummy`: in this process, one after
     another. `autoreset=False` (evaluation): a batched env runs each env's episode once; the others keep
     resetting (the caller counts first episodes), and evaluation never forks. A declared env that does not draw
-    its own split's episodes is wrapped in `DeclaredEnv`, which does.
+    its own split's episodes is wrapped in `DeclaredEnv`, which does. `live`: what an episode whose instruction
+    has no vector yet does (`VecInstructionConditioned`).
     """
     declaration = config.declaration
     if declaration.samples_split:  # the env draws its own split's episodes and reports them in the standard info
@@ -77,12 +85,12 @@ def make_vec_env(
         env = SubprocVecEnv([factory] * num_envs, start_method="fork")
     else:
         env = DummyVecEnv([make_one] * num_envs)
-    return VecInstructionConditioned(env, provider)
+    return VecInstructionConditioned(env, provider, live=live)
 
 
 def make_train_env(config: RunConfig, provider: VectorProvider) -> VecEnv:
     """The training envs: episode statistics (VecMonitor, raw rewards), then reward normalisation if configured."""
-    env: VecEnv = VecMonitor(make_vec_env(config, provider, "train", config.n_envs))
+    env: VecEnv = VecMonitor(make_vec_env(config, provider, "train", config.n_envs, live=config.live_instructions))
     if config.ppo.normalize_reward:
         # Rewards only: the policy sees raw states and vectors, so evaluation needs no statistics.
         env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.ppo.gamma)

@@ -100,6 +100,8 @@ def train(
         if model is not None and getattr(model, "_logger", None) is not None:
             model.logger.close()  # flush TensorBoard events
         env.close()
+        if isinstance(provider, EncoderVectors):
+            provider.close()
 
 
 def seed_everything(seed: int) -> None:
