@@ -20,7 +20,7 @@ from inclet.trainer.commands.render import render_command
 from inclet.trainer.conditioning import EncoderVectors, split_texts
 from inclet.trainer.config import PPOConfig, RunConfig
 from inclet.trainer.connection import EncoderConnection
-from inclet.trainer.render import RenderUnavailable, render_clips, render_episode, tasks
+from inclet.trainer.render import RenderUnavailable, render_clips, render_episode
 from inclet.trainer.report import write_report
 from inclet.trainer.run_folder import RunPaths, read_json, write_json
 from inclet.trainer.runs import RunStore, execute_run
@@ -79,7 +79,6 @@ def test_an_instruction_outside_the_catalogue_needs_a_task(run_dir: Path) -> Non
         render_episode(run_dir, "Roll the red ball up behind the blue one")
     with pytest.raises(ValueError, match="unknown task 'red_under_blue'"):
         render_episode(run_dir, TRAIN.text, "red_under_blue")
-    assert tasks("clevr_robot")[0] == "red_behind_blue" and tasks("inclet/ClevrRobot-v0") == tasks("clevr_robot")
 
 
 def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: Path) -> None:

@@ -79,15 +79,22 @@ def test_an_open_env_meets_its_instructions_live(tmp_path: Path, tiny_encoder_ur
     refused = cli("train", "--env", env_file, "--method", "oracle", "--steps", "512", runs_dir=runs)
     assert refused.returncode == 2 and "oracle codes the env's declared tasks" in refused.stderr and not runs.exists()
     done = cli("train", "--env", env_file, "--method", "llm-rp", "--steps", "2048", "--encoder-url", tiny_encoder_url,
-               "--set", "open_sample_episodes=2", *SMALL_ARGS, runs_dir=runs)  # fmt: skip
+               "--set", "open_sample_episodes=2", "--set", "state_history=2", *SMALL_ARGS, runs_dir=runs)  # fmt: skip
     assert done.returncode == 0, done.stderr
     status, evaluations = only_run(runs)
     assert status["status"] == "SUCCEEDED" and all(set(e) >= {"train"} and "test" not in e for e in evaluations)
     traffic = status["encoder_traffic"]
-    # Two episodes fit the scaling; the other missions came up in rollouts and were fetched then, once each.
+    # Two episodes fit the scaling; the other missions came up in rollouts, their episodes were redrawn while
+    # they were fetched in the background, once each.
     assert traffic["distinct"] == traffic["instructions"] == 6 and traffic["requests"] > 1
+    assert traffic["deferred"] >= 4 and traffic["background_s"] > 0
+    waited = traffic["waited_s"]  # the two sampled missions were fetched before the first step
+    assert waited["before_training"] > 0 and sum(waited.values()) == pytest.approx(traffic["seconds"], abs=0.01)
     # No tasks to pick from: the clip and a watched episode play the missions the env draws.
     (run_dir,) = runs.iterdir()
+    report = (run_dir / "report.md").read_text()
+    assert "episodes redrawn while their instruction was fetched in the background" in report
+    assert f"{waited['rollouts']:.1f} in rollouts, {waited['evaluations']:.1f} in evaluations" in report
     (clip,) = json.loads((run_dir / "clips.json").read_text())["clips"]  # no held-out missions: no test clip
     assert clip["split"] == "train" and clip["task"] is None and clip["instruction"] in sum(MISSIONS.values(), [])
     out = tmp_path / "own.gif"

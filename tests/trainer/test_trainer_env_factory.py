@@ -73,3 +73,38 @@ def test_physics_threads_follow_the_setting_or_the_reserved_cpus() -> None:
     env = make_vec_env(config.model_copy(update={"env_threads": 2}), OracleVectors("clevr_robot"), "train", 4)
     assert env.unwrapped.threads == 2
     env.close()
+
+
+@pytest.mark.parametrize("vec_env", ["batched", "dummy"])
+def test_a_state_history_shows_each_env_its_own_last_states(vec_env: str) -> None:
+    """`state_history=3`: [the state two steps back, one step back, now, vector], zeros before an episode began,
+    and a finished episode's terminal observation ends at its own last state."""
+    config = RunConfig(env="clevr_robot", method="oracle", total_steps=1024, vec_env=vec_env, state_history=3)
+    provider = OracleVectors("clevr_robot")
+    plain = make_vec_env(config.model_copy(update={"state_history": 1}), provider, "train", 4)
+    env = make_vec_env(config, provider, "train", 4)
+    assert env.observation_space.shape == (30 + provider.dim,)
+    plain.seed(0)
+    env.seed(0)
+    first, obs = plain.reset(), env.reset()
+    np.testing.assert_array_equal(obs[:, :20], 0.0)
+    np.testing.assert_array_equal(obs[:, 20:], first)
+    states = [np.zeros_like(first[:, :10]), np.zeros_like(first[:, :10]), first[:, :10]]
+    rng = np.random.default_rng(0)
+    finished = 0
+    for _ in range(120):
+        actions = rng.integers(40, size=4)
+        now, _, plain_dones, plain_infos = plain.step(actions)
+        obs, _, dones, infos = env.step(actions)
+        np.testing.assert_array_equal(dones, plain_dones)
+        states = [states[1], states[2], now[:, :10]]
+        for i in np.flatnonzero(dones):
+            finished += 1
+            terminal = plain_infos[i]["terminal_observation"]
+            ending = np.concatenate((states[0][i], states[1][i], terminal))  # the vector rides at the end
+            np.testing.assert_array_equal(infos[i]["terminal_observation"], ending)
+            states[0][i] = states[1][i] = 0.0
+        np.testing.assert_array_equal(obs, np.concatenate((*states, now[:, 10:]), axis=1))
+    assert finished >= 4
+    plain.close()
+    env.close()

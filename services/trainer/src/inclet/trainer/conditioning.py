@@ -11,8 +11,9 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from types import MappingProxyType
 from typing import Any, Literal, Protocol
 
@@ -32,6 +33,8 @@ from inclet.trainer.standardization import Standardization
 
 log = logging.getLogger("inclet.trainer")
 
+WaitPhase = Literal["before_training", "rollouts", "evaluations"]
+
 
 class VectorProvider(Protocol):
     """Maps an episode's instruction to its task vector; `traffic` counts an encoder's requests (None for the
@@ -48,6 +51,9 @@ class VectorProvider(Protocol):
 
     def defer(self, texts: Sequence[str]) -> None:
         """The caller redraws the episodes of `texts` (not `ready`): fetch their vectors in the background."""
+
+    def waiting_in(self, phase: WaitPhase) -> AbstractContextManager[None]:
+        """Count the waits inside the block as the run's `phase`'s (its traffic's `waited_s`)."""
 
     def vector(self, text: str, task_index: int) -> np.ndarray: ...
 
@@ -66,6 +72,9 @@ class _ComputedVectors:
 
     def defer(self, texts: Sequence[str]) -> None:
         pass
+
+    def waiting_in(self, phase: WaitPhase) -> AbstractContextManager[None]:
+        return nullcontext()
 
 
 class OracleVectors(_ComputedVectors):
@@ -142,6 +151,8 @@ class EncoderVectors:
         self._traffic: dict[str, Any] = dict.fromkeys(
             ("requests", "instructions", "computed", "encoder_cache_hits", "lookups", "deferred"), 0
         ) | {"seconds": 0.0, "slowest_s": 0.0, "background_s": 0.0}
+        self._waited = dict.fromkeys(("before_training", "rollouts", "evaluations"), 0.0)
+        self._phase: WaitPhase = "before_training"
         self._start_background()
 
     def _start_background(self) -> None:
@@ -183,7 +194,17 @@ class EncoderVectors:
         missing = [t for t in wanted if t not in self._table]
         if missing:
             self._fetch(missing, self._http())
-        self._traffic["seconds"] += time.perf_counter() - start
+        waited = time.perf_counter() - start
+        self._traffic["seconds"] += waited
+        self._waited[self._phase] += waited
+
+    @contextmanager
+    def waiting_in(self, phase: WaitPhase) -> Iterator[None]:
+        previous, self._phase = self._phase, phase
+        try:
+            yield
+        finally:
+            self._phase = previous
 
     def ready(self, text: str) -> bool:
         self._raise_background_failure()
@@ -215,7 +236,7 @@ class EncoderVectors:
                     return
             start = time.perf_counter()
             try:
-                self._fetch(batch, self._worker_client)
+                self._fetch(batch, self._worker_client, background=True)
             except BaseException as failure:  # the rollout re-raises it at its next look (`ready`, `prefetch`)
                 with self._changed:
                     self._failure = failure
@@ -231,7 +252,7 @@ class EncoderVectors:
         if self._failure is not None:
             raise self._failure
 
-    def _fetch(self, texts: list[str], client: EncoderClient) -> None:
+    def _fetch(self, texts: list[str], client: EncoderClient, *, background: bool = False) -> None:
         start = time.perf_counter()
         results = client.encode_results(texts, **self.options)
         vectors = [np.asarray(result.vector, dtype=np.float32) for result in results]
@@ -249,7 +270,8 @@ class EncoderVectors:
             self._traffic["computed"] += len(texts) - hits
             self._traffic["slowest_s"] = max(self._traffic["slowest_s"], seconds)
         log.info(
-            "fetched %d vectors (dim %d, %d from the encoder's cache) in %.1fs", len(texts), self.dim, hits, seconds
+            "fetched %d vectors (dim %d, %d from the encoder's cache) in %.1fs%s",
+            *(len(texts), self.dim, hits, seconds, " in the background" if background else ""),
         )
 
     def close(self) -> None:
@@ -262,14 +284,15 @@ class EncoderVectors:
     def traffic(self) -> dict[str, Any]:
         """What this process asked of the encoder: `requests` (each one batch of instructions it lacked),
         `instructions` sent, `computed` by the encoder and `encoder_cache_hits`, `seconds` the run waited for
-        vectors, the `slowest_s` request; `deferred` episodes redrawn while their instruction was fetched in the
-        background, `background_s` those fetches took; `lookups` of a vector, `distinct` instructions in hand
-        (loaded from a table or fetched)."""
+        vectors (`waited_s`: before training, in rollouts, in evaluations), the `slowest_s` request; `deferred`
+        episodes redrawn while their instruction was fetched in the background, `background_s` those fetches
+        took; `lookups` of a vector, `distinct` instructions in hand (loaded from a table or fetched)."""
         with self._changed:
             counts = dict(self._traffic)
             distinct = len(self._table)
         rounded = {key: round(counts[key], 3) for key in ("seconds", "slowest_s", "background_s")}
-        return {**counts, **rounded, "distinct": distinct}
+        waited = {phase: round(seconds, 3) for phase, seconds in self._waited.items()}
+        return {**counts, **rounded, "waited_s": waited, "distinct": distinct}
 
     def load_table(self, table: dict[str, list[float]], source: str) -> None:
         """Take vectors fetched earlier (`{instruction: vector}`, e.g. an experiment's, shared by its runs)."""
@@ -352,10 +375,36 @@ class InstructionConditioned(gym.Wrapper):
         return np.concatenate((np.asarray(obs, dtype=np.float32).ravel(), self._vector))
 
 
+class StateHistory:
+    """The last `length` states of each of `n` envs, oldest first; the slots before an episode's first state
+    are zeros."""
+
+    def __init__(self, n: int, length: int, state_dim: int) -> None:
+        self._states = np.zeros((n, length, state_dim), dtype=np.float32)
+
+    def start(self, indices: Sequence[int], states: np.ndarray) -> None:
+        """Episodes begin at `indices`, with `states[indices]` their first states."""
+        self._states[indices] = 0.0
+        self._states[indices, -1] = states[indices]
+
+    def push(self, states: np.ndarray) -> None:
+        """Every env has stepped to `states` (`(n, state_dim)`)."""
+        self._states[:, :-1] = self._states[:, 1:]
+        self._states[:, -1] = states
+
+    def stacked(self) -> np.ndarray:
+        return self._states.reshape(len(self._states), -1).copy()
+
+    def ending_at(self, index: int, state: np.ndarray) -> np.ndarray:
+        """Env `index`'s history had it stepped to `state` (a finished episode's last state)."""
+        return np.concatenate((self._states[index, 1:].ravel(), state))
+
+
 class VecInstructionConditioned(VecEnvWrapper):
     """The same for a VecEnv: each env's vector is chosen from its reset info (SB3's `reset_infos`), the vectors of
     envs starting an episode together fetched in one batched request, and a finished episode's
-    `terminal_observation` keeps the vector it was played with.
+    `terminal_observation` keeps the vector it was played with. `history` > 1: the observation's state part is
+    the env's last `history` states (`StateHistory`).
 
     An episode whose instruction's vector is not in hand: `live="wait"` waits for it (the rollout stops for the
     request); `"redraw"` has the provider fetch it in the background and starts that env's episode afresh, up to
@@ -365,21 +414,31 @@ class VecInstructionConditioned(VecEnvWrapper):
 
     MAX_REDRAWS = 8
 
-    def __init__(self, venv: VecEnv, provider: VectorProvider, *, live: Literal["wait", "redraw"] = "wait") -> None:
+    def __init__(
+        self,
+        venv: VecEnv,
+        provider: VectorProvider,
+        *,
+        live: Literal["wait", "redraw"] = "wait",
+        history: int = 1,
+    ) -> None:
         if provider.dim <= 0:
             raise ValueError("the provider's dimension is unknown: prefetch its instructions first")
         self.provider = provider
         self.live = live
-        self.state_dim = int(np.prod(venv.observation_space.shape))
-        space = spaces.Box(-np.inf, np.inf, shape=(self.state_dim + provider.dim,), dtype=np.float32)
+        self.state_dim = int(np.prod(venv.observation_space.shape))  # one state; the observation holds `history`
+        space = spaces.Box(-np.inf, np.inf, shape=(self.state_dim * history + provider.dim,), dtype=np.float32)
         super().__init__(venv, observation_space=space)
+        self._history = StateHistory(venv.num_envs, history, self.state_dim)
         self._vectors = np.zeros((venv.num_envs, provider.dim), dtype=np.float32)
         self.instructions: list[str | None] = [None] * venv.num_envs  # what each env's episode follows
 
     def reset(self) -> np.ndarray:
         states = self._states(self.venv.reset())
-        self._choose(range(self.num_envs), states)
-        return self._observe(states)
+        everyone = list(range(self.num_envs))
+        self._choose(everyone, states)
+        self._history.start(everyone, states)
+        return self._observe()
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
@@ -388,12 +447,13 @@ class VecInstructionConditioned(VecEnvWrapper):
         for i in np.flatnonzero(dones):
             terminal = infos[i].get("terminal_observation")
             if terminal is not None:  # the env has started its next episode
-                infos[i]["terminal_observation"] = np.concatenate(
-                    (np.asarray(terminal, dtype=np.float32).ravel(), self._vectors[i])
-                )
+                last = np.asarray(terminal, dtype=np.float32).ravel()
+                infos[i]["terminal_observation"] = np.concatenate((self._history.ending_at(i, last), self._vectors[i]))
                 restarted.append(int(i))
         self._choose(restarted, states)
-        return self._observe(states), rewards, dones, infos
+        self._history.push(states)
+        self._history.start(restarted, states)
+        return self._observe(), rewards, dones, infos
 
     def _choose(self, indices: Sequence[int], states: np.ndarray) -> None:
         if self.live == "redraw":
@@ -428,5 +488,5 @@ class VecInstructionConditioned(VecEnvWrapper):
     def _states(self, obs: VecEnvObs) -> np.ndarray:
         return np.array(obs, dtype=np.float32).reshape(self.num_envs, self.state_dim)
 
-    def _observe(self, states: np.ndarray) -> np.ndarray:
-        return np.concatenate((states, self._vectors), axis=1)
+    def _observe(self) -> np.ndarray:
+        return np.concatenate((self._history.stacked(), self._vectors), axis=1)

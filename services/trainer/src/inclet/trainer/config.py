@@ -158,6 +158,14 @@ class RunConfig(BaseModel):
         description="An env declared without tasks (its instructions are open): episodes drawn before training, "
         "whose instructions are fetched at once and fit the vector scaling; any other is fetched when met.",
     )
+    state_history: int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="States the policy sees: the current one and the `state_history - 1` before it in the "
+        "episode (zeros before its first). A short memory for a partially observed env, whose memoryless policy "
+        "meets the same view in different places (BabyAI's egocentric grid).",
+    )
     live_instructions: Literal["redraw", "wait"] = Field(
         "redraw",
         description="A training episode whose instruction has no vector yet (an open env's mission met in a "

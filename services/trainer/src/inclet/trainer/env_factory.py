@@ -85,7 +85,7 @@ def make_vec_env(
         env = SubprocVecEnv([factory] * num_envs, start_method="fork")
     else:
         env = DummyVecEnv([make_one] * num_envs)
-    return VecInstructionConditioned(env, provider, live=live)
+    return VecInstructionConditioned(env, provider, live=live, history=config.state_history)
 
 
 def make_train_env(config: RunConfig, provider: VectorProvider) -> VecEnv:

@@ -55,8 +55,9 @@ class Evaluator:
         self.listener.stage("evaluating")
         start = time.perf_counter()
         record: dict[str, Any] = {"steps": steps, "time": time.time()}
-        for split in self.splits:
-            record[split] = self._evaluate(model, split)
+        with self.provider.waiting_in("evaluations"):
+            for split in self.splits:
+                record[split] = self._evaluate(model, split)
         self._log_tensorboard(model, record)
         record["seconds"] = time.perf_counter() - start
         self.records.append(record)

@@ -29,12 +29,11 @@ from pydantic import ValidationError
 from stable_baselines3 import PPO
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
-from inclet.envs import ENV_OF_ID
 from inclet.envs import instructions as ins
 from inclet.envs.declaration import EnvDeclaration
 from inclet.envs.declared import DeclaredEnv
 from inclet.shared.client import EncoderError
-from inclet.trainer.conditioning import OneHotVectors, OracleVectors, split_texts
+from inclet.trainer.conditioning import OneHotVectors, OracleVectors, StateHistory, split_texts
 from inclet.trainer.config import RunConfig
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.run_folder import RunPaths, read_json, write_json
@@ -108,11 +107,6 @@ class Episode:
         out = io.BytesIO()
         frames[0].save(out, format="GIF", save_all=True, append_images=frames[1:], duration=1000 // fps, loop=0)
         return out.getvalue()
-
-
-def tasks(env_name: str) -> list[str]:
-    """The task ids of `env_name` (a short name or its Gymnasium id), in index order."""
-    return [t.id for t in ins.tasks(ENV_OF_ID.get(env_name, env_name))]
 
 
 def render_episode(
@@ -307,9 +301,11 @@ def _episode(
         obs, reset_info = scene.env.reset(seed=seed, options=options)
         instruction = instruction if instruction is not None else reset_info["instruction"]
         vector = _task_vector(config, paths, instruction, scored, known, connection, vectors)
-        state_dim = int(np.prod(scene.env.observation_space.shape))
+        state_dim = int(np.prod(scene.env.observation_space.shape)) * config.state_history
         if state_dim + len(vector) != expected:
             raise ValueError(f"the vector has {len(vector)} dimensions, the run's policy reads {expected - state_dim}")
+        history = StateHistory(1, config.state_history, state_dim // config.state_history)
+        history.start([0], np.asarray(obs, dtype=np.float32).reshape(1, -1))
         done = False
         while True:
             start = time.perf_counter()
@@ -317,8 +313,10 @@ def _episode(
             render_s += time.perf_counter() - start
             if done:
                 break
-            action, _ = policy.predict(np.concatenate((obs, vector)), deterministic=config.eval_deterministic)
+            seen = np.concatenate((history.stacked()[0], vector))
+            action, _ = policy.predict(seen, deterministic=config.eval_deterministic)
             obs, reward, terminated, truncated, info = scene.env.step(int(action))
+            history.push(np.asarray(obs, dtype=np.float32).reshape(1, -1))
             actions.append(int(action))
             rewards.append(float(reward))
             done = terminated or truncated

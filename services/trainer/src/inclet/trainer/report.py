@@ -193,11 +193,18 @@ def _per_task_lines(final: dict[str, Any]) -> list[str]:
 
 
 def _traffic_lines(traffic: dict[str, Any]) -> list[str]:
-    deferred = traffic.get("deferred", 0)  # absent from runs made before episodes could be redrawn
+    deferred = traffic.get("deferred", 0)  # absent, as `waited_s` is, from runs made before episodes were redrawn
     redrawn = (
         f" {deferred} episodes redrawn while their instruction was fetched in the background "
         f"({traffic['background_s']:.1f} s of requests the rollouts did not wait for)."
         if deferred
+        else ""
+    )
+    waited = traffic.get("waited_s")
+    phases = (
+        f": {waited['before_training']:.1f} before training, {waited['rollouts']:.1f} in rollouts, "
+        f"{waited['evaluations']:.1f} in evaluations"
+        if waited
         else ""
     )
     return [
@@ -205,7 +212,7 @@ def _traffic_lines(traffic: dict[str, Any]) -> list[str]:
         "",
         f"{traffic['distinct']} distinct instructions in hand; {traffic['instructions']} sent in "
         f"{traffic['requests']} requests ({traffic['computed']} computed, {traffic['encoder_cache_hits']} from the "
-        f"encoder's cache), {traffic['seconds']:.1f} s waited (slowest request {traffic['slowest_s']:.1f} s); "
+        f"encoder's cache), {traffic['seconds']:.1f} s waited{phases} (slowest request {traffic['slowest_s']:.1f} s); "
         f"{traffic['lookups']} vector lookups by episodes.{redrawn}",
         "",
     ]

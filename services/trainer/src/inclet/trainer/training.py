@@ -80,7 +80,8 @@ def train(
         listener.stage("training")
         # Even with nothing left to train: learn() sets up the logger the final evaluation writes to (a run killed
         # between its last checkpoint and that evaluation resumes here).
-        model.learn(max(remaining, 0), callback=callback, reset_num_timesteps=checkpoint is None, tb_log_name="ppo")
+        with provider.waiting_in("rollouts"):
+            model.learn(max(remaining, 0), callback=callback, reset_num_timesteps=checkpoint is None, tb_log_name="ppo")
         if callback.stopped:
             model.num_timesteps = callback.trained_steps  # the unfinished rollout is dropped
             save_checkpoint(model, paths, callback.trained_steps)
