@@ -79,7 +79,8 @@ def test_an_open_env_meets_its_instructions_live(tmp_path: Path, tiny_encoder_ur
     refused = cli("train", "--env", env_file, "--method", "oracle", "--steps", "512", runs_dir=runs)
     assert refused.returncode == 2 and "oracle codes the env's declared tasks" in refused.stderr and not runs.exists()
     done = cli("train", "--env", env_file, "--method", "llm-rp", "--steps", "2048", "--encoder-url", tiny_encoder_url,
-               "--set", "open_sample_episodes=2", "--set", "state_history=2", *SMALL_ARGS, runs_dir=runs)  # fmt: skip
+               *SMALL_ARGS, "--set", "open_sample_episodes=2", "--set", "state_history=2", "--set", "eval_every=0",
+               runs_dir=runs)  # fmt: skip
     assert done.returncode == 0, done.stderr
     status, evaluations = only_run(runs)
     assert status["status"] == "SUCCEEDED" and all(set(e) >= {"train"} and "test" not in e for e in evaluations)
