@@ -301,10 +301,11 @@ def _episode(
         obs, reset_info = scene.env.reset(seed=seed, options=options)
         instruction = instruction if instruction is not None else reset_info["instruction"]
         vector = _task_vector(config, paths, instruction, scored, known, connection, vectors)
-        state_dim = int(np.prod(scene.env.observation_space.shape)) * config.state_history
+        one_state = int(np.prod(scene.env.observation_space.shape))
+        state_dim = one_state * config.state_history
         if state_dim + len(vector) != expected:
             raise ValueError(f"the vector has {len(vector)} dimensions, the run's policy reads {expected - state_dim}")
-        history = StateHistory(1, config.state_history, state_dim // config.state_history)
+        history = StateHistory(1, config.state_history, one_state)
         history.start([0], np.asarray(obs, dtype=np.float32).reshape(1, -1))
         done = False
         while True:
