@@ -4,7 +4,7 @@ Generation levers (sampling, prompt, on-topic re-sampling, generator model) each
 the encoder's own core (`EncodingPipeline.imagine`); extraction levers (layer, arrow token vs the terminal
 state's tokens, the paper's "four examples" wording, fusion, projection) are then read from the same demos, so
 they cost one forward pass each. Scores are `inclet.trainer.vector_quality.scores.scores` (the `evaluate-vectors`
-command's) plus leave-one-out 1-NN on the train split, the figure to choose a configuration on.
+command's), whose two train columns (leave-one-out, held-out phrasings) are the figures to choose a configuration on.
 
     python bench/representation_levers.py --env franka_kitchen --generation paper focused --seeds 0 1
     python bench/representation_levers.py --report      # the table from what was measured so far
@@ -35,6 +35,7 @@ from inclet.trainer.vector_quality.sets import SETS, instruction_sets
 OUT = Path(__file__).parent / "results" / "representation_levers"
 N = 5
 K = 16
+ONE_NN_SCORES = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel")
 # (distribution, k) of the projections scored for the final-layer mean reads; the first one for every read.
 PROJECTIONS = [("gaussian", K), ("uniform", K), ("gaussian", 64), (None, 0)]
 
@@ -161,9 +162,16 @@ def record(row: dict) -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     with (OUT / "rows.jsonl").open("a") as f:
         f.write(json.dumps(row) + "\n")
-    s, r = row["standardised"], row["raw"]
-    print(f"  {row['method']:<44} LOO {r['1nn_train_loo']:.2f}/{s['1nn_train_loo']:.2f}  test {r['1nn_test']:.2f}/"
-          f"{s['1nn_test']:.2f}  novel {r['1nn_novel']:.2f}/{s['1nn_novel']:.2f}", flush=True)  # fmt: skip
+    pairs = "  ".join(f"{name} {_pair(row, key)}" for name, key in zip(("LOO", "held-out", "test", "novel"),
+                                                                      ONE_NN_SCORES, strict=True))  # fmt: skip
+    print(f"  {row['method']:<44} {pairs}", flush=True)
+
+
+def _pair(row: dict, key: str) -> str:
+    """raw/standardised of one score ("-" in rows measured before the score existed)."""
+    if key not in row["raw"]:
+        return "-"
+    return f"{row['raw'][key]:.2f}/{row['standardised'][key]:.2f}"
 
 
 def run_baselines(models: Models, env: str, layers: list[int]) -> None:
@@ -258,17 +266,17 @@ def report() -> str:
     rows = list({r["method"]: r for r in map(json.loads, (OUT / "rows.jsonl").read_text().splitlines())}.values())
     lines = []
     for env in dict.fromkeys(r["env"] for r in rows):
-        lines += [f"## {env}", "", "| representation | parsed | on topic | LOO raw/std | 1-NN test raw/std | "
-                  "1-NN novel raw/std | centroid test std | centroid novel std | silhouette std |",
-                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [f"## {env}", "", "| representation | parsed | on topic | LOO raw/std | held-out phrasings raw/std | "
+                  "1-NN test raw/std | 1-NN novel raw/std | centroid test std | centroid novel std | silhouette std |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for r in rows:
             if r["env"] != env:
                 continue
-            raw, std = r["raw"], r["standardised"]
+            std = r["standardised"]
             parse = f"{r['parse_rate']:.2f} | {r['on_topic_rate']:.2f}" if "parse_rate" in r else "- | -"
+            pairs = " | ".join(_pair(r, key) for key in ONE_NN_SCORES)
             lines.append(
-                f"| {r['method']} | {parse} | {raw['1nn_train_loo']:.2f}/{std['1nn_train_loo']:.2f} | "
-                f"{raw['1nn_test']:.2f}/{std['1nn_test']:.2f} | {raw['1nn_novel']:.2f}/{std['1nn_novel']:.2f} | "
+                f"| {r['method']} | {parse} | {pairs} | "
                 f"{std['centroid_test']:.2f} | {std['centroid_novel']:.2f} | {std['silhouette']:.2f} |"
             )
         lines.append("")

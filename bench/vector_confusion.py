@@ -4,7 +4,8 @@ train ones, from an experiment's vector table, as a confusion table by goal.
     .venv/bin/python bench/vector_confusion.py bench/results/clevr_fig3_1m/vectors/inclet-grounded-norp.json
 
 For CLEVR-Robot each wrong neighbour is also named by what it gets wrong: a colour, or nothing but the order and
-relation of the same two colours.
+relation of the same two colours. The first line also gives the two train-only scores a configuration is chosen
+on (leave-one-out and held-out phrasings), to compare with the test 1-NN they should predict.
 """
 
 import argparse
@@ -16,7 +17,7 @@ import numpy as np
 from inclet.envs import instructions as ins
 from inclet.trainer.run_folder import read_json
 from inclet.trainer.standardization import Standardization
-from inclet.trainer.vector_quality.scores import one_nn_labels
+from inclet.trainer.vector_quality.scores import held_out_phrasing_accuracy, loo_accuracy, one_nn_labels
 
 
 def clevr_mistake(truth: ins.Task, guess: ins.Task) -> str:
@@ -36,9 +37,12 @@ def main() -> None:
     vectors = {s: np.array([table[i.text] for i in sets[s]], dtype=np.float64) for s in sets}
     labels = {s: np.array([i.task_index for i in sets[s]]) for s in sets}
     scale = Standardization.fit(vectors["train"])
-    guessed = one_nn_labels(scale(vectors["train"]), labels["train"], scale(vectors["test"]))
+    train = scale(vectors["train"])
+    guessed = one_nn_labels(train, labels["train"], scale(vectors["test"]))
     tasks = ins.tasks(args.env)
-    print(f"{args.table}: test 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions\n")
+    print(f"{args.table}: test 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions; "
+          f"train leave-one-out {loo_accuracy(train, labels['train']):.2f}, "
+          f"held-out phrasings {held_out_phrasing_accuracy(train, labels['train']):.2f}\n")  # fmt: skip
     print("| test goal | right | nearest train goals when wrong |")
     print("|---|---|---|")
     kinds: Counter[str] = Counter()

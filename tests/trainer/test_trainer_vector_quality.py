@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from inclet.envs.instructions import novel_phrasings
-from inclet.trainer.vector_quality.scores import centroid_accuracy, loo_accuracy, one_nn_accuracy, silhouette
+from inclet.trainer.vector_quality.scores import (
+    centroid_accuracy,
+    held_out_phrasing_accuracy,
+    loo_accuracy,
+    one_nn_accuracy,
+    silhouette,
+)
 
 BIN = Path(sys.executable).parent
 
@@ -34,6 +40,20 @@ def test_scores_on_separated_and_on_swapped_clusters() -> None:
     assert loo_accuracy(twins, np.arange(20) % 2) == 0.0
 
 
+def test_held_out_phrasings_catch_a_vector_that_codes_the_template() -> None:
+    # 4 tasks x 6 phrasings from the same 6 templates: each vector a task code beside a larger template code.
+    tasks, templates = np.repeat(np.arange(4), 6), np.tile(np.arange(6), 4)
+    by_template = np.hstack([np.eye(4)[tasks], 2 * np.eye(6)[templates]])
+    # Leave-one-out finds the same template in another task; with the template held out, only the task is left.
+    assert loo_accuracy(by_template, tasks) == 0.0
+    assert held_out_phrasing_accuracy(by_template, tasks) == 1.0
+    by_task = np.hstack([2 * np.eye(4)[tasks], np.eye(6)[templates]])
+    assert loo_accuracy(by_task, tasks) == 1.0 and held_out_phrasing_accuracy(by_task, tasks) == 1.0
+    # Vectors that code nothing score near chance (1 in 4).
+    noise = np.random.default_rng(0).normal(size=(24, 8))
+    assert held_out_phrasing_accuracy(noise, tasks) < 0.6
+
+
 def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> None:
     out = tmp_path / "quality"
     command = [str(BIN / "inclet-trainer"), "evaluate-vectors", "--out", str(out), "--encoder-url", tiny_encoder_url,
@@ -51,13 +71,14 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
         assert row["dim"] == 16
         for scaling in ("raw", "standardised"):
             values = row[scaling]
-            keys = ("1nn_train_loo", "1nn_test", "1nn_novel", "centroid_test", "centroid_novel")
+            keys = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel", "centroid_test", "centroid_novel")
             assert all(0.0 <= values[k] <= 1.0 for k in keys)
             assert -1.0 <= values["silhouette"] <= 1.0
     assert kitchen["pca_colours"] == {"llm-rp": 4, "inclet": 4}  # one colour per task in each panel
     assert 0.0 <= kitchen["methods"]["inclet"]["parse_rate"] <= 1.0 and "parse_rate" not in kitchen["methods"]["llm-rp"]
     markdown = (out / "results.md").read_text()
     assert "| inclet | 16 | standardised |" in markdown and "| llm-rp | 16 | raw |" in markdown
+    assert "| 1-NN train (held-out phrasings) |" in markdown
     assert "## franka_kitchen, inclet" in (out / "demos.md").read_text()
 
 

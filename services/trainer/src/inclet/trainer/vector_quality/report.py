@@ -9,6 +9,8 @@ from inclet.envs.instructions import Instruction, tasks
 from inclet.trainer.vector_quality.sets import SETS
 
 _MARKERS = {"train": "o", "test": "^", "novel": "s"}
+_COLUMNS = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel", "centroid_test", "centroid_novel",
+            "silhouette")  # fmt: skip
 
 
 def demo_sample(env: str, method: str, sets: dict[str, list[Instruction]], demos: dict[str, Any]) -> list[str]:
@@ -31,17 +33,15 @@ def results_markdown(results: dict[str, Any]) -> str:
         sizes = entry["sizes"]
         lines += [f"## {env} (train {sizes['train']}, test {sizes['test']}, novel {sizes['novel']}; "
                   f"chance {entry['chance']:.3f})", "",
-                  "| method | dim | scaling | 1-NN train (leave-one-out) | 1-NN test | 1-NN novel | centroid test | "
-                  "centroid novel | silhouette | demos parsed |", "|---" * 10 + "|"]  # fmt: skip
+                  "| method | dim | scaling | 1-NN train (leave-one-out) | 1-NN train (held-out phrasings) | "
+                  "1-NN test | 1-NN novel | centroid test | centroid novel | silhouette | demos parsed |",
+                  "|---" * 11 + "|"]  # fmt: skip
         for method, row in entry["methods"].items():
             parse = f"{row['parse_rate']:.2f}" if row.get("parse_rate") is not None else "-"
             for scaling in ("raw", "standardised"):
                 s = row[scaling]
-                lines.append(
-                    f"| {method} | {row['dim']} | {scaling} | {s['1nn_train_loo']:.2f} | {s['1nn_test']:.2f} | "
-                    f"{s['1nn_novel']:.2f} | "
-                    f"{s['centroid_test']:.2f} | {s['centroid_novel']:.2f} | {s['silhouette']:.2f} | {parse} |"
-                )
+                scores = " | ".join(f"{s[key]:.2f}" for key in _COLUMNS)
+                lines.append(f"| {method} | {row['dim']} | {scaling} | {scores} | {parse} |")
         lines += ["", f"![PCA of the vectors](pca_{env}.png)", ""]
     return "\n".join(lines)
 

@@ -1,9 +1,13 @@
-"""Scores of task vectors by task: 1-NN (leave-one-out and against the train set), nearest centroid, silhouette."""
+"""Scores of task vectors by task: 1-NN (leave-one-out, held-out phrasings, against the train set), nearest centroid,
+silhouette."""
 
 import numpy as np
 
 from inclet.trainer.standardization import Standardization
 from inclet.trainer.vector_quality.sets import EVAL_SETS, SETS
+
+# CLEVR-Robot phrases each goal 9 ways: three folds hold out three templates each.
+SELECTION_FOLDS = 3
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -25,6 +29,27 @@ def loo_accuracy(x: np.ndarray, y: np.ndarray) -> float:
     similarity = _unit(x) @ _unit(x).T
     np.fill_diagonal(similarity, -np.inf)
     return float(np.mean(y[np.argmax(similarity, axis=1)] == y))
+
+
+def held_out_phrasing_accuracy(x: np.ndarray, y: np.ndarray, folds: int = SELECTION_FOLDS) -> float:
+    """1-NN of each train phrasing against the train phrasings of other positions in their task's list.
+
+    Fold f holds out the phrasings at positions f, f + folds, ... of every task's list and scores them against
+    the rest. Where an env phrases every task from the same templates in the same order (CLEVR-Robot), a
+    held-out template is absent from the references of every task, as a test phrasing is; leave-one-out keeps
+    it in the other tasks, so a vector that codes the template more than the task is not caught by it. The
+    score to choose a configuration on besides leave-one-out (never the test or novel sets).
+    """
+    position = np.zeros(len(y), dtype=int)
+    for label in np.unique(y):
+        members = np.flatnonzero(y == label)
+        position[members] = np.arange(len(members))
+    correct = 0
+    for fold in range(folds):
+        held = position % folds == fold
+        if held.any() and (~held).any():
+            correct += int(np.sum(one_nn_labels(x[~held], y[~held], x[held]) == y[held]))
+    return correct / len(y)
 
 
 def centroid_accuracy(train: np.ndarray, train_y: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
@@ -54,7 +79,10 @@ def scores(vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> dic
     out: dict[str, dict[str, float]] = {}
     for scaling in ("raw", "standardised"):
         v = vectors if scaling == "raw" else {s: standardise(x) for s, x in vectors.items()}
-        row: dict[str, float] = {"1nn_train_loo": loo_accuracy(v["train"], labels["train"])}
+        row: dict[str, float] = {
+            "1nn_train_loo": loo_accuracy(v["train"], labels["train"]),
+            "1nn_train_held_out": held_out_phrasing_accuracy(v["train"], labels["train"]),
+        }
         for split in EVAL_SETS:
             row[f"1nn_{split}"] = one_nn_accuracy(v["train"], labels["train"], v[split], labels[split])
             row[f"centroid_{split}"] = centroid_accuracy(v["train"], labels["train"], v[split], labels[split])
