@@ -21,7 +21,8 @@ Adding a row to the policy results table (header `| result | env | method | step
 Columns are found by their header names, so a column may be added anywhere. The vector-quality table (header
 `| result | env | method | dim | 1-NN test | 1-NN novel |`) works the same way, its folders under
 `bench/results/representation_quality/` (an `inclet-trainer evaluate-vectors --out` folder), each 1-NN cell
-`raw / standardised`.
+`raw / standardised`. So does the Figure 3 table (header `| result | method | seeds | train at 0.5M | ...`), each
+cell `mean ± half-width of the 95% interval` over seeds at the curve's first evaluation at or past the budget.
 """
 
 import json
@@ -42,6 +43,10 @@ RESULTS = ROOT / "bench" / "results"
 # A table is known by the first cells of its header row.
 POLICY_HEADER = ("result", "env", "method", "steps", "seeds", "train", "test")
 QUALITY_HEADER = ("result", "env", "method", "dim", "1-NN test", "1-NN novel")
+# The Figure 3 table: mean +- the 95% interval over seeds at two budgets, each read from the curve's first
+# evaluation at or past the budget.
+FIGURE_HEADER = ("result", "method", "seeds", "train at 0.5M", "test at 0.5M", "train at 1M", "test at 1M")
+FIGURE_BUDGETS = {"0.5M": 500_000, "1M": 1_000_000}
 # The README states rates to two decimals: a cell may differ from the file's value by half a unit of the last digit.
 ROUNDING = 0.005 + 1e-9
 
@@ -184,6 +189,35 @@ def test_quality_table_matches_committed_results(row: dict[str, str]) -> None:
         for shown, scaling in zip(pair(row[column]), ("raw", "standardised"), strict=True):
             value = entry[scaling][key]
             assert abs(shown - value) <= ROUNDING, f"{folder} {method} {column} {scaling}: README {shown}, file {value}"
+
+
+def figure_rows() -> list[dict[str, str]]:
+    return table(FIGURE_HEADER)
+
+
+def mean_and_interval(cell: str) -> tuple[float, float | None]:
+    """`.85 ± .10` (mean ± the 95% interval's half-width), or `.85` where one seed gives no interval."""
+    mean, _, interval = (part.strip() for part in cell.partition("±"))
+    return rate(mean), rate(interval) if interval else None
+
+
+@pytest.mark.parametrize("row", figure_rows(), ids=row_id)
+def test_figure3_table_matches_committed_results(row: dict[str, str]) -> None:
+    folder, method = code(row["result"]), code(row["method"])
+    entry = read(RESULTS / folder / "results.json")["methods"][method]
+    assert int(row["seeds"]) == len(entry["seeds"]), (folder, method, row["seeds"])
+    for label, budget in FIGURE_BUDGETS.items():
+        point = next((p for p in entry["curve"] if p["steps"] >= budget), None)
+        assert point is not None, f"{folder} {method} has no evaluation at {budget:,} steps"
+        for split in ("train", "test"):
+            shown, interval = mean_and_interval(row[f"{split} at {label}"])
+            stat = point[split]
+            assert abs(shown - stat["mean"]) <= ROUNDING, (folder, method, label, split, shown, stat["mean"])
+            if stat["ci95"] is None:
+                assert interval is None, (folder, method, label, split, "one seed has no interval")
+            else:
+                assert interval is not None and abs(interval - stat["ci95"]) <= ROUNDING, (
+                    folder, method, label, split, interval, stat["ci95"])  # fmt: skip
 
 
 # --- figures and pointers elsewhere --------------------------------------------------------------------------
