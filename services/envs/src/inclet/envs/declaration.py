@@ -233,8 +233,8 @@ def _first_word(words: Sequence[str], text: str) -> str | None:
     return min(found)[2] if found else None
 
 
-# Measured on GoToLocal's oracle (bench/babyai.md): CLEVR-Robot's small nets and step size learn a grid world's
-# one-hot view slower than wide nets at the step size of SB3's default.
+# A grid world's one-hot view needs wide nets at SB3's default step size; CLEVR-Robot's small nets and larger step
+# learn it slowly (bench/babyai.md).
 BABYAI_RUN_DEFAULTS = {"ppo": {"pi_layers": [256, 256], "vf_layers": [256, 256], "learning_rate": 3e-4}}
 
 

@@ -25,7 +25,7 @@ _OBJECT_QPOS = slice(2 * N_ROBOT_JOINTS, 2 * N_ROBOT_JOINTS + 21)
 SUCCESS_BONUS = 1.0
 # Where the gripper must go to act on each task's object (sites of the gymnasium-robotics model; the bottom
 # burner is knob 2). Without this term a random arm almost never touches the burner, switch or cabinet, so the
-# object-only reward is zero nearly everywhere and PPO has nothing to climb (measured: bench/ppo_study.md).
+# object-only reward is zero nearly everywhere and PPO has nothing to climb (bench/ppo_study.md).
 TASK_SITE = {
     "bottom burner": "knob2_site",
     "kettle": "kettle_site",

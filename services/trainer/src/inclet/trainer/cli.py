@@ -13,8 +13,7 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.config import CHOSEN_METHOD, PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget, 7 evaluations' worth: sized for a small CPU machine, encoding included (bench/main_job.md
-# says how long it takes).
+# The main job's budget, 7 evaluations' worth: sized for a small CPU machine, encoding included (bench/main_job.md).
 MAIN_STEPS = 430_080
 MAIN_EVAL_EVERY = 61_440
 

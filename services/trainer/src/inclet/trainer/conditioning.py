@@ -318,7 +318,7 @@ class EncoderVectors:
         saturates the tanh nets; the task information is in the differences. Fit on the train instructions only,
         so test instructions are scaled by what training saw. `unit_norm` also divides by sqrt(dim): a vector of
         any size then does not drown the state at the start of training, when its coordinates are noise to the
-        policy (`bench/ppo_study.md` measures it).
+        policy (`bench/ppo_study.md`).
         """
         self._standardization = Standardization.fit(np.stack([self._table[t] for t in texts]), unit_norm=unit_norm)
         return self._standardization.to_json()

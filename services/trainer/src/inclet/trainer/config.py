@@ -1,11 +1,8 @@
 """The run configuration: what to train and how.
 
-The PPO and input defaults are the ones measured to learn CLEVR-Robot at the paper's pace on this project's
-environment (`bench/ppo_study.md`): learning rate 1e-3, rollouts of 2,048 (16 envs x 128 steps), minibatch 256,
-10 epochs, entropy 0.01, returns normalised (VecNormalize, rewards only), stochastic evaluation, and encoder
-vectors standardised with train statistics and scaled to norm ~1 (`vector_scaling="unit-norm"`). The paper's
-Table 2 values (lr 3e-4, rollout 20,480, minibatch 128, entropy 0.1, raw rewards) stay one name away:
-`preset="paper-table2"`.
+The defaults make CLEVR-Robot learn at the paper's pace with rollouts a 2-core machine collects quickly; where
+they differ from the paper's Table 2, `bench/ppo_study.md` says why. `preset="paper-table2"` gives the Table 2
+values.
 """
 
 from typing import Annotated, Any, Literal
@@ -61,7 +58,7 @@ class PPOConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     learning_rate: float = Field(
-        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4; 1e-3 learned faster here)."
+        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4, slower here: bench/ppo_study.md)."
     )
     batch_size: int = Field(256, ge=2, description="Minibatch size (Table 2: 128).")
     n_minibatches: int = Field(
@@ -123,8 +120,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 PresetName = Literal["default", "paper-table2"]
 assert set(PRESETS) == set(PresetName.__args__)  # type: ignore[attr-defined]
 
-# How encoder vectors are scaled. `unit-norm` was called `unit` before: saved config.json files and requests
-# still say so, and are read as `unit-norm` (accepted for one release).
+# How encoder vectors are scaled. `unit` is read as `unit-norm`, its deprecated name, so older config.json files
+# and requests load.
 VectorScaling = Annotated[
     Literal["standardize", "unit-norm", "none"],
     BeforeValidator(lambda v: "unit-norm" if v == "unit" else v),
@@ -185,7 +182,7 @@ class RunConfig(BaseModel):
         "unit-norm",
         description="Encoder vectors: `standardize`: each dimension standardised with train-instruction "
         "statistics; `unit-norm`: then divided by sqrt(dim), so every method's vector has norm about 1 like the "
-        "oracle's one-hot (`unit`, its former name, is read as `unit-norm`); `none`: as they are.",
+        "oracle's one-hot (`unit` is accepted as an alias); `none`: as they are.",
     )
     vector_input: Literal["auto", "linear", "direct"] = Field(
         "auto",
@@ -228,7 +225,7 @@ class RunConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _apply_preset(cls, data: Any) -> Any:
-        """Fill what `data` leaves out: from its preset, then from its env's measured defaults (`run_defaults`)."""
+        """Fill what `data` leaves out: from its preset, then from its env's declared defaults (`run_defaults`)."""
         if not isinstance(data, dict):
             return data
         if data.get("preset") in PRESETS:

@@ -13,7 +13,7 @@ from inclet.trainer.policy import InstructionFeatures
 
 
 def configure_torch() -> None:
-    """Torch set for nets this small, before anything is built (bench/trainer_speed.md measures both)."""
+    """Torch set for nets this small, before anything is built (bench/trainer_speed.md)."""
     # One thread: these nets gain nothing from more, and idle OpenMP threads spinning beside the env's physics
     # threads slow both down.
     torch.set_num_threads(1)
@@ -35,7 +35,7 @@ def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> P
         "net_arch": {"pi": list(p.pi_layers), "vf": list(p.vf_layers)},
         "activation_fn": torch.nn.Tanh,
         # One multi-tensor Adam step instead of a Python loop over the parameters: the same update, and cheaper
-        # for nets this small (bench/trainer_speed.md says by how much).
+        # for nets this small (bench/trainer_speed.md).
         "optimizer_kwargs": {"foreach": True},
     }
     model = PPO(

@@ -194,7 +194,7 @@ def _load_run(run_dir: Path) -> tuple[RunConfig, RunPaths, PPO]:
     except ValidationError as exc:  # pydantic's own message runs over many lines
         raise ValueError(f"{paths.config} is not a config this trainer reads: {exc.errors()[0]['msg']}") from None
     if config.env_name not in _VIEWS and config.declaration.samples_split:
-        # FrankaKitchen's scene renders at ~1 s a frame on a CPU here, 280 frames an episode.
+        # Refused: on a CPU FrankaKitchen's scene takes about a second a frame, minutes an episode.
         raise ValueError(
             f"rendering {config.env_name} is not supported: only {', '.join(_VIEWS)} and declared envs that render "
             "rgb_array frames"

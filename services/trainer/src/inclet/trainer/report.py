@@ -193,7 +193,7 @@ def _per_task_lines(final: dict[str, Any]) -> list[str]:
 
 
 def _traffic_lines(traffic: dict[str, Any]) -> list[str]:
-    deferred = traffic.get("deferred", 0)  # absent, as `waited_s` is, from runs made before episodes were redrawn
+    deferred = traffic.get("deferred", 0)  # older traffic records have neither `deferred` nor `waited_s`
     redrawn = (
         f" {deferred} episodes redrawn while their instruction was fetched in the background "
         f"({traffic['background_s']:.1f} s of requests the rollouts did not wait for)."

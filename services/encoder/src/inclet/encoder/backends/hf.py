@@ -66,8 +66,8 @@ class TransformersLM:
         dtype = generation_dtype or self.model.dtype
         self.sampler, self.decoder, decoded_by = _sampler(loaded, dtype, decoder, max_batch_rows, max_new_tokens)
         # Instructions decoded together come out bit for bit as alone where the decoder's row products do not
-        # depend on their batch (checked on this machine's kernels); other decoders may only share them when
-        # allowed to, and then a sample may depend on its batch-mates.
+        # depend on their batch (`rows_independent` checks it on the host's kernels); other decoders may only share
+        # them when allowed to, and then a sample may depend on its batch-mates.
         self._merge_forwards = isinstance(self.sampler, llama_decoder.LlamaDecoder) and self.sampler.rows_independent
         self.share_batches = share_batches and not self._merge_forwards
         # Part of the demos' cache key: each decoder rounds its own way.
@@ -419,8 +419,8 @@ def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampl
 
 def nucleus(probs: torch.Tensor, top_p: float, candidates: int = NUCLEUS_CANDIDATES) -> torch.Tensor:
     """`probs` with all but each row's nucleus zeroed: the smallest set of likeliest tokens whose mass reaches
-    `top_p` (a token goes when the mass before it already does). Only the likeliest `candidates` are sorted, as a
-    full sort of the vocabulary for every row at every step was a large share of an encode
+    `top_p` (a token goes when the mass before it already does). Only the likeliest `candidates` are sorted: a
+    full sort of the vocabulary for every row at every step costs a large share of an encode
     (`bench/encoder_profile.md`); a row whose nucleus may reach past them is sorted in full."""
     full = candidates >= probs.shape[-1]
     if full:

@@ -1,8 +1,8 @@
 """A lean decoder for Llama-architecture models (SmolLM2 and the like), used to sample demonstrations.
 
 For a small model on a CPU, much of transformers' decode step is not its matrix products but per-step bookkeeping: the
-KV cache is re-concatenated every step, a 4-D mask is rebuilt, every module is a Python call (the figures, against
-transformers: `bench/encoder_latency.md`). This forward keeps the KV cache in preallocated tensors written in place,
+KV cache is re-concatenated every step, a 4-D mask is rebuilt, every module is a Python call
+(`bench/encoder_latency.md`). This forward keeps the KV cache in preallocated tensors written in place,
 fuses the q/k/v and gate/up projections into one matrix each, and calls the attention kernel directly. It computes what
 the model computes (the equivalence is tested against transformers), with different rounding: a decoder is part of the
 demos' cache key.
@@ -237,9 +237,9 @@ class LlamaDecoder:
     @functools.cached_property
     def rows_independent(self) -> bool:
         """Whether every step but attention gives a row the same bits in any block of up to `ROW_BLOCK` rows as
-        alone: the products with each weight matrix (padded to `MIN_ROWS`), the norm and the activation. True of
-        oneDNN's bfloat16 and MKL's strict-mode float32 kernels where measured, but a property of the machine's
-        kernels, so checked here on random rows."""
+        alone: the products with each weight matrix (padded to `MIN_ROWS`), the norm and the activation. oneDNN's
+        bfloat16 and MKL's strict-mode float32 kernels should hold, but it is the machine's kernels that decide, so
+        it is checked here on random rows."""
         generator = torch.Generator().manual_seed(0)
         layer = self.layers[0]
         weights = (layer.qkv, layer.out, layer.gate_up, layer.down, self.lm_head)

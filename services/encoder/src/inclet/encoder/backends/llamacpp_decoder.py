@@ -3,10 +3,10 @@
 It stands in for the transformers forward in `TransformersLM`'s sampling loop (`INCLET_ENCODER_DECODER=llamacpp`): the
 same requests (left-padded ids, mask, positions, a cache) give the last position's logits, so the guided format, the
 per-row seeds and the parse rules stay the loop's own. The weights stay quantised (a few bits a weight, so a step reads
-a fraction of the bytes a bfloat16 copy reads), so a single row decodes faster than on the llama decoder; but
-llama.cpp's cost grows with every row (no batched kernel for these formats), so wide batches are slower (the decoders
-compared: `bench/encoder_latency.md`). Each row is a llama.cpp sequence with a KV stream of its own, so a row's
-attention never sees another row's cells: a row's results depend on its own batch only, as with the other decoders.
+a fraction of the bytes a bfloat16 copy reads), so one row decodes faster than on the llama decoder, but the
+cost grows with every row (no batched kernel for these formats): it suits narrow batches
+(`bench/encoder_latency.md`). Each row is a llama.cpp sequence with a KV stream of its own, so a row's attention
+never sees another row's cells: a row's results depend on its own batch only, as with the other decoders.
 """
 
 from dataclasses import dataclass

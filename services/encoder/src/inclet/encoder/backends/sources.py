@@ -44,8 +44,8 @@ def load_model(
     """Load `spec` (alias, .gguf path, directory or HF id) for inference on `device`.
 
     A GGUF file is dequantised once and kept in `converted_dir` (if given) as a transformers directory, keyed by
-    the file's hash: later loads read that instead of parsing the GGUF again, which is slow (most of it the
-    reader's pure-Python walk over the vocabulary, done three times; start-up times: `bench/encoder_latency.md`).
+    the file's hash: later loads read that instead of parsing the GGUF again, which is slow (the reader
+    walks the vocabulary in Python; `bench/encoder_latency.md`).
     """
     loaded = _load(spec, dtype, converted_dir)
     loaded.model.to(device)

@@ -24,7 +24,7 @@ from inclet.encoder.core.pipeline import Encoded, EncodeOptions, EncodingPipelin
 
 class ModelThread(Executor):
     """The one thread that runs torch in a service. One thread, because each thread that calls torch gets its own
-    OpenMP pool, and two pools spinning on 2 cores halve the speed of both. A daemon, unlike ThreadPoolExecutor's
+    OpenMP pool, and two pools spinning on the same cores slow each other down. A daemon, unlike ThreadPoolExecutor's
     workers, so a service told to stop in the middle of a long batch stops."""
 
     def __init__(self, before_each: Callable[[], None] | None = None) -> None:
