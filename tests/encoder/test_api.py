@@ -24,10 +24,16 @@ def test_health_ready_info(tiny_encoder_url):
     info = httpx.get(tiny_encoder_url + "/info").json()
     assert info["model"] == "tiny-random-llama" and info["hidden_size"] == 64 and info["k"] == 16
     assert info["prompt_version"] and "inclet-norp" in info["methods"] and info["max_batch"] == 64
-    assert info["n"] == 5 and info["n_of_method"] == {"inclet-grounded": 10, "inclet-grounded-norp": 10}
+    assert info["n"] == 5 and info["n_of_method"] == {
+        "inclet-grounded": 10,
+        "inclet-grounded-norp": 10,
+        "inclet-grounded-task": 10,
+    }
 
 
-@pytest.mark.parametrize(("method", "dim"), [("inclet-grounded", 16), ("inclet-grounded-norp", 64)])
+@pytest.mark.parametrize(
+    ("method", "dim"), [("inclet-grounded", 16), ("inclet-grounded-norp", 64), ("inclet-grounded-task", 128)]
+)
 def test_grounded_methods_over_http(tiny_encoder_url, method, dim):
     body = {"instruction": CLEVR + " (grounded)", "method": method, "n": 2, "return_demos": True}
     response = post(tiny_encoder_url, body).json()

@@ -92,7 +92,7 @@ def test_standardization_uses_float64_statistics_and_unit_norm_divides_by_sqrt_d
 
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
     paper = {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
-    assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp", "sentence-rp"}
+    assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp", "inclet-grounded-task", "sentence-rp"}
 
 
 def test_an_experiments_command_is_rebuilt_from_its_grid() -> None:

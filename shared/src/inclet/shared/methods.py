@@ -40,6 +40,8 @@ TRAITS: dict[str, MethodTraits] = {
     # Not the paper's: demos kept on the instruction's objects (`inclet.encoder.core.methods.GROUNDED`).
     "inclet-grounded": MethodTraits("llm", demos=True, projected=True, default_n=GROUNDED_N),
     "inclet-grounded-norp": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
+    # Not the paper's: that, beside the instruction's own state from the same forward pass (twice the hidden size).
+    "inclet-grounded-task": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # The paper's baselines: the instruction alone, read by the LLM or a sentence encoder.
     "llm": MethodTraits("llm", embedding=True),
     "llm-rp": MethodTraits("llm", projected=True),

@@ -42,8 +42,9 @@ class EncodeRequest(BaseModel):
             "Representation: `inclet` (mean of arrow states, projected), `inclet-last` (last arrow state, "
             "projected), `inclet-norp` (mean, unprojected, hidden-size dims), `inclet-grounded` (not the paper's: "
             "demos kept on the instruction's objects, mean over each terminal state's tokens, projected; the "
-            "best with small models), `inclet-grounded-norp` (the same, unprojected), `llm` (final-layer state of the "
-            "instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding), `sentence-rp` "
+            "best with small models), `inclet-grounded-norp` (the same, unprojected), `inclet-grounded-task` (not the "
+            "paper's: that beside the instruction's own state, twice the hidden size), `llm` (final-layer state of "
+            "the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding), `sentence-rp` "
             "(not the paper's: `sentence` projected)."
         ),
     )

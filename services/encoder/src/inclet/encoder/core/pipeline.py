@@ -224,7 +224,8 @@ class EncodingPipeline:
 
     def extract(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
         """The extractor's states of one instruction, one row per demo (without demos, the instruction's last
-        token: `llm`, `llm-rp`)."""
+        token: `llm`, `llm-rp`). With `terminal+task` each row is the demo's read followed by the instruction's
+        state, so fusing the rows fuses the demos and keeps the instruction's state as it is."""
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
         extraction = prompts.extraction_text(text, demos)
@@ -234,9 +235,14 @@ class EncodingPipeline:
         ends = self.extractor.token_ends(extraction.text)
         spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
         spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
-        flat = sorted({e for span in spans for e in span})
+        # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
+        task_end = next(e for e in ends if e >= extraction.instruction_end)
+        flat = sorted({e for span in spans for e in span} | ({task_end} if spec.read == "terminal+task" else set()))
         states = dict(zip(flat, self.extractor.hidden_states_at(extraction.text, flat, layer), strict=True))
-        return np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
+        per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
+        if spec.read == "terminal":
+            return per_demo
+        return np.hstack([per_demo, np.repeat(states[task_end][None], len(per_demo), axis=0)])
 
     def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
         """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,

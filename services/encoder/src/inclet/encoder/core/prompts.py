@@ -228,12 +228,14 @@ def fallback_demo(completion: str) -> DemoText:
 
 @dataclass(frozen=True)
 class ExtractionText:
-    """The extraction prompt, the character offset just past each demo's arrow, and each demo's terminal state
-    as a (start, end) character span (its tokens are those ending in start+1..end)."""
+    """The extraction prompt, the character offset just past each demo's arrow, each demo's terminal state as a
+    (start, end) character span (its tokens are those ending in start+1..end), and the offset just past the
+    instruction in the task prefix."""
 
     text: str
     arrow_ends: list[int]
     terminal_spans: list[tuple[int, int]]
+    instruction_end: int
 
 
 def extraction_text(instruction: str, demos: list[DemoText]) -> ExtractionText:
@@ -243,10 +245,11 @@ def extraction_text(instruction: str, demos: list[DemoText]) -> ExtractionText:
     keeps '>' a token of its own: BPE vocabularies merge it with a following quote, '=' or '>' (e.g. `>"`).
     """
     text = EXTRACTION_PREFIX.format(instruction=instruction)
+    instruction_end = EXTRACTION_PREFIX.index("{instruction}") + len(instruction)
     arrow_ends, spans = [], []
     for demo in demos:
         text += "\n" + demo.initial + ARROW
         arrow_ends.append(len(text))
         text += " " + demo.terminal
         spans.append((arrow_ends[-1], len(text)))
-    return ExtractionText(text, arrow_ends, spans)
+    return ExtractionText(text, arrow_ends, spans, instruction_end)
