@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from inclet.shared.methods import EMBEDDING_METHODS
 from inclet.trainer.run_folder import read_json
 
 BUDGETS = {"0.5M": 500_000, "1M": 1_000_000}
@@ -35,9 +36,9 @@ def cell(stat: dict[str, Any]) -> str:
 def table(folder: Path) -> str:
     results = read_json(folder / "results.json")
     lines = [
-        "| result | method | seeds | train at 0.5M | test at 0.5M | train at 1M | test at 1M | the paper's name | "
-        "the paper, 0.5M | the paper, 1M |",
-        "|---" * 10 + "|",
+        "| result | method | seeds | train at 0.5M | test at 0.5M | train at 1M | test at 1M | the policy reads it | "
+        "the paper's name | the paper, 0.5M | the paper, 1M |",
+        "|---" * 11 + "|",
     ]
     for method, entry in results["methods"].items():
         if not entry["seeds"]:
@@ -45,7 +46,8 @@ def table(folder: Path) -> str:
         points = [next(p for p in entry["curve"] if p["steps"] >= budget) for budget in BUDGETS.values()]
         here = " | ".join(cell(point[split]) for point in points for split in ("train", "test"))
         paper = " | ".join(PAPER.get(method, ("-", "-", "-")))
-        lines.append(f"| `{folder.name}` | `{method}` | {len(entry['seeds'])} | {here} | {paper} |")
+        reads = "linear layer" if method in EMBEDDING_METHODS else "directly"
+        lines.append(f"| `{folder.name}` | `{method}` | {len(entry['seeds'])} | {here} | {reads} | {paper} |")
     return "\n".join(lines)
 
 
