@@ -58,7 +58,7 @@ class PPOConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     learning_rate: float = Field(
-        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4, slower here: bench/ppo_study.md)."
+        1e-3, gt=0, description="Adam step size, policy and value (Table 2: 3e-4, slower: bench/ppo_study.md)."
     )
     batch_size: int = Field(256, ge=2, description="Minibatch size (Table 2: 128).")
     n_minibatches: int = Field(

@@ -235,10 +235,13 @@ class EncodingPipeline:
         ends = self.extractor.token_ends(extraction.text)
         spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
         spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
-        # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
-        task_end = next(e for e in ends if e >= extraction.instruction_end)
-        flat = sorted({e for span in spans for e in span} | ({task_end} if spec.read == "terminal+task" else set()))
-        states = dict(zip(flat, self.extractor.hidden_states_at(extraction.text, flat, layer), strict=True))
+        flat = {e for span in spans for e in span}
+        if spec.read == "terminal+task":
+            # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
+            task_end = next(e for e in ends if e >= extraction.instruction_end)
+            flat.add(task_end)
+        positions = sorted(flat)
+        states = dict(zip(positions, self.extractor.hidden_states_at(extraction.text, positions, layer), strict=True))
         per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
         if spec.read == "terminal":
             return per_demo

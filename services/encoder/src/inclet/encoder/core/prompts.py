@@ -22,7 +22,7 @@ _OBJECTS = (
 )
 # Not the paper's: A.3 asking for short states about the task's objects (small models otherwise write stories).
 OBJECTS_TEMPLATE = GENERATION_TEMPLATE.replace("Please help me generate 1 pair", _OBJECTS)
-# Not the paper's: that, plus one worked example, of an unrelated task because a 135M model copies what it is shown.
+# Not the paper's: that, plus one worked example. Its task is unrelated because a 135M model copies the example.
 EXAMPLE = ("Put the book on the top shelf", "The book lies on the desk and the top shelf is empty.",
            "The book stands on the top shelf.")  # fmt: skip
 EXAMPLE_TEMPLATE = OBJECTS_TEMPLATE.replace(
