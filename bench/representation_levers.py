@@ -38,6 +38,8 @@ K = 16
 ONE_NN_SCORES = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel")
 # (distribution, k) of the projections scored for the final-layer mean reads; the first one for every read.
 PROJECTIONS = [("gaussian", K), ("uniform", K), ("gaussian", 64), (None, 0)]
+# Weights of the instruction's own state mixed into the demos' mean read (0.1: about one demo's share at n=10).
+TASK_WEIGHTS = (0.1, 0.25, 0.5, 1.0)
 
 
 def _config(**sampling: float) -> GenerationConfig:
@@ -122,7 +124,8 @@ def imagine(models: Models, env: str, generation: str, seed: int, n: int = N) ->
 
 
 def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], layers: list[int], wording: str):
-    """Per layer: arrow states (n, d) and mean states over each terminal state's tokens (n, d)."""
+    """Per layer: arrow states (n, d), mean states over each terminal state's tokens (n, d), and the state at the
+    instruction's last token in the task prefix (d,)."""
     extraction = prompts.extraction_text(text, demos)
     body = extraction.text
     if wording == "four":  # the paper's own wording, with the last demo as an `init->` query
@@ -135,7 +138,9 @@ def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], la
     offsets = lm.tokenizer(body, return_offsets_mapping=True)["offset_mapping"]
     line_ends = [body.find("\n", a) if body.find("\n", a) >= 0 else len(body) for a in arrows]
     spans = [[e for s, e in offsets if e > s and s >= a and e <= end] for a, end in zip(arrows, line_ends, strict=True)]
-    ends = sorted({*arrows, *(e for span in spans for e in span)})
+    # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
+    task_end = next(e for s, e in offsets if e > s and e >= extraction.instruction_end)
+    ends = sorted({*arrows, *(e for span in spans for e in span), task_end})
     out = {}
     per_layer = all_layer_states(lm, body, ends, layers)
     for layer in layers:
@@ -143,7 +148,7 @@ def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], la
         arrow = np.stack([states[a] for a in arrows])
         terminal = np.stack([np.mean([states[e] for e in span], axis=0) if span else states[a]
                              for a, span in zip(arrows, spans, strict=True)])  # fmt: skip
-        out[layer] = (arrow, terminal)
+        out[layer] = (arrow, terminal, states[task_end])
     return out
 
 
@@ -215,8 +220,22 @@ def run_generation(
                     [x[layer][r] for x in states[s]], f
                 )
     variants[f"arrow L{final} mean four-examples"] = lambda s: _fuse([x[0] for x in four[s]], "mean")
+    # The instruction's own state beside the demos' read: alone, concatenated (`inclet-grounded-task` at the
+    # final layer), or mixed into the demos' mean at weight w (the same width, so standardising keeps w).
+    task_reads: dict[str, Callable] = {}
+    for layer in layers:
+        task_reads[f"task L{layer}"] = lambda s, layer=layer: np.stack([x[layer][2] for x in states[s]])
+    for layer in layers:
+        task_reads[f"terminal L{final} + task L{layer} concat"] = lambda s, layer=layer: np.concatenate(
+            [_fuse([x[final][1] for x in states[s]], "mean"), np.stack([x[layer][2] for x in states[s]])], axis=1
+        )
+    for weight in TASK_WEIGHTS:
+        task_reads[f"terminal+task L{final} mix w={weight}"] = lambda s, w=weight: _mix(
+            [x[final][1] for x in states[s]], [x[final][2] for x in states[s]], w
+        )
     base = {"env": env, "generation": generation, "seed": seed, "extractor": extractor, "parse_rate": parse_rate,
             "on_topic_rate": float(topical)}  # fmt: skip
+    tag = f"{generation} s{seed}" + ("" if n == N else f" n={n}")
     for name, fuse in variants.items():
         theta = {s: fuse(s) for s in SETS}
         final_mean = name.startswith((f"arrow L{final} mean", f"terminal L{final} mean"))
@@ -228,9 +247,17 @@ def run_generation(
                     s: project(x.astype(np.float32), k, 0, projection).astype(np.float64) for s, x in theta.items()
                 }
             label = f"{projection or 'unprojected'}" + (f" k={k}" if projection and k != K else "")
-            tag = f"{generation} s{seed}" + ("" if n == N else f" n={n}")
             record({**base, "n": n, "method": f"{tag}: {name} {label}", "extraction": name, "projection": label,
                     **scores(vectors, labels)})  # fmt: skip
+    for name, read in task_reads.items():
+        vectors = {s: read(s).astype(np.float64) for s in SETS}
+        record({**base, "n": n, "method": f"{tag}: {name} unprojected", "extraction": name,
+                "projection": "unprojected", **scores(vectors, labels)})  # fmt: skip
+
+
+def _mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float) -> np.ndarray:
+    """Per instruction: (mean of its demos' terminal reads + weight x its own state) / (1 + weight)."""
+    return np.stack([(t.mean(axis=0) + weight * i) / (1 + weight) for t, i in zip(terminal, task, strict=True)])
 
 
 def _fuse(per_text: list[np.ndarray], fusion: str) -> np.ndarray:

@@ -265,7 +265,7 @@ def test_grounded_demos_name_the_task_and_are_read_over_the_terminal_state(tiny_
     assert encoder.key(INSTRUCTIONS[2], grounded) != encoder.key(INSTRUCTIONS[2], INCLET)
 
 
-def test_the_task_read_is_the_grounded_read_beside_the_instructions_own_state(tiny_lm):
+def test_the_task_read_mixes_the_instructions_own_state_into_the_grounded_read(tiny_lm):
     counting = CountingLM(tiny_lm)
     encoder = make_encoder(counting)
     text = "Can you open the door?"
@@ -273,16 +273,18 @@ def test_the_task_read_is_the_grounded_read_beside_the_instructions_own_state(ti
     rows = counting.rows
     ((task, cached),) = encode(encoder, [text], EncodeOptions("inclet-grounded-task", 3, 16, 0, 0))[0]
     assert counting.rows == rows and not cached and task.demos == norp.demos  # the same demos, read again
-    d = tiny_lm.hidden_size
-    assert task.vector.shape == (2 * d,)
-    np.testing.assert_allclose(task.vector[:d], norp.vector, atol=1e-5)
+    assert task.vector.shape == (tiny_lm.hidden_size,)
     extraction = prompts.extraction_text(text, task.demos)
     assert extraction.text[: extraction.instruction_end].endswith(": " + text)
     # The token read is the one holding the instruction's last character (SmolLM2 merges "?" with the prefix's ".").
     ends = tiny_lm.token_ends(extraction.text)
     end = next(e for e in ends if e >= extraction.instruction_end)
     assert max(e for e in ends if e < end) < extraction.instruction_end
-    np.testing.assert_allclose(task.vector[d:], tiny_lm.hidden_states_at(extraction.text, [end])[0], atol=1e-5)
+    own = tiny_lm.hidden_states_at(extraction.text, [end])[0]
+    w = METHODS["inclet-grounded-task"].task_weight
+    assert w > 0
+    np.testing.assert_allclose(task.vector, (norp.vector + w * own) / (1 + w), atol=1e-5)
+    assert not np.allclose(task.vector, norp.vector, atol=1e-3)
     assert encoder.key(text, EncodeOptions("inclet-grounded-task", 3, 16, 0, 0)) != encoder.key(
         text, EncodeOptions("inclet-grounded-norp", 3, 16, 0, 0)
     )

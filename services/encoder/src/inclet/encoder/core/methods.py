@@ -33,13 +33,14 @@ class Imagination:
 class MethodSpec:
     # None: no demonstrations; the instruction alone is read (`llm`, `llm-rp`).
     imagination: Imagination | None
-    # Which tokens' states: the demos' arrows (the paper), the mean over each demo's terminal-state tokens, or
-    # that beside the state at the instruction's last token in the task prefix (`terminal+task`: twice the
-    # hidden size, from the same forward pass).
-    read: Literal["arrow", "terminal", "terminal+task"] = "arrow"
+    # Which tokens' states: the demos' arrows (the paper), or the mean over each demo's terminal-state tokens.
+    read: Literal["arrow", "terminal"] = "arrow"
     depth: float = 1.0  # layer as a share of the model's depth: 1.0 the final layer (after the final norm)
     fusion: Literal["mean", "last"] = "mean"
     projection: Literal["gaussian", "uniform"] | None = "gaussian"
+    # Weight w of the state at the instruction's last token in the task prefix (same pass, same layer), mixed
+    # into every demo's read: (read + w * instruction) / (1 + w). 0: the demos alone.
+    task_weight: float = 0.0
 
 
 PAPER = Imagination()
@@ -53,9 +54,10 @@ METHODS: dict[str, MethodSpec] = {
     "inclet-norp": MethodSpec(PAPER, projection=None),
     "inclet-grounded": MethodSpec(GROUNDED, read="terminal"),
     "inclet-grounded-norp": MethodSpec(GROUNDED, read="terminal", projection=None),
-    # Not the paper's: the grounded demos' read, and beside it what the instruction itself says (where a small
-    # model's demos rename an object or leave out a relation, `bench/vector_confusion.md`).
-    "inclet-grounded-task": MethodSpec(GROUNDED, read="terminal+task", projection=None),
+    # Not the paper's: the grounded demos' read with what the instruction itself says mixed in, where a small
+    # model's demos rename an object or leave out a relation (`bench/vector_confusion.md`); w chosen on the
+    # held-out phrasings of both envs (bench/representation_levers.md).
+    "inclet-grounded-task": MethodSpec(GROUNDED, read="terminal", projection=None, task_weight=0.25),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),
 }

@@ -224,28 +224,25 @@ class EncodingPipeline:
 
     def extract(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
         """The extractor's states of one instruction, one row per demo (without demos, the instruction's last
-        token: `llm`, `llm-rp`). With `terminal+task` each row is the demo's read followed by the instruction's
-        state, so fusing the rows fuses the demos and keeps the instruction's state as it is."""
+        token: `llm`, `llm-rp`). With a `task_weight` the instruction's state in the task prefix is mixed into
+        every row, so a mean over the rows mixes it into the demos' mean by the same weight."""
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
         extraction = prompts.extraction_text(text, demos)
-        if spec.read == "arrow":
-            return self.extractor.hidden_states_at(extraction.text, extraction.arrow_ends, layer)
-        # the mean state over each terminal state's tokens
         ends = self.extractor.token_ends(extraction.text)
-        spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
-        spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
-        flat = {e for span in spans for e in span}
-        if spec.read == "terminal+task":
-            # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
-            task_end = next(e for e in ends if e >= extraction.instruction_end)
-            flat.add(task_end)
-        positions = sorted(flat)
+        if spec.read == "arrow":
+            spans = [[a] for a in extraction.arrow_ends]
+        else:  # the mean state over each terminal state's tokens
+            spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
+            spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
+        # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
+        task_end = next(e for e in ends if e >= extraction.instruction_end)
+        positions = sorted({e for span in spans for e in span} | ({task_end} if spec.task_weight else set()))
         states = dict(zip(positions, self.extractor.hidden_states_at(extraction.text, positions, layer), strict=True))
         per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
-        if spec.read == "terminal":
+        if not spec.task_weight:
             return per_demo
-        return np.hstack([per_demo, np.repeat(states[task_end][None], len(per_demo), axis=0)])
+        return (per_demo + spec.task_weight * states[task_end]) / (1 + spec.task_weight)
 
     def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
         """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,
