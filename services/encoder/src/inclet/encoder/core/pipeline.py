@@ -229,15 +229,19 @@ class EncodingPipeline:
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
         extraction = prompts.extraction_text(text, demos)
-        ends = self.extractor.token_ends(extraction.text)
+        # Token ends only where a read needs them: the paper's arrow read alone does not tokenise twice.
+        ends = self.extractor.token_ends(extraction.text) if spec.read == "terminal" or spec.task_weight else []
         if spec.read == "arrow":
             spans = [[a] for a in extraction.arrow_ends]
         else:  # the mean state over each terminal state's tokens
             spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
             spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
-        # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
-        task_end = next(e for e in ends if e >= extraction.instruction_end)
-        positions = sorted({e for span in spans for e in span} | ({task_end} if spec.task_weight else set()))
+        wanted = {e for span in spans for e in span}
+        if spec.task_weight:
+            # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
+            task_end = next(e for e in ends if e >= extraction.instruction_end)
+            wanted.add(task_end)
+        positions = sorted(wanted)
         states = dict(zip(positions, self.extractor.hidden_states_at(extraction.text, positions, layer), strict=True))
         per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
         if not spec.task_weight:
