@@ -143,7 +143,7 @@ class EncoderVectors:
     def __init__(self, connection: EncoderConnection, options: dict[str, Any]) -> None:
         self.connection = connection
         self.options = options
-        self.dim = 0  # known after the first fetch
+        self._raw_dim = 0  # known after the first fetch
         self._table: dict[str, np.ndarray] = {}
         self._standardization: Standardization | None = None
         self._client: EncoderClient | None = None
@@ -263,7 +263,7 @@ class EncoderVectors:
         hits = sum(r.cached for r in results)
         with self._changed:
             self._table.update(zip(texts, vectors, strict=True))
-            self.dim = len(vectors[0])
+            self._raw_dim = len(vectors[0])
             self._traffic["requests"] += 1
             self._traffic["instructions"] += len(texts)
             self._traffic["encoder_cache_hits"] += hits
@@ -302,25 +302,35 @@ class EncoderVectors:
                 raise ValueError(f"{source}: the vector of {text!r} is not a finite 1-d vector")
             self._table[text] = array
         if self._table:
-            self.dim = len(next(iter(self._table.values())))
+            self._raw_dim = len(next(iter(self._table.values())))
         log.info("loaded %d vectors (dim %d) from %s", len(table), self.dim, source)
+
+    @property
+    def dim(self) -> int:
+        """Size of the vectors served: the encoder's, or the scaling's where it projects (0 before the first fetch)."""
+        return self._standardization.dim if self._standardization is not None else self._raw_dim
 
     @property
     def table(self) -> Mapping[str, np.ndarray]:
         """Every vector fetched or loaded so far, as the encoder gave it (before standardisation)."""
         return MappingProxyType(self._table)
 
-    def standardize(self, texts: Sequence[str], *, unit_norm: bool = False) -> dict[str, list[float]]:
-        """From now on, serve vectors standardised per dimension with the mean and std over `texts`; returns
-        the statistics (`vector_scaling.json`).
+    def standardize(
+        self, texts: Sequence[str], *, unit_norm: bool = False, components: int | None = None
+    ) -> dict[str, Any]:
+        """From now on, serve vectors standardised per dimension with the mean and std over `texts` (and projected
+        on their first `components` principal components, whitened); returns the statistics
+        (`vector_scaling.json`).
 
         LLM hidden states share a large common component and their projections run large per dimension, which
         saturates the tanh nets; the task information is in the differences. Fit on the train instructions only,
-        so test instructions are scaled by what training saw. `unit_norm` also divides by sqrt(dim): a vector of
+        so test instructions are scaled by what training saw. `unit_norm` also scales to norm about 1: a vector of
         any size then does not drown the state at the start of training, when its coordinates are noise to the
-        policy (`bench/ppo_study.md`).
+        policy (`bench/ppo_study.md`). `components` hands the policy the few directions along which the train
+        instructions differ most, rather than hundreds of hidden-state coordinates to learn to read.
         """
-        self._standardization = Standardization.fit(np.stack([self._table[t] for t in texts]), unit_norm=unit_norm)
+        train = np.stack([self._table[t] for t in texts])
+        self._standardization = Standardization.fit(train, unit_norm=unit_norm, components=components)
         return self._standardization.to_json()
 
     def vector(self, text: str, task_index: int) -> np.ndarray:

@@ -184,11 +184,19 @@ class RunConfig(BaseModel):
         "statistics; `unit-norm`: then divided by sqrt(dim), so every method's vector has norm about 1 like the "
         "oracle's one-hot (`unit` is accepted as an alias); `none`: as they are.",
     )
+    vector_components: int | None = Field(
+        None,
+        ge=1,
+        description="Encoder vectors, after standardising: projected on the first k principal axes of the train "
+        "instructions' vectors (unit-norm then scales the projection to norm about 1), and read directly. "
+        "Unset: every dimension.",
+    )
     vector_input: Literal["auto", "linear", "direct"] = Field(
         "auto",
         description="How the policy reads the task vector: `linear`: through a trainable linear layer to "
         "`linear_dim` outputs; `direct`: as it is, into the first layer of the nets; `auto`: `linear` for the "
-        "hidden-size embeddings (`EMBEDDING_METHODS`), `direct` for the others.",
+        "hidden-size embeddings (`EMBEDDING_METHODS`), `direct` for the others and for projected vectors "
+        "(`vector_components`).",
     )
     linear_dim: int = Field(16, ge=1, description="Outputs of the task vector's linear layer (`vector_input`).")
     onehot_columns: Literal["all", "train"] = Field(
@@ -246,6 +254,8 @@ class RunConfig(BaseModel):
             unknown = [t for t in self.tasks if t not in known]
             if unknown or not self.tasks:
                 raise ValueError(f"unknown tasks {unknown} for {self.env_name}; known: {sorted(known)}")
+        if self.vector_components is not None and self.vector_scaling == "none":
+            raise ValueError("vector_components projects standardised vectors: set a vector_scaling other than none")
         parsed_oracle = self.method == "oracle" and declaration.mission_parts
         if declaration.open and self.method in ("oracle", "onehot") and not parsed_oracle:
             raise ValueError(
@@ -275,7 +285,8 @@ class RunConfig(BaseModel):
     @property
     def vector_linear_dim(self) -> int | None:
         """Outputs of the linear layer the policy puts on the task vector, or None when it reads it directly."""
-        linear = self.vector_input == "linear" or (self.vector_input == "auto" and self.method in EMBEDDING_METHODS)
+        embedding = self.method in EMBEDDING_METHODS and self.vector_components is None
+        linear = self.vector_input == "linear" or (self.vector_input == "auto" and embedding)
         return self.linear_dim if linear else None
 
     def encoder_request_options(self) -> dict[str, Any]:

@@ -261,7 +261,7 @@ def _task_vector(
         scaling = read_json(paths.vector_scaling)
         if scaling is None:
             raise ValueError(f"run {paths.root.name} has no {paths.vector_scaling.name} to scale its vectors with")
-        vector = Standardization(np.asarray(scaling["mean"]), np.asarray(scaling["std"]))(vector)
+        vector = Standardization.from_json(scaling)(vector)
     return vector.astype(np.float32)
 
 

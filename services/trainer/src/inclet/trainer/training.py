@@ -130,5 +130,6 @@ def vector_provider(
     provider.prefetch(train_texts)
     if isinstance(provider, EncoderVectors) and config.vector_scaling != "none":
         unit_norm = config.vector_scaling == "unit-norm"
-        write_json(paths.vector_scaling, provider.standardize(train_texts, unit_norm=unit_norm))
+        scaling = provider.standardize(train_texts, unit_norm=unit_norm, components=config.vector_components)
+        write_json(paths.vector_scaling, scaling)
     return provider
