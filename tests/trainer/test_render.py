@@ -81,12 +81,14 @@ def test_an_instruction_outside_the_catalogue_needs_a_task(run_dir: Path) -> Non
         render_episode(run_dir, TRAIN.text, "red_under_blue")
 
 
-def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: Path) -> None:
+@pytest.mark.parametrize("components", [None, 8])
+def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: Path, components: int | None) -> None:
     # An encoder method's run without an encoder: its vectors come from a table, as an experiment's do.
     rng = np.random.default_rng(0)
     table = {text: rng.normal(3.0, 2.0, 16).tolist() for text in instruction_texts("clevr_robot")}
     write_json(tmp_path / "vectors.json", table)
-    config = TINY.model_copy(update={"method": "inclet", "vector_table": str(tmp_path / "vectors.json")})
+    update = {"method": "inclet", "vector_table": str(tmp_path / "vectors.json"), "vector_components": components}
+    config = TINY.model_copy(update=update)
     assert train(tmp_path / "run", config) == "SUCCEEDED"
     nowhere = EncoderConnection(url="http://127.0.0.1:9", deadline_s=0.2, timeout_s=0.1)
     first = render_episode(tmp_path / "run", TRAIN.text, connection=nowhere, width=64, height=48)
@@ -95,10 +97,10 @@ def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: P
 
     trained = EncoderVectors(nowhere, config.encoder_request_options())  # what training fed the policy
     trained.load_table(table, "the table")
-    trained.standardize(split_texts(config, "train"), unit_norm=True)
+    trained.standardize(split_texts(config, "train"), unit_norm=True, components=components)
     scored, known = render._resolve_task(config.declaration, TRAIN.text, None)
     rendered = render._task_vector(config, RunPaths(tmp_path / "run"), TRAIN.text, scored, known, nowhere, None)
-    assert np.array_equal(rendered, trained.vector(TRAIN.text, 0))
+    assert np.array_equal(rendered, trained.vector(TRAIN.text, 0)) and len(rendered) == (components or 16)
     with pytest.raises(EncoderError):  # outside the table: the encoder is asked
         render_episode(tmp_path / "run", "Dance", "red_behind_blue", connection=nowhere)
 

@@ -64,6 +64,18 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
     assert traffic["seconds"] >= traffic["slowest_s"] > 0
 
 
+def test_projected_vectors_keep_their_size_when_an_instruction_is_fetched_later(tiny_encoder_url: str) -> None:
+    provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
+    train = [s.text for s in instructions("clevr_robot", "train")]
+    provider.prefetch(train)
+    stats = provider.standardize(train, unit_norm=True, components=4)
+    assert provider.dim == 4 and np.array(stats["components"]).shape == (4, 16)
+    served = np.stack([provider.vector(t, 0) for t in train])
+    assert served.shape == (72, 4) and np.isclose(np.mean(np.sum(served**2, axis=1)), 1.0, atol=1e-5)
+    test_vector = provider.vector(instructions("clevr_robot", "test")[0].text, 0)  # fetched now, projected alike
+    assert test_vector.shape == (4,) and provider.dim == 4
+
+
 def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) -> None:
     provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
     texts = [s.text for s in instructions("clevr_robot", "train")]

@@ -90,6 +90,39 @@ def test_standardization_uses_float64_statistics_and_unit_norm_divides_by_sqrt_d
     assert fitted.to_json() == {"mean": fitted.mean.tolist(), "std": fitted.scale.tolist()}
 
 
+def test_principal_components_keep_the_standardised_geometry_in_k_dimensions() -> None:
+    rng = np.random.default_rng(1)
+    train = rng.normal(5.0, 3.0, (20, 12)) * rng.uniform(0.1, 10.0, 12)  # dimensions of very different spread
+    standardised = Standardization.fit(train)(train)
+    full = Standardization.fit(train, components=12)  # as many axes as dimensions: a rotation
+    assert full.dim == 12 and full(train).shape == (20, 12)
+    distances = np.linalg.norm(standardised[:, None] - standardised[None], axis=2)
+    projected = full(train)
+    np.testing.assert_allclose(np.linalg.norm(projected[:, None] - projected[None], axis=2), distances, atol=1e-9)
+    # The first axes keep the most variance, unit_norm brings the train vectors to norm 1 on average.
+    three = Standardization.fit(train, components=3, unit_norm=True)
+    assert three.dim == 3 and np.isclose(np.mean(np.sum(three(train) ** 2, axis=1)), 1.0)
+    variances = projected.var(axis=0)
+    assert np.all(np.diff(variances) <= 1e-9)
+    np.testing.assert_allclose(three(train) * np.sqrt(variances[:3].sum()), projected[:, :3], atol=1e-9)
+    # A refit gives the same axes (signs included); vector_scaling.json reloads to the same map.
+    np.testing.assert_array_equal(Standardization.fit(train, components=3, unit_norm=True).components, three.components)
+    reloaded = Standardization.from_json(three.to_json())
+    np.testing.assert_array_equal(reloaded(train[:2]), three(train[:2]))
+    assert Standardization.from_json(Standardization.fit(train).to_json()).components is None
+    with pytest.raises(ValueError, match="at most 12"):
+        Standardization.fit(train, components=13)
+
+
+def test_projected_vectors_are_read_directly_and_need_a_scaling() -> None:
+    base = {"env": "clevr_robot", "total_steps": 1000, "method": "inclet-grounded-norp"}
+    assert RunConfig(**base).vector_linear_dim == 16  # a hidden-size embedding: its own linear layer
+    assert RunConfig(**base, vector_components=16).vector_linear_dim is None
+    assert RunConfig(**base, vector_components=16, vector_input="linear").vector_linear_dim == 16
+    with pytest.raises(ValidationError, match="vector_scaling"):
+        RunConfig(**base, vector_components=16, vector_scaling="none")
+
+
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
     paper = {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
     assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp", "inclet-grounded-task", "sentence-rp"}
