@@ -106,13 +106,24 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
     assert models["oracle-s0"] == (out / "runs" / "oracle-s0" / "model.zip").stat().st_mtime_ns
 
 
-def test_experiment_refuses_another_grid_in_the_same_folder(tmp_path: Path) -> None:
+def test_experiment_refuses_another_grid_in_the_same_folder_and_grows_by_more_seeds(tmp_path: Path) -> None:
     out = tmp_path / "exp"
     first = experiment("--out", str(out), "--methods", "oracle", "--seeds", "0", "--steps", "512", *SMALL,
                        runs_dir=tmp_path)  # fmt: skip
     assert first.returncode == 0, first.stderr[-3000:]
     other = experiment("--out", str(out), "--methods", "onehot", "--seeds", "0", "--steps", "512", runs_dir=tmp_path)
     assert other.returncode == 2 and "holds another experiment" in other.stderr
+    longer = experiment("--out", str(out), "--methods", "oracle", "--seeds", "0", "--steps", "1024", *SMALL,
+                        runs_dir=tmp_path)  # fmt: skip
+    assert longer.returncode == 2 and "holds another experiment" in longer.stderr
+    # More seeds grow the grid: the run done stays, only the new seed trains.
+    model = out / "runs" / "oracle-s0" / "model.zip"
+    trained_at = model.stat().st_mtime_ns
+    grown = experiment("--out", str(out), "--methods", "oracle", "--seeds", "1,0", "--steps", "512", *SMALL,
+                       runs_dir=tmp_path)  # fmt: skip
+    assert grown.returncode == 0 and "1 of 2 runs already succeeded; running the other 1" in grown.stdout
+    assert json.loads((out / "experiment.json").read_text())["seeds"] == [0, 1]
+    assert model.stat().st_mtime_ns == trained_at and status(out, "oracle-s1")["status"] == "SUCCEEDED"
     bad = experiment("--out", str(tmp_path / "bad"), "--methods", "gpt", "--steps", "512", runs_dir=tmp_path)
     assert bad.returncode == 2 and "gpt" in bad.stderr and "Traceback" not in bad.stderr
     nothing = experiment("--out", str(tmp_path / "none"), "--results-only", runs_dir=tmp_path)

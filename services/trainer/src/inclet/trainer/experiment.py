@@ -100,6 +100,20 @@ class ExperimentSpec(BaseModel):
         return [(m, s) for m in dict.fromkeys(self.methods) for s in dict.fromkeys(self.seeds)]
 
 
+def _grown(saved: ExperimentSpec, asked: ExperimentSpec, folder: Path) -> ExperimentSpec:
+    """The saved grid, resumed as it is or grown by the methods and seeds `asked` adds; any other change (env,
+    steps, overrides, or a method or seed left out) is another experiment, which needs a folder of its own."""
+    same_runs = (saved.env, saved.total_steps, saved.overrides) == (asked.env, asked.total_steps, asked.overrides)
+    if not same_runs or not (set(saved.methods) <= set(asked.methods) and set(saved.seeds) <= set(asked.seeds)):
+        raise ExperimentMismatch(
+            f"{folder} holds another experiment ({json.dumps(saved.model_dump(mode='json'))}); use a new folder, "
+            "or the same grid to resume (more methods or seeds grow it)"
+        )
+    methods = [*saved.methods, *(m for m in asked.methods if m not in saved.methods)]
+    seeds = [*saved.seeds, *(s for s in asked.seeds if s not in saved.seeds)]
+    return saved.model_copy(update={"methods": methods, "seeds": seeds})
+
+
 def run_id(method: str, seed: int) -> str:
     return f"{method}-s{seed}"
 
@@ -114,10 +128,8 @@ class Experiment:
             if saved is None:
                 raise ExperimentMismatch(f"{folder} holds no experiment.json: give the grid to start one")
             spec = ExperimentSpec.model_validate(saved)
-        elif saved is not None and ExperimentSpec.model_validate(saved) != spec:
-            raise ExperimentMismatch(
-                f"{folder} holds another experiment ({json.dumps(saved)}); use a new folder, or the same grid to resume"
-            )
+        elif saved is not None:
+            spec = _grown(ExperimentSpec.model_validate(saved), spec, folder)
         for method, seed in spec.grid():
             spec.run_config(method, seed)  # every run's config must validate before anything starts
         if saved is None:  # a new experiment: its declared env must fit before its folder is written
