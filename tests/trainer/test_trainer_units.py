@@ -14,8 +14,9 @@ from inclet.envs.instructions import instruction_texts, instructions, tasks
 from inclet.envs.instructions import task as ins_task
 from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.cli import _overrides, build_parser
+from inclet.trainer.commands.main_job import main_config
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
-from inclet.trainer.config import METHODS, RunConfig, merge_overrides
+from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
 from inclet.trainer.experiment import ExperimentSpec
 from inclet.trainer.policy import InstructionFeatures
@@ -121,6 +122,13 @@ def test_projected_vectors_are_read_directly_and_need_a_scaling() -> None:
     assert RunConfig(**base, vector_components=16, vector_input="linear").vector_linear_dim == 16
     with pytest.raises(ValidationError, match="vector_scaling"):
         RunConfig(**base, vector_components=16, vector_scaling="none")
+
+
+def test_the_main_job_reads_the_chosen_method_as_chosen_and_other_methods_by_default() -> None:
+    chosen = main_config(CHOSEN_METHOD, 430_080, 0, 61_440, {})
+    assert chosen.vector_components == CHOSEN_READ["vector_components"] and chosen.vector_linear_dim is None
+    assert main_config(CHOSEN_METHOD, 1000, 0, 0, {"vector_components": None}).vector_linear_dim == 16
+    assert main_config("inclet", 1000, 0, 0, {}).vector_components is None
 
 
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:

@@ -37,6 +37,9 @@ METHODS: tuple[str, ...] = METHOD_NAMES
 # The InCLET configuration this project recommends (chosen in bench/representation_levers.md): the main job's
 # method and part of every default grid.
 CHOSEN_METHOD: MethodName = "inclet-grounded-norp"
+# How the chosen method's policy reads its 576-d vector: standardised, projected on the train instructions' first
+# 16 principal axes, and fed to the nets as 16 numbers (bench/figure3.md, "The read").
+CHOSEN_READ: dict[str, Any] = {"vector_components": 16}
 # Paper's budgets (Table 2), the default of `total_steps` when a request gives none.
 PAPER_STEPS = {"clevr_robot": 2_500_000, "franka_kitchen": 4_500_000}
 

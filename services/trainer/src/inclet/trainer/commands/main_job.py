@@ -10,7 +10,7 @@ from inclet.trainer.commands.encoder_process import encoder_unless_given
 from inclet.trainer.commands.fetch_vectors import fetch_vectors
 from inclet.trainer.commands.main_references import main_references
 from inclet.trainer.commands.terminal_run import run_in_terminal
-from inclet.trainer.config import LOCAL_METHODS, RunConfig, merge_overrides
+from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, LOCAL_METHODS, RunConfig, merge_overrides
 from inclet.trainer.connection import EncoderConnection
 from inclet.trainer.report import write_report
 from inclet.trainer.run_folder import RunPaths, read_json
@@ -33,14 +33,7 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     """Encoder up -> vectors -> PPO on CLEVR-Robot -> evaluation on train and test instructions -> report."""
     started = time.perf_counter()
     store = RunStore(settings.runs_dir)
-    base = {
-        "env": "clevr_robot",
-        "method": args.method,
-        "total_steps": args.steps,
-        "seed": args.seed,
-        "eval_every": args.eval_every,
-    }
-    config = RunConfig.model_validate(merge_overrides(base, overrides))
+    config = main_config(args.method, args.steps, args.seed, args.eval_every, overrides)
     print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
     needed = config.method not in LOCAL_METHODS
     with encoder_unless_given(args.encoder_url, store.root / "encoder.log", needed, MAIN_ENCODER_DEFAULTS) as url:
@@ -70,6 +63,15 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     report = write_report(store.dir(run_id), extra=extra, references=main_references(config.method))
     print(f"report: {report.resolve()}")
     return 0
+
+
+def main_config(method: str, steps: int, seed: int, eval_every: int, overrides: dict[str, Any]) -> RunConfig:
+    """The main job's run on CLEVR-Robot; the chosen method is read as it was chosen (`CHOSEN_READ`), unless the
+    overrides say otherwise."""
+    base = {"env": "clevr_robot", "method": method, "total_steps": steps, "seed": seed, "eval_every": eval_every}
+    if method == CHOSEN_METHOD:
+        base |= CHOSEN_READ
+    return RunConfig.model_validate(merge_overrides(base, overrides))
 
 
 def _encode_instructions(config: RunConfig, connection: EncoderConnection) -> float:
