@@ -10,7 +10,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from inclet.shared.methods import EMBEDDING_METHODS
+from inclet.trainer.config import RunConfig
+from inclet.trainer.experiment import ExperimentSpec
 from inclet.trainer.run_folder import read_json
 
 BUDGETS = {"0.5M": 500_000, "1M": 1_000_000}
@@ -33,8 +34,16 @@ def cell(stat: dict[str, Any]) -> str:
     return _rate(stat["mean"]) + (f" ± {_rate(stat['ci95'])}" if stat["ci95"] is not None else "")
 
 
+def reads(config: RunConfig) -> str:
+    """How the run's policy reads its task vector."""
+    if config.vector_components is not None:
+        return f"{config.vector_components} principal components"
+    return "linear layer" if config.vector_linear_dim else "directly"
+
+
 def table(folder: Path) -> str:
     results = read_json(folder / "results.json")
+    spec = ExperimentSpec.model_validate(results["experiment"])
     lines = [
         "| result | method | seeds | train at 0.5M | test at 0.5M | train at 1M | test at 1M | the policy reads it | "
         "the paper's name | the paper, 0.5M | the paper, 1M |",
@@ -46,8 +55,8 @@ def table(folder: Path) -> str:
         points = [next(p for p in entry["curve"] if p["steps"] >= budget) for budget in BUDGETS.values()]
         here = " | ".join(cell(point[split]) for point in points for split in ("train", "test"))
         paper = " | ".join(PAPER.get(method, ("-", "-", "-")))
-        reads = "linear layer" if method in EMBEDDING_METHODS else "directly"
-        lines.append(f"| `{folder.name}` | `{method}` | {len(entry['seeds'])} | {here} | {reads} | {paper} |")
+        read = reads(spec.run_config(method, entry["seeds"][0]))
+        lines.append(f"| `{folder.name}` | `{method}` | {len(entry['seeds'])} | {here} | {read} | {paper} |")
     return "\n".join(lines)
 
 

@@ -2,6 +2,7 @@
 train ones, from an experiment's vector table, as a confusion table by goal.
 
     .venv/bin/python bench/vector_confusion.py bench/results/clevr_fig3_1m/vectors/inclet-grounded-norp.json
+    .venv/bin/python bench/vector_confusion.py ... --components 16   # as a `vector_components=16` policy reads them
 
 For CLEVR-Robot each wrong neighbour is also named by what it gets wrong: a colour, or nothing but the order and
 relation of the same two colours. The first line also gives the two train-only scores a configuration is chosen
@@ -31,12 +32,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("table", type=Path, help="A vector table {instruction: vector} (an experiment's vectors/).")
     parser.add_argument("--env", default="clevr_robot")
+    parser.add_argument("--components", type=int, help="Score on the train vectors' first k principal axes.")
     args = parser.parse_args()
     table = read_json(args.table)
     sets = {split: ins.instructions(args.env, split) for split in ("train", "test")}
     vectors = {s: np.array([table[i.text] for i in sets[s]], dtype=np.float64) for s in sets}
     labels = {s: np.array([i.task_index for i in sets[s]]) for s in sets}
-    scale = Standardization.fit(vectors["train"])
+    scale = Standardization.fit(vectors["train"], components=args.components)
     train = scale(vectors["train"])
     guessed = one_nn_labels(train, labels["train"], scale(vectors["test"]))
     tasks = ins.tasks(args.env)

@@ -319,8 +319,7 @@ class EncoderVectors:
         self, texts: Sequence[str], *, unit_norm: bool = False, components: int | None = None
     ) -> dict[str, Any]:
         """From now on, serve vectors standardised per dimension with the mean and std over `texts` (and projected
-        on their first `components` principal components, whitened); returns the statistics
-        (`vector_scaling.json`).
+        on their first `components` principal axes); returns the statistics (`vector_scaling.json`).
 
         LLM hidden states share a large common component and their projections run large per dimension, which
         saturates the tanh nets; the task information is in the differences. Fit on the train instructions only,
