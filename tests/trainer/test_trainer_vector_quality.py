@@ -16,6 +16,7 @@ from inclet.trainer.vector_quality.scores import (
     held_out_phrasing_accuracy,
     loo_accuracy,
     one_nn_accuracy,
+    scores,
     silhouette,
 )
 
@@ -54,10 +55,28 @@ def test_held_out_phrasings_catch_a_vector_that_codes_the_template() -> None:
     assert held_out_phrasing_accuracy(noise, tasks) < 0.6
 
 
+def test_scores_on_principal_components_drop_the_noise_dimensions() -> None:
+    def vectors(per_task: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        # 4 tasks coded 10 times over (correlated dims) beside 300 dims of independent noise of the same spread.
+        rng = np.random.default_rng(seed)
+        y = np.repeat(np.arange(4), per_task)
+        code = np.repeat(np.eye(4)[y], 10, axis=1) + rng.normal(0, 0.3, (len(y), 40))
+        return np.hstack([code, rng.normal(0, 1, (len(y), 300))]), y
+
+    sets = {"train": vectors(10, 0), "test": vectors(5, 1), "novel": vectors(5, 2)}
+    x, y = {s: v for s, (v, _) in sets.items()}, {s: labels for s, (_, labels) in sets.items()}
+    result = scores(x, y, components=3)
+    assert set(result) == {"raw", "standardised", "components"}
+    # Standardised, the noise dims weigh as much as the code; the first 3 axes are the code's alone.
+    assert result["standardised"]["silhouette"] < 0.2 < 0.8 < result["components"]["silhouette"]
+    assert result["components"]["1nn_test"] == result["components"]["1nn_novel"] == 1.0
+    assert "components" not in scores(x, y, components=340)  # as many as the dims: nothing to keep or drop
+
+
 def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> None:
     out = tmp_path / "quality"
     command = [str(BIN / "inclet-trainer"), "evaluate-vectors", "--out", str(out), "--encoder-url", tiny_encoder_url,
-               "--envs", "franka_kitchen", "--methods", "llm-rp,inclet", "--set", "n=2"]  # fmt: skip
+               "--envs", "franka_kitchen", "--methods", "llm-rp,inclet,llm", "--set", "n=2"]  # fmt: skip
     done = subprocess.run(command, capture_output=True, text=True, timeout=600, env=dict(os.environ))
     assert done.returncode == 0, done.stderr[-3000:]
     for name in ("results.json", "results.md", "demos.md", "pca_franka_kitchen.png"):
@@ -74,17 +93,26 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
             keys = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel", "centroid_test", "centroid_novel")
             assert all(0.0 <= values[k] <= 1.0 for k in keys)
             assert -1.0 <= values["silhouette"] <= 1.0
-    assert kitchen["pca_colours"] == {"llm-rp": 4, "inclet": 4}  # one colour per task in each panel
+    # The default also scores on 16 principal components (the chosen read) where a vector has more dims.
+    assert results["components"] == 16 and "components" not in kitchen["methods"]["inclet"]
+    assert kitchen["methods"]["llm"]["dim"] == 64 and 0.0 <= kitchen["methods"]["llm"]["components"]["1nn_test"] <= 1
+    assert kitchen["pca_colours"] == {"llm-rp": 4, "inclet": 4, "llm": 4}  # one colour per task in each panel
     assert 0.0 <= kitchen["methods"]["inclet"]["parse_rate"] <= 1.0 and "parse_rate" not in kitchen["methods"]["llm-rp"]
     markdown = (out / "results.md").read_text()
     assert "| inclet | 16 | standardised |" in markdown and "| llm-rp | 16 | raw |" in markdown
-    assert "| 1-NN train (held-out phrasings) |" in markdown
+    assert "| 1-NN train (held-out phrasings) |" in markdown and "| llm | 64 | 16 principal components |" in markdown
+    # Each method's vectors are kept, one per instruction of every set, for later reads (vector_confusion.py).
+    table = json.loads((out / "vectors" / "franka_kitchen" / "llm.json").read_text())
+    assert len(table) == 40 + 20 + len(novel_phrasings("franka_kitchen"))
+    assert {len(v) for v in table.values()} == {64}
     assert "## franka_kitchen, inclet" in (out / "demos.md").read_text()
 
 
 @pytest.mark.parametrize(("args", "message"), [(["--methods", "gpt"], "method"), (["--envs", "atari"], "atari"),
                                                (["--envs", "babyai_gotolocal"], "babyai_gotolocal has no novel"),
-                                               (["--set", "n=0"], "n")])  # fmt: skip
+                                               (["--set", "n=0"], "n"),
+                                               (["--components", "72"], "at most 71 principal components"),
+                                               (["--components", "-1"], "--components must be 0")])  # fmt: skip
 def test_evaluate_vectors_rejects_bad_options(tmp_path: Path, args: list[str], message: str) -> None:
     command = [str(BIN / "inclet-trainer"), "evaluate-vectors", "--out", str(tmp_path / "q"),
                "--encoder-url", "http://127.0.0.1:9", *args]  # fmt: skip

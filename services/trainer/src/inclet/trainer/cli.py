@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from inclet.shared.settings import load_settings
-from inclet.trainer.config import CHOSEN_METHOD, PRESETS
+from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, PRESETS
 from inclet.trainer.settings import TrainerSettings
 
 # The main job's budget, 7 evaluations' worth: sized for a small CPU machine, encoding included (bench/main_job.md).
@@ -123,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
     vectors.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
     vectors.add_argument("--envs", type=_csv(str), default=["clevr_robot", "franka_kitchen"], help="Comma-separated.")
     vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: the baselines and both InCLETs).")
+    vectors.add_argument(
+        "--components",
+        type=int,
+        default=CHOSEN_READ["vector_components"],
+        help="Also score on the train vectors' first K principal components, as a `vector_components=K` policy "
+        f"reads them (default {CHOSEN_READ['vector_components']}, the chosen read; 0: not).",
+    )
     _add_set_option(vectors, "An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).")
 
     main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report.")

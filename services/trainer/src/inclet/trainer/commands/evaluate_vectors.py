@@ -20,17 +20,23 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
     try:
         for method in methods:
             EncodeRequest(instruction="check", method=method, **options)
+        if args.components < 0:
+            raise ValueError(f"--components must be 0 (not scored) or more, not {args.components}")
         bad_envs = [e for e in args.envs if e not in ENVS]
         if bad_envs:
             raise ValueError(f"unknown envs {bad_envs}; expected some of {list(ENVS)}")
         for env in args.envs:
-            instruction_sets(env)  # refused before any encoding: an env without novel phrasings has no such set
+            # Refused before any encoding: an env without novel phrasings has no such set.
+            train = instruction_sets(env)["train"]
+            if args.components >= len(train):
+                raise ValueError(f"--components {args.components}: {env} has {len(train)} train instructions, "
+                                 f"so at most {len(train) - 1} principal components")  # fmt: skip
     except (ValidationError, ValueError, TypeError) as exc:
         print(f"evaluate-vectors: {exc}", file=sys.stderr)
         return 2
     try:
         with settings.encoder(args.encoder_url).client() as client:
-            results = evaluate(client, args.envs, methods, options, args.out)
+            results = evaluate(client, args.envs, methods, options, args.out, args.components or None)
     except EncoderError as exc:
         print(f"the encoder failed: {exc}", file=sys.stderr)
         return 1

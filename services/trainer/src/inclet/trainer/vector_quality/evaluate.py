@@ -1,4 +1,4 @@
-"""`inclet-trainer evaluate-vectors`: encode every instruction set, score it and write the report."""
+"""`inclet-trainer evaluate-vectors`: encode every instruction set, score it and write the report and the vectors."""
 
 from collections.abc import Sequence
 from pathlib import Path
@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from inclet.envs.instructions import tasks
+from inclet.envs.instructions import Instruction, tasks
 from inclet.shared.client import EncoderClient
 from inclet.trainer.config import CHOSEN_METHOD
 from inclet.trainer.run_folder import write_json
@@ -19,12 +19,20 @@ DEFAULT_METHODS = ["sentence", "llm", "llm-rp", "inclet", CHOSEN_METHOD]
 
 
 def evaluate(
-    client: EncoderClient, envs: Sequence[str], methods: Sequence[str], options: dict[str, Any], out: Path
+    client: EncoderClient,
+    envs: Sequence[str],
+    methods: Sequence[str],
+    options: dict[str, Any],
+    out: Path,
+    components: int | None = None,
 ) -> dict[str, Any]:
-    """Encode, score and draw; writes `results.json`, `results.md`, `pca_<env>.png` and `demos.md` in `out`."""
+    """Encode, score and draw; writes `results.json`, `results.md`, `pca_<env>.png`, `demos.md` and each method's
+    vector table (`vectors/<env>/<method>.json`, {instruction: vector}, as an experiment's) in `out`.
+    `components`: also score the vectors on the train vectors' first k principal components."""
     out.mkdir(parents=True, exist_ok=True)
     info = client.info()
-    results: dict[str, Any] = {"model": info.model, "revision": info.revision, "options": options, "envs": {}}
+    results: dict[str, Any] = {"model": info.model, "revision": info.revision, "options": options,
+                               "components": components, "envs": {}}  # fmt: skip
     demo_lines = [f"# Imagined demonstrations ({info.model})", ""]
     for env in envs:
         sets = instruction_sets(env)
@@ -34,7 +42,9 @@ def evaluate(
         for method in methods:
             vectors, extra = encode_sets(client, env, method, options)
             embeddings[method] = vectors
-            per_method[method] = {"dim": int(vectors["train"].shape[1]), **scores(vectors, labels)}
+            per_method[method] = {"dim": int(vectors["train"].shape[1]), **scores(vectors, labels, components)}
+            (out / "vectors" / env).mkdir(parents=True, exist_ok=True)
+            write_json(out / "vectors" / env / f"{method}.json", _vector_table(sets, vectors))
             if extra:
                 per_method[method]["parse_rate"] = extra["parse_rate"]
                 demo_lines += demo_sample(env, method, sets, extra["demos"])
@@ -48,3 +58,8 @@ def evaluate(
     (out / "results.md").write_text(results_markdown(results))
     (out / "demos.md").write_text("\n".join(demo_lines) + "\n")
     return results
+
+
+def _vector_table(sets: dict[str, list[Instruction]], vectors: dict[str, np.ndarray]) -> dict[str, list[float]]:
+    """{instruction: vector} over every set, the format of an experiment's `vectors/<method>.json`."""
+    return {i.text: row.tolist() for split, rows in vectors.items() for i, row in zip(sets[split], rows, strict=True)}

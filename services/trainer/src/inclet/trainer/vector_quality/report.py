@@ -25,10 +25,14 @@ def demo_sample(env: str, method: str, sets: dict[str, list[Instruction]], demos
 
 
 def results_markdown(results: dict[str, Any]) -> str:
+    k = results.get("components")
     lines = [f"# Task-representation quality: {results['model']}", "",
              f"Encoder options: {results['options'] or 'the encoder defaults'}. 1-NN and nearest-centroid task "
              "accuracy of test / novel instructions against the train ones (cosine), and the silhouette of all "
-             "vectors by task; raw and standardised per dimension with train statistics.", ""]  # fmt: skip
+             "vectors by task; raw, standardised per dimension with train statistics"
+             + (f", and on the standardised train vectors' first {k} principal components (as a "
+                f"`vector_components={k}` policy reads them)" if k else "")
+             + ".", ""]  # fmt: skip
     for env, entry in results["envs"].items():
         sizes = entry["sizes"]
         lines += [f"## {env} (train {sizes['train']}, test {sizes['test']}, novel {sizes['novel']}; "
@@ -38,10 +42,11 @@ def results_markdown(results: dict[str, Any]) -> str:
                   "|---" * 11 + "|"]  # fmt: skip
         for method, row in entry["methods"].items():
             parse = f"{row['parse_rate']:.2f}" if row.get("parse_rate") is not None else "-"
-            for scaling in ("raw", "standardised"):
-                s = row[scaling]
-                scores = " | ".join(f"{s[key]:.2f}" for key in _COLUMNS)
-                lines.append(f"| {method} | {row['dim']} | {scaling} | {scores} | {parse} |")
+            for scaling in ("raw", "standardised", "components"):
+                if scaling in row:
+                    scores = " | ".join(f"{row[scaling][key]:.2f}" for key in _COLUMNS)
+                    label = f"{k} principal components" if scaling == "components" else scaling
+                    lines.append(f"| {method} | {row['dim']} | {label} | {scores} | {parse} |")
         lines += ["", f"![PCA of the vectors](pca_{env}.png)", ""]
     return "\n".join(lines)
 

@@ -73,12 +73,18 @@ def silhouette(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(scores)) if scores else 0.0
 
 
-def scores(vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
-    """Every score on raw and on train-standardised vectors (each set's vectors and task labels, by set name)."""
-    standardise = Standardization.fit(vectors["train"])
+def scores(
+    vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray], components: int | None = None
+) -> dict[str, dict[str, float]]:
+    """Every score on raw and on train-standardised vectors (each set's vectors and task labels, by set name), and,
+    with `components` = k below the vectors' size, on their first k principal components (as a
+    `vector_components=k` policy reads them)."""
+    scalings = {"raw": None, "standardised": Standardization.fit(vectors["train"])}
+    if components is not None and components < vectors["train"].shape[1]:
+        scalings["components"] = Standardization.fit(vectors["train"], components=components)
     out: dict[str, dict[str, float]] = {}
-    for scaling in ("raw", "standardised"):
-        v = vectors if scaling == "raw" else {s: standardise(x) for s, x in vectors.items()}
+    for scaling, scale in scalings.items():
+        v = vectors if scale is None else {s: scale(x) for s, x in vectors.items()}
         row: dict[str, float] = {
             "1nn_train_loo": loo_accuracy(v["train"], labels["train"]),
             "1nn_train_held_out": held_out_phrasing_accuracy(v["train"], labels["train"]),
