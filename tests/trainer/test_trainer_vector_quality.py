@@ -19,6 +19,7 @@ from inclet.trainer.vector_quality.scores import (
     scores,
     silhouette,
 )
+from inclet.trainer.vector_quality.sets import instruction_sets
 
 BIN = Path(sys.executable).parent
 
@@ -95,7 +96,7 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
             assert -1.0 <= values["silhouette"] <= 1.0
     # The default also scores on 16 principal components (the chosen read) where a vector has more dims.
     assert results["components"] == 16 and "components" not in kitchen["methods"]["inclet"]
-    assert kitchen["methods"]["llm"]["dim"] == 64 and 0.0 <= kitchen["methods"]["llm"]["components"]["1nn_test"] <= 1
+    assert kitchen["methods"]["llm"]["dim"] == 64 and "components" in kitchen["methods"]["llm"]
     assert kitchen["pca_colours"] == {"llm-rp": 4, "inclet": 4, "llm": 4}  # one colour per task in each panel
     assert 0.0 <= kitchen["methods"]["inclet"]["parse_rate"] <= 1.0 and "parse_rate" not in kitchen["methods"]["llm-rp"]
     markdown = (out / "results.md").read_text()
@@ -104,7 +105,11 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
     # Each method's vectors are kept, one per instruction of every set, for later reads (vector_confusion.py).
     table = json.loads((out / "vectors" / "franka_kitchen" / "llm.json").read_text())
     assert len(table) == 40 + 20 + len(novel_phrasings("franka_kitchen"))
-    assert {len(v) for v in table.values()} == {64}
+    sets = instruction_sets("franka_kitchen")
+    vectors = {s: np.array([table[i.text] for i in sentences]) for s, sentences in sets.items()}
+    labels = {s: np.array([i.task_index for i in sentences]) for s, sentences in sets.items()}
+    assert scores(vectors, labels, components=16) == {k: kitchen["methods"]["llm"][k] for k in
+                                                      ("raw", "standardised", "components")}  # fmt: skip
     assert "## franka_kitchen, inclet" in (out / "demos.md").read_text()
 
 
