@@ -21,8 +21,9 @@ Adding a row to the policy results table (header `| result | env | method | step
 Columns are found by their header names, so a column may be added anywhere. The vector-quality table (header
 `| result | env | method | dim | 1-NN test | 1-NN novel |`) works the same way, its folders under
 `bench/results/representation_quality/` (an `inclet-trainer evaluate-vectors --out` folder), each 1-NN cell
-`raw / standardised`. So does the Figure 3 table (header `| result | method | seeds | train at 0.5M | ...`), each
-cell `mean ± half-width of the 95% interval` over seeds at the curve's first evaluation at or past the budget.
+`raw / standardised`, or `raw / standardised / on 16 principal components` where the folder scored them. So
+does the Figure 3 table (header `| result | method | seeds | train at 0.5M | ...`), each cell `mean ± half-width
+of the 95% interval` over seeds at the curve's first evaluation at or past the budget.
 """
 
 import json
@@ -168,9 +169,11 @@ def quality_rows() -> list[dict[str, str]]:
     return table(QUALITY_HEADER)
 
 
-def pair(cell: str) -> tuple[float, float]:
-    raw, standardised = (part.strip() for part in cell.split("/"))
-    return rate(raw), rate(standardised)
+def scalings(cell: str) -> dict[str, float]:
+    """`raw / standardised`, or `raw / standardised / on 16 principal components`, by scaling."""
+    parts = [rate(part.strip()) for part in cell.split("/")]
+    assert len(parts) in (2, 3), f"{cell!r}: expected 'raw / standardised' or 'raw / standardised / components'"
+    return dict(zip(("raw", "standardised", "components"), parts, strict=False))
 
 
 def quality_id(row: dict[str, str]) -> str:
@@ -186,7 +189,8 @@ def test_quality_table_matches_committed_results(row: dict[str, str]) -> None:
     assert entry is not None, f"{folder} has no {method!r} on {row['env']}"
     assert int(row["dim"]) == entry["dim"], (folder, method, row["dim"], entry["dim"])
     for column, key in (("1-NN test", "1nn_test"), ("1-NN novel", "1nn_novel")):
-        for shown, scaling in zip(pair(row[column]), ("raw", "standardised"), strict=True):
+        for scaling, shown in scalings(row[column]).items():
+            assert scaling in entry, f"{folder} {method}: not scored on principal components"
             value = entry[scaling][key]
             assert abs(shown - value) <= ROUNDING, f"{folder} {method} {column} {scaling}: README {shown}, file {value}"
 
