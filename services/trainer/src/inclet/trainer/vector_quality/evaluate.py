@@ -39,12 +39,13 @@ def evaluate(
         labels = {s: np.array([i.task_index for i in sentences]) for s, sentences in sets.items()}
         per_method: dict[str, Any] = {}
         embeddings: dict[str, dict[str, np.ndarray]] = {}
+        tables = out / "vectors" / env
+        tables.mkdir(parents=True, exist_ok=True)
         for method in methods:
             vectors, extra = encode_sets(client, env, method, options)
             embeddings[method] = vectors
             per_method[method] = {"dim": int(vectors["train"].shape[1]), **scores(vectors, labels, components)}
-            (out / "vectors" / env).mkdir(parents=True, exist_ok=True)
-            write_json(out / "vectors" / env / f"{method}.json", _vector_table(sets, vectors))
+            write_json(tables / f"{method}.json", _vector_table(sets, vectors))
             if extra:
                 per_method[method]["parse_rate"] = extra["parse_rate"]
                 demo_lines += demo_sample(env, method, sets, extra["demos"])
