@@ -22,8 +22,9 @@ Columns are found by their header names, so a column may be added anywhere. The 
 `| result | env | method | dim | 1-NN test | 1-NN novel |`) works the same way, its folders under
 `bench/results/representation_quality/` (an `inclet-trainer evaluate-vectors --out` folder), each 1-NN cell
 `raw / standardised`, or `raw / standardised / on 16 principal components` where the folder scored them. So
-does the Figure 3 table (header `| result | method | seeds | train at 0.5M | ...`), each cell `mean ± half-width
-of the 95% interval` over seeds at the curve's first evaluation at or past the budget.
+do the comparison tables (header `| result | method | seeds | train at 0.5M | ...`, one per env, its budgets
+named by its `train at` / `test at` columns), each cell `mean ± half-width of the 95% interval` over seeds at the
+curve's first evaluation at or past the budget.
 """
 
 import json
@@ -44,10 +45,10 @@ RESULTS = ROOT / "bench" / "results"
 # A table is known by the first cells of its header row.
 POLICY_HEADER = ("result", "env", "method", "steps", "seeds", "train", "test")
 QUALITY_HEADER = ("result", "env", "method", "dim", "1-NN test", "1-NN novel")
-# The Figure 3 table: mean +- the 95% interval over seeds at two budgets, each read from the curve's first
-# evaluation at or past the budget.
-FIGURE_HEADER = ("result", "method", "seeds", "train at 0.5M", "test at 0.5M", "train at 1M", "test at 1M")
-FIGURE_BUDGETS = {"0.5M": 500_000, "1M": 1_000_000}
+# A comparison table (Figure 3, the kitchen's): mean +- the 95% interval over seeds at the budgets its
+# `train at 0.5M` columns name, each read from the curve's first evaluation at or past the budget.
+COMPARISON_HEADER = ("result", "method", "seeds")
+BUDGET_COLUMN = re.compile(r"train at (\d*\.?\d+)M")
 # The README states rates to two decimals: a cell may differ from the file's value by half a unit of the last digit.
 ROUNDING = 0.005 + 1e-9
 
@@ -195,8 +196,27 @@ def test_quality_table_matches_committed_results(row: dict[str, str]) -> None:
             assert abs(shown - value) <= ROUNDING, f"{folder} {method} {column} {scaling}: README {shown}, file {value}"
 
 
-def figure_rows() -> list[dict[str, str]]:
-    return table(FIGURE_HEADER)
+def comparison_rows() -> list[dict[str, str]]:
+    """The rows of every comparison table, each with its table's columns."""
+    found = []
+    for names, rows in tables(README):
+        if tuple(names[:3]) == COMPARISON_HEADER and BUDGET_COLUMN.fullmatch(names[3]):
+            for row in rows:
+                assert len(row) == len(names), f"row {row} has {len(row)} cells, the header {len(names)}"
+                found.append(dict(zip(names, row, strict=True)))
+    assert found, "the README has no comparison table"
+    return found
+
+
+def budgets(row: dict[str, str]) -> dict[str, int]:
+    """label -> steps for each budget the row's table has columns for (`0.5M` -> 500,000)."""
+    labels = [match[1] for column in row if (match := BUDGET_COLUMN.fullmatch(column))]
+    return {f"{label}M": round(float(label) * 1_000_000) for label in labels}
+
+
+def test_comparison_budgets_are_read_from_the_header() -> None:
+    row = {"result": "", "train at 0.5M": "", "test at 0.5M": "", "train at 1M": "", "the paper, 4.5M": ""}
+    assert budgets(row) == {"0.5M": 500_000, "1M": 1_000_000}
 
 
 def mean_and_interval(cell: str) -> tuple[float, float | None]:
@@ -205,12 +225,12 @@ def mean_and_interval(cell: str) -> tuple[float, float | None]:
     return rate(mean), rate(interval) if interval else None
 
 
-@pytest.mark.parametrize("row", figure_rows(), ids=row_id)
-def test_figure3_table_matches_committed_results(row: dict[str, str]) -> None:
+@pytest.mark.parametrize("row", comparison_rows(), ids=row_id)
+def test_comparison_tables_match_committed_results(row: dict[str, str]) -> None:
     folder, method = code(row["result"]), code(row["method"])
     entry = read(RESULTS / folder / "results.json")["methods"][method]
     assert int(row["seeds"]) == len(entry["seeds"]), (folder, method, row["seeds"])
-    for label, budget in FIGURE_BUDGETS.items():
+    for label, budget in budgets(row).items():
         point = next((p for p in entry["curve"] if p["steps"] >= budget), None)
         assert point is not None, f"{folder} {method} has no evaluation at {budget:,} steps"
         for split in ("train", "test"):
