@@ -41,11 +41,13 @@ COMPARISONS = {
             "inclet": ("InCLET", ".90 / .87", ".98 / .93"),
         },
     ),
-    # Fig. 7's ablations name the train / test pair; Fig. 5 gives the raw embedding's test alone.
+    # Fig. 7's ablations give train / test; the text calls BERT's and the raw embeddings' scores low (Fig. 5: ~.10).
     "franka_kitchen": Comparison(
         ("0.2M", "0.3M"),
         ("4.5M",),
         {
+            "oracle": ("oracle", "not stated"),
+            "sentence": ("BERT", "low, not stated"),
             "inclet": ("InCLET", ".95 / .69"),
             "inclet-norp": ("InCLET w/o RP", ".62 / .54"),
             "llm-rp": ("InCLET w/o ICL", ".275 / .265"),
