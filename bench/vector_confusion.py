@@ -28,20 +28,36 @@ def clevr_mistake(truth: ins.Task, guess: ins.Task) -> str:
     return "the same two colours" if {a, b} == {c, d} else "a colour"
 
 
+def table_env(table: Path) -> str:
+    """The env of the experiment whose `vectors/` holds the table (`evaluate-vectors` keeps `vectors/<env>/`);
+    CLEVR-Robot where neither says."""
+    experiment = read_json(table.parent.parent / "experiment.json")
+    if experiment is not None and isinstance(experiment.get("env"), str):
+        return experiment["env"]
+    return table.parent.name if table.parent.name in ins.ENVS else ins.CLEVR_ROBOT
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("table", type=Path, help="A vector table {instruction: vector} (an experiment's vectors/).")
-    parser.add_argument("--env", default="clevr_robot")
+    parser.add_argument("--env", choices=ins.ENVS, help="Default: the env of the experiment the table is in.")
     parser.add_argument("--components", type=int, help="Score on the train vectors' first k principal axes.")
     args = parser.parse_args()
     table = read_json(args.table)
-    sets = {split: ins.instructions(args.env, split) for split in ("train", "test")}
+    if table is None:
+        raise SystemExit(f"{args.table}: no such vector table")
+    env = args.env or table_env(args.table)
+    sets = {split: ins.instructions(env, split) for split in ("train", "test")}
+    missing = [i.text for split in sets.values() for i in split if i.text not in table]
+    if missing:
+        raise SystemExit(f"{args.table} has no vector for {len(missing)} {env} instructions "
+                         f"(first: {missing[0]!r}); is it another env's table? (--env)")  # fmt: skip
     vectors = {s: np.array([table[i.text] for i in sets[s]], dtype=np.float64) for s in sets}
     labels = {s: np.array([i.task_index for i in sets[s]]) for s in sets}
     scale = Standardization.fit(vectors["train"], components=args.components)
     train = scale(vectors["train"])
     guessed = one_nn_labels(train, labels["train"], scale(vectors["test"]))
-    tasks = ins.tasks(args.env)
+    tasks = ins.tasks(env)
     print(f"{args.table}: test 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions; "
           f"train leave-one-out {loo_accuracy(train, labels['train']):.2f}, "
           f"held-out phrasings {held_out_phrasing_accuracy(train, labels['train']):.2f}\n")  # fmt: skip
@@ -52,7 +68,7 @@ def main() -> None:
         mine = guessed[labels["test"] == task.index]
         wrong = Counter(tasks[g].id for g in mine if g != task.index)
         for g in mine[mine != task.index]:
-            kinds[clevr_mistake(task, tasks[g]) if args.env == ins.CLEVR_ROBOT else "other task"] += 1
+            kinds[clevr_mistake(task, tasks[g]) if env == ins.CLEVR_ROBOT else "other task"] += 1
         print(f"| {task.id} | {np.sum(mine == task.index)}/{len(mine)} | "
               + (", ".join(f"{t} x{n}" for t, n in wrong.most_common()) or "-") + " |")  # fmt: skip
     print("\nwrong neighbours by what differs: " + (", ".join(f"{k} {n}" for k, n in kinds.most_common()) or "none"))
