@@ -120,13 +120,13 @@ def env_of(selected: list[tuple[str, str, dict[str, Any], RunConfig]]) -> str:
     return env
 
 
-def figure(selected: list[tuple[str, str, dict[str, Any], RunConfig]], path: Path) -> None:
+def figure(selected: list[tuple[str, str, dict[str, Any], RunConfig]], env: str, path: Path) -> None:
     """The rows in one figure, each line named by its method and, where it is not read directly, its read."""
     methods = {}
     for _, method, entry, config in selected:
         read = reads(config)
         methods[method if read == "directly" else f"{method}, {read.replace('principal components', 'PCs')}"] = entry
-    plot_figure3({"experiment": {"env": env_of(selected)}, "methods": methods}, path)
+    plot_figure3({"experiment": {"env": env}, "methods": methods}, path)
 
 
 def main() -> None:
@@ -135,9 +135,10 @@ def main() -> None:
     parser.add_argument("--figure", type=Path, help="Also draw the rows in one figure (PNG).")
     args = parser.parse_args()
     selected = [row for argument in args.experiments for row in rows(argument)]
-    print(table(selected, COMPARISONS[env_of(selected)]))
+    env = env_of(selected)
+    print(table(selected, COMPARISONS[env]))
     if args.figure:
-        figure(selected, args.figure)
+        figure(selected, env, args.figure)
         print(f"\nfigure: {args.figure}")
 
 

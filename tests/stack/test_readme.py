@@ -116,6 +116,11 @@ def table(header: tuple[str, ...]) -> list[dict[str, str]]:
     assert len(matches) == 1, f"expected one README table with header {header}, found {len(matches)}"
     names, rows = matches[0]
     assert rows, f"the table {header} has no rows"
+    return by_column(names, rows)
+
+
+def by_column(names: list[str], rows: list[list[str]]) -> list[dict[str, str]]:
+    """A table's rows as {column name: cell}, each row as wide as the header."""
     for row in rows:
         assert len(row) == len(names), f"row {row} has {len(row)} cells, the header {len(names)}"
     return [dict(zip(names, row, strict=True)) for row in rows]
@@ -201,9 +206,7 @@ def comparison_rows() -> list[dict[str, str]]:
     found = []
     for names, rows in tables(README):
         if tuple(names[:3]) == COMPARISON_HEADER and BUDGET_COLUMN.fullmatch(names[3]):
-            for row in rows:
-                assert len(row) == len(names), f"row {row} has {len(row)} cells, the header {len(names)}"
-                found.append(dict(zip(names, row, strict=True)))
+            found += by_column(names, rows)
     assert found, "the README has no comparison table"
     return found
 
