@@ -36,6 +36,9 @@ VARIANTS: dict[str, list[str]] = {
     "train-linear16": ["vector_input=linear", "onehot_columns=train"],
     # The nets' first layers start at zero on the task vector: every instruction starts from one policy.
     "zero-task-columns": ["task_columns_init=zero"],
+    # The same, the task vector's weights learning g times as fast (`task_input_gain`).
+    "gain10-zero": ["task_columns_init=zero", "task_input_gain=10"],
+    "gain30-zero": ["task_columns_init=zero", "task_input_gain=30"],
 }
 
 

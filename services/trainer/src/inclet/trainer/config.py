@@ -217,6 +217,14 @@ class RunConfig(BaseModel):
         "state and vector alike; `zero`: the state's inputs as a state-only net's and the vector's at zero, so "
         "every instruction starts from the same policy and learns only what its own inputs add.",
     )
+    task_input_gain: float = Field(
+        1.0,
+        gt=0,
+        description="The task vector is multiplied by this before the policy reads it. Adam moves each weight by "
+        "about the learning rate whatever its gradient's scale, so a gain g makes the weights on the vector's "
+        "inputs change the nets g times as fast: a one-hot column, trained only in its own instruction's episodes, "
+        "learns from fewer of them. With `task_columns_init=zero` the start is the same for any gain.",
+    )
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     encoder: EncoderOptions = Field(default_factory=EncoderOptions)
     encoder_url: str | None = Field(

@@ -13,7 +13,7 @@ class InstructionFeatures(BaseFeaturesExtractor):
     `linear_dim` set: a fully connected layer trained with the policy (the BERT/LLM baselines' raw embeddings,
     paper §5.1). `vector_layers`: tanh layers on the (linearly mapped) vector, so the nets get a learned task code
     rather than the vector's raw coordinates. Neither: the vector passes through unchanged (the paper feeds Z to
-    the nets as is).
+    the nets as is). `gain` multiplies the vector first (see `RunConfig.task_input_gain`).
     """
 
     def __init__(
@@ -22,6 +22,7 @@ class InstructionFeatures(BaseFeaturesExtractor):
         state_dim: int,
         linear_dim: int | None = None,
         vector_layers: Sequence[int] = (),
+        gain: float = 1.0,
     ) -> None:
         vector_dim = int(observation_space.shape[0]) - state_dim
         width = linear_dim or vector_dim
@@ -33,11 +34,14 @@ class InstructionFeatures(BaseFeaturesExtractor):
         self.state_dim = state_dim
         self.linear = torch.nn.Linear(vector_dim, linear_dim) if linear_dim else None
         self.vector_mlp = torch.nn.Sequential(*layers) if layers else None
+        self.gain = gain
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        if self.linear is None and self.vector_mlp is None:
+        if self.linear is None and self.vector_mlp is None and self.gain == 1.0:
             return observations
         state, vector = observations[:, : self.state_dim], observations[:, self.state_dim :]
+        if self.gain != 1.0:
+            vector = vector * self.gain
         if self.linear is not None:
             vector = self.linear(vector)
         if self.vector_mlp is not None:

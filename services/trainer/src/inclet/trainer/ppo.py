@@ -30,6 +30,7 @@ def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> P
             "state_dim": state_dim,
             "linear_dim": config.vector_linear_dim,
             "vector_layers": list(config.vector_layers),
+            "gain": config.task_input_gain,
         },
         "share_features_extractor": False,  # policy and value nets fully separate (Table 2)
         "net_arch": {"pi": list(p.pi_layers), "vf": list(p.vf_layers)},
