@@ -254,6 +254,26 @@ def test_zero_task_columns_start_every_instruction_from_the_same_policy(tmp_path
     assert not torch.allclose(out[0], out[1])  # SB3's init: each instruction starts from its own offset
 
 
+def test_task_input_gain_makes_the_task_columns_learn_gain_times_as_fast(tmp_path: Path) -> None:
+    env = DummyVecEnv([lambda: InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), OneHotVectors("clevr_robot"))])
+    obs = torch.cat([torch.randn(8, 10), torch.eye(144)[torch.arange(8) % 2]], dim=1)  # two instructions
+    moved = {}
+    for gain in (1.0, 10.0):
+        config = RunConfig(
+            env="clevr_robot", method="onehot", total_steps=64, n_envs=1, task_columns_init="zero", task_input_gain=gain
+        )
+        policy = build_ppo(config, env, state_dim=10, tb_dir=tmp_path).policy
+        assert policy.pi_features_extractor(obs)[0, 10:].max() == gain  # the vector, scaled
+        policy.optimizer.zero_grad()
+        policy.predict_values(obs).sum().backward()
+        policy.optimizer.step()  # one Adam step: every weight moves by about the learning rate
+        first = policy.mlp_extractor.value_net[0]
+        # what instruction 0's column now adds to the first layer's units
+        moved[gain] = (first.weight[:, 10] * gain).detach()
+    assert moved[1.0].abs().max() > 0
+    torch.testing.assert_close(moved[10.0], 10 * moved[1.0], rtol=1e-3, atol=1e-7)
+
+
 def test_vector_layers_map_the_task_vector_before_the_nets() -> None:
     space = gym.spaces.Box(-np.inf, np.inf, shape=(10 + 16,), dtype=np.float32)
     features = InstructionFeatures(space, state_dim=10, vector_layers=[64, 32])
