@@ -78,10 +78,15 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1")
     parser.add_argument("--steps", type=int, default=500_000)
     parser.add_argument("--encoder-url", help="A running encoder (default: the experiment starts one if needed).")
-    parser.add_argument("--table-only", action="store_true", help="Print the table of what has been run.")
+    parser.add_argument(
+        "--table-only",
+        action="store_true",
+        help="Print the table of what has been run: `--variants` names folders of `--out`, a variant's or any "
+        "experiment's (e.g. one trained longer by `inclet-trainer experiment --out <out>/default_2m`).",
+    )
     args = parser.parse_args()
     variants = args.variants.split(",")
-    unknown = [v for v in variants if v not in VARIANTS]
+    unknown = [v for v in variants if v not in VARIANTS and not (args.table_only and (args.out / v).is_dir())]
     if unknown:
         parser.error(f"unknown variants {unknown}; known: {list(VARIANTS)}")
     args.out.mkdir(parents=True, exist_ok=True)
