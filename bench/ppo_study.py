@@ -38,7 +38,8 @@ VARIANTS: dict[str, list[str]] = {
     "zero-task-columns": ["task_columns_init=zero"],
     # The same, the task vector's weights learning g times as fast (`task_input_gain`).
     "gain10-zero": ["task_columns_init=zero", "task_input_gain=10"],
-    "gain30-zero": ["task_columns_init=zero", "task_input_gain=30"],
+    # TALAR's one-hot baseline as its code trains it (SPEC: SB3's default 64x64 MLP, TALAR's PPO settings).
+    "talar-onehot": TALAR + ["ppo.pi_layers=[64,64]", "ppo.vf_layers=[64,64]"],
 }
 
 
