@@ -61,7 +61,9 @@ def table(out: Path, variants: list[str]) -> str:
     for name in variants:
         results = read_json(out / name / "results.json")
         for method, entry in (results or {}).get("methods", {}).items():
-            rows.append((name, f"{method} ({len(entry['seeds'])} seeds)", {c["steps"]: c for c in entry["curve"]}))
+            # Keyed to the nearest 10k: variants with other rollout sizes evaluate a few hundred steps apart.
+            curve = {round(c["steps"], -4): c for c in entry["curve"]}
+            rows.append((name, f"{method} ({len(entry['seeds'])} seeds)", curve))
     steps = sorted({s for *_, curve in rows for s in curve})
     lines = ["| variant | method | " + " | ".join(f"{s // 1000}k" for s in steps) + " |"]
     lines.append("|---|---|" + "---|" * len(steps))
