@@ -222,8 +222,8 @@ class RunConfig(BaseModel):
         gt=0,
         description="The task vector is multiplied by this before the policy reads it. Adam moves each weight by "
         "about the learning rate whatever its gradient's scale, so a gain g makes the weights on the vector's "
-        "inputs change the nets g times as fast: a one-hot column, trained only in its own instruction's episodes, "
-        "learns from fewer of them. With `task_columns_init=zero` the start is the same for any gain.",
+        "inputs change the nets g times as fast (on the one-hot, g=10 learned slower: bench/onehot_study.md). With "
+        "`task_columns_init=zero` the start is the same for any gain.",
     )
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     encoder: EncoderOptions = Field(default_factory=EncoderOptions)
