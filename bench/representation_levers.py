@@ -40,6 +40,9 @@ ONE_NN_SCORES = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel")
 PROJECTIONS = [("gaussian", K), ("uniform", K), ("gaussian", 64), (None, 0)]
 # Weights of the instruction's own state mixed into the demos' mean read (0.1: about one demo's share at n=10).
 TASK_WEIGHTS = (0.1, 0.25, 0.5, 1.0)
+# Robust fusions of an instruction's demos, mixed with its own state as `inclet-grounded-task` mixes the mean: an
+# odd demo (off topic, a garbled state) pulls a mean, less so a median or a trimmed mean.
+DEMO_FUSIONS = ("median", "trim1", "trim2", "soft20")
 
 
 def _config(**sampling: float) -> GenerationConfig:
@@ -233,6 +236,10 @@ def run_generation(
         task_reads[f"terminal+task L{final} mix w={weight}"] = lambda s, w=weight: _mix(
             [x[final][1] for x in states[s]], [x[final][2] for x in states[s]], w
         )
+    for fusion in DEMO_FUSIONS:
+        task_reads[f"terminal+task L{final} mix w=0.25, {fusion} of the demos"] = lambda s, f=fusion: _mix(
+            [x[final][1] for x in states[s]], [x[final][2] for x in states[s]], 0.25, f
+        )
     base = {"env": env, "generation": generation, "seed": seed, "extractor": extractor, "parse_rate": parse_rate,
             "on_topic_rate": float(topical)}  # fmt: skip
     tag = f"{generation} s{seed}" + ("" if n == N else f" n={n}")
@@ -255,9 +262,24 @@ def run_generation(
                 "projection": "unprojected", **scores(vectors, labels)})  # fmt: skip
 
 
-def _mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float) -> np.ndarray:
-    """Per instruction: (mean of its demos' terminal reads + weight x its own state) / (1 + weight)."""
-    return np.stack([(t.mean(axis=0) + weight * i) / (1 + weight) for t, i in zip(terminal, task, strict=True)])
+def _mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float, fusion: str = "mean") -> np.ndarray:
+    """Per instruction: (its demos' terminal reads fused + weight x its own state) / (1 + weight)."""
+    fused = [_demo_fusion(t, fusion) for t in terminal]
+    return np.stack([(f + weight * i) / (1 + weight) for f, i in zip(fused, task, strict=True)])
+
+
+def _demo_fusion(demos: np.ndarray, fusion: str) -> np.ndarray:
+    """One instruction's demo reads (n, d) as one: their mean, their coordinate-wise median, the mean of all but
+    the k least like the mean (`trimk`, cosine), or a mean weighted by exp(20 x cosine to the mean) (`soft20`)."""
+    if fusion == "median":
+        return np.median(demos, axis=0)
+    likeness = _unit(demos) @ _unit(demos.mean(axis=0))
+    if fusion.startswith("trim"):
+        return demos[np.argsort(-likeness)[: len(demos) - int(fusion[4:])]].mean(axis=0)
+    if fusion == "soft20":
+        weights = np.exp(20 * (likeness - likeness.max()))
+        return weights @ demos / weights.sum()
+    return demos.mean(axis=0)
 
 
 def _fuse(per_text: list[np.ndarray], fusion: str) -> np.ndarray:
@@ -289,8 +311,10 @@ def main() -> None:
 
 
 def report() -> str:
-    # A re-measured row replaces the earlier one of the same name.
-    rows = list({r["method"]: r for r in map(json.loads, (OUT / "rows.jsonl").read_text().splitlines())}.values())
+    # A re-measured row replaces the earlier one of the same name in the same env.
+    rows = list(
+        {(r["env"], r["method"]): r for r in map(json.loads, (OUT / "rows.jsonl").read_text().splitlines())}.values()
+    )
     lines = []
     for env in dict.fromkeys(r["env"] for r in rows):
         lines += [f"## {env}", "", "| representation | parsed | on topic | LOO raw/std | held-out phrasings raw/std | "
