@@ -213,6 +213,9 @@ def run_generation(
     states = {s: [demo_states(lm, i.text, [prompts.DemoText(*d) for d in imagined[i.text]["demos"]],
                               layers, "ours") for i in v] for s, v in sets.items()}  # fmt: skip
     final = lm.num_layers
+    # The grounded methods' read (`read_fallbacks=False`): only the demos that counted, in the prompt and the mean.
+    counted = {s: [demo_states(lm, i.text, _counted([prompts.DemoText(*d) for d in imagined[i.text]["demos"]]),
+                               [final], "ours")[final] for i in v] for s, v in sets.items()}  # fmt: skip
     four = {s: [demo_states(lm, i.text, [prompts.DemoText(*d) for d in imagined[i.text]["demos"]], [final],
                             "four")[final] for i in v] for s, v in sets.items()}  # fmt: skip
     variants: dict[str, Callable] = {}
@@ -235,6 +238,10 @@ def run_generation(
     for weight in TASK_WEIGHTS:
         task_reads[f"terminal+task L{final} mix w={weight}"] = lambda s, w=weight: _mix(
             [x[final][1] for x in states[s]], [x[final][2] for x in states[s]], w
+        )
+    for weight in (0.0, 0.25):
+        task_reads[f"terminal+task L{final} mix w={weight}, counted demos only"] = lambda s, w=weight: _mix(
+            [x[1] for x in counted[s]], [x[2] for x in counted[s]], w
         )
     for fusion in DEMO_FUSIONS:
         task_reads[f"terminal+task L{final} mix w=0.25, {fusion} of the demos"] = lambda s, f=fusion: _mix(
@@ -266,6 +273,11 @@ def _mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float, fusi
     """Per instruction: (its demos' terminal reads fused + weight x its own state) / (1 + weight)."""
     fused = [_demo_fusion(t, fusion) for t in terminal]
     return np.stack([(f + weight * i) / (1 + weight) for f, i in zip(fused, task, strict=True)])
+
+
+def _counted(demos: list[prompts.DemoText]) -> list[prompts.DemoText]:
+    """The demos that counted (the fallbacks only when none did), as `read_fallbacks=False` reads them."""
+    return [d for d in demos if d.parsed] or demos
 
 
 def _demo_fusion(demos: np.ndarray, fusion: str) -> np.ndarray:

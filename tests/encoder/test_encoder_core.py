@@ -1,6 +1,7 @@
 """The encoding pipeline on the tiny random Llama: determinism, batching, de-duplication, unparsable demos."""
 
 import asyncio
+import dataclasses
 
 import numpy as np
 import pytest
@@ -263,6 +264,35 @@ def test_grounded_demos_name_the_task_and_are_read_over_the_terminal_state(tiny_
     arrows = tiny_lm.hidden_states_at(extraction.text, extraction.arrow_ends).mean(axis=0)
     assert not np.allclose(result.vector, project(arrows[None], 16, 0)[0])
     assert encoder.key(INSTRUCTIONS[2], grounded) != encoder.key(INSTRUCTIONS[2], INCLET)
+
+
+def test_the_grounded_read_leaves_out_the_fallbacks_unless_nothing_counted(tiny_lm):
+    on = ("Initial state: the lights are off\nTerminal state: the lights are on\n", 12)
+    example = (f"Initial state: {prompts.EXAMPLE[1]}\nTerminal state: {prompts.EXAMPLE[2]}\n", 12)
+    text = INSTRUCTIONS[2]
+    spec = METHODS["inclet-grounded-norp"]
+    layer = layer_index(spec, tiny_lm.num_layers)
+    options = EncodeOptions("inclet-grounded-norp", 3, 16, 0, 0)
+    # One sample per demo: the one on topic counts, the two copies of the worked example fill in as fallbacks.
+    encoder = make_encoder(CountingLM(tiny_lm, scripted=[example, on, example]), samples_per_demo=1)
+    ((result, _),) = encode(encoder, [text], options)[0]
+    assert [d.parsed for d in result.demos].count(True) == 1 and result.demos_fallback == 2
+    counted = [d for d in result.demos if d.parsed]
+    pipeline = encoder.pipeline
+    read_all = dataclasses.replace(spec, read_fallbacks=True)
+    np.testing.assert_allclose(result.vector, pipeline.extract(text, counted, read_all, layer).mean(axis=0), atol=1e-6)
+    assert not np.allclose(result.vector, pipeline.extract(text, result.demos, read_all, layer).mean(axis=0), atol=1e-3)
+    # Nothing counted: the fallbacks are all there is to read.
+    encoder = make_encoder(CountingLM(tiny_lm, scripted=[example]), samples_per_demo=1)
+    ((result, _),) = encode(encoder, [text], options)[0]
+    assert result.demos_fallback == 3
+    np.testing.assert_allclose(
+        result.vector, pipeline.extract(text, result.demos, read_all, layer).mean(axis=0), atol=1e-6
+    )
+    assert all(
+        not METHODS[m].read_fallbacks for m in ("inclet-grounded", "inclet-grounded-norp", "inclet-grounded-task")
+    )
+    assert METHODS["inclet"].read_fallbacks, "the paper's methods read every demo"
 
 
 def test_the_task_read_mixes_the_instructions_own_state_into_the_grounded_read(tiny_lm):

@@ -41,6 +41,10 @@ class MethodSpec:
     # Weight w of the state at the instruction's last token in the task prefix (same pass, same layer), mixed
     # into every demo's read: (read + w * instruction) / (1 + w). 0: the demos alone.
     task_weight: float = 0.0
+    # Whether the fallbacks are read: when fewer than n samples counted within the sample budget, the rest of the
+    # n are its samples that did not (off topic, unparsable). False: only the demos that counted are read (in the
+    # extraction prompt and the fusion), the fallbacks only when none counted.
+    read_fallbacks: bool = True
 
 
 PAPER = Imagination()
@@ -48,16 +52,19 @@ PAPER = Imagination()
 # instruction's objects (a worked example, the instruction restated in the answer, focused sampling, off-topic
 # samples drawn again), read as the mean state over each terminal state's tokens rather than at the arrow.
 GROUNDED = Imagination(prompt="a3-example-restate", sampling="focused", on_topic=True)
+# Their fallbacks are left out of the read: most copy the worked example, the same two states for every
+# instruction the model finds hard, which pulls those vectors together (bench/representation_levers.md).
+GROUNDED_READ = {"read": "terminal", "read_fallbacks": False}
 METHODS: dict[str, MethodSpec] = {
     "inclet": MethodSpec(PAPER),
     "inclet-last": MethodSpec(PAPER, fusion="last"),
     "inclet-norp": MethodSpec(PAPER, projection=None),
-    "inclet-grounded": MethodSpec(GROUNDED, read="terminal"),
-    "inclet-grounded-norp": MethodSpec(GROUNDED, read="terminal", projection=None),
+    "inclet-grounded": MethodSpec(GROUNDED, **GROUNDED_READ),
+    "inclet-grounded-norp": MethodSpec(GROUNDED, **GROUNDED_READ, projection=None),
     # Not the paper's: the grounded demos' read with what the instruction itself says mixed in, where a small
     # model's demos rename an object or leave out a relation (`bench/vector_confusion.md`); w chosen on the
     # held-out phrasings of both envs (bench/representation_levers.md).
-    "inclet-grounded-task": MethodSpec(GROUNDED, read="terminal", projection=None, task_weight=0.25),
+    "inclet-grounded-task": MethodSpec(GROUNDED, **GROUNDED_READ, projection=None, task_weight=0.25),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),
 }

@@ -223,11 +223,13 @@ class EncodingPipeline:
         return [Encoded(v.astype(np.float32), demos, *stats) for v, (demos, stats) in zip(theta, imagined, strict=True)]
 
     def extract(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
-        """The extractor's states of one instruction, one row per demo (without demos, the instruction's last
+        """The extractor's states of one instruction, one row per demo read (without demos, the instruction's last
         token: `llm`, `llm-rp`). With a `task_weight` the instruction's state in the task prefix is mixed into
         every row, so a mean over the rows mixes it into the demos' mean by the same weight."""
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
+        if not spec.read_fallbacks:
+            demos = [d for d in demos if d.parsed] or demos
         extraction = prompts.extraction_text(text, demos)
         # Token ends only where a read needs them: the paper's arrow read alone does not tokenise twice.
         ends = self.extractor.token_ends(extraction.text) if spec.read == "terminal" or spec.task_weight else []
