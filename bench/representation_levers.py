@@ -213,9 +213,10 @@ def run_generation(
     states = {s: [demo_states(lm, i.text, [prompts.DemoText(*d) for d in imagined[i.text]["demos"]],
                               layers, "ours") for i in v] for s, v in sets.items()}  # fmt: skip
     final = lm.num_layers
-    # The grounded methods' read (`read_fallbacks=False`): only the demos that counted, in the prompt and the mean.
-    counted = {s: [demo_states(lm, i.text, _counted([prompts.DemoText(*d) for d in imagined[i.text]["demos"]]),
-                               [final], "ours")[final] for i in v] for s, v in sets.items()}  # fmt: skip
+    # The grounded methods' read (`read_fallbacks=False`): only the demos that counted, in the prompt and the mean;
+    # a text without fallbacks reads as above.
+    counted = {s: [_counted_states(lm, i.text, [prompts.DemoText(*d) for d in imagined[i.text]["demos"]], final, x)
+                   for i, x in zip(v, states[s], strict=True)] for s, v in sets.items()}  # fmt: skip
     four = {s: [demo_states(lm, i.text, [prompts.DemoText(*d) for d in imagined[i.text]["demos"]], [final],
                             "four")[final] for i in v] for s, v in sets.items()}  # fmt: skip
     variants: dict[str, Callable] = {}
@@ -275,9 +276,11 @@ def _mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float, fusi
     return np.stack([(f + weight * i) / (1 + weight) for f, i in zip(fused, task, strict=True)])
 
 
-def _counted(demos: list[prompts.DemoText]) -> list[prompts.DemoText]:
-    """The demos that counted (the fallbacks only when none did), as `read_fallbacks=False` reads them."""
-    return [d for d in demos if d.parsed] or demos
+def _counted_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], layer: int, read: dict):
+    """`demo_states` at `layer` of the demos that counted; `read` (the text's states over all its demos) where
+    those are all of them."""
+    counted = prompts.counted_demos(demos)
+    return read[layer] if len(counted) == len(demos) else demo_states(lm, text, counted, [layer], "ours")[layer]
 
 
 def _demo_fusion(demos: np.ndarray, fusion: str) -> np.ndarray:

@@ -229,7 +229,7 @@ class EncodingPipeline:
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
         if not spec.read_fallbacks:
-            demos = [d for d in demos if d.parsed] or demos
+            demos = prompts.counted_demos(demos)
         extraction = prompts.extraction_text(text, demos)
         # Token ends only where a read needs them: the paper's arrow read alone does not tokenise twice.
         ends = self.extractor.token_ends(extraction.text) if spec.read == "terminal" or spec.task_weight else []

@@ -212,6 +212,11 @@ def parse_demo(completion: str) -> DemoText | None:
     return DemoText(init_text, terminal_text, parsed=True)
 
 
+def counted_demos(demos: list[DemoText]) -> list[DemoText]:
+    """The demos that counted (parsed, and on topic where asked); the fallbacks only when none did."""
+    return [d for d in demos if d.parsed] or demos
+
+
 def fallback_demo(completion: str) -> DemoText:
     """A demo from a completion that did not count: its own states when it parses (it was off-topic), else its
     first sentence as the initial state and the rest as the terminal one."""
