@@ -35,6 +35,7 @@ from inclet.envs.vector import InProcessVecEnv
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import reserved_cpus
 from inclet.trainer.evaluator import Evaluator
+from inclet.trainer.ppo import RunPPO
 from inclet.trainer.runs import RunState, RunStore, execute_run
 from inclet.trainer.settings import TrainerSettings
 
@@ -83,7 +84,7 @@ def profiled() -> Iterator[dict[str, float]]:
     timed(InProcessVecEnv, "_parallel", "physics")
     timed(InProcessVecEnv, "step_wait", "env step")
     timed(SubprocVecEnv, "step_wait", "env step")
-    timed(PPO, "collect_rollouts", "collect")
+    timed(RunPPO, "collect_rollouts", "collect")  # its own loop, or SB3's that it calls
     timed(PPO, "train", "PPO update")
     timed(Evaluator, "__call__", "evaluation")
     try:

@@ -9,6 +9,7 @@ from pathlib import Path
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+from inclet.trainer.ppo import RunPPO
 from inclet.trainer.run_folder import RunPaths, write_atomic
 
 log = logging.getLogger("inclet.trainer")
@@ -33,7 +34,7 @@ def load_checkpoint(path: Path, steps: int, env: VecEnv, seed: int) -> PPO:
     """
     log.info("resuming from %s (%d steps)", path.name, steps)
     env = restore_reward_stats(env, path)
-    model = PPO.load(path, env=env, device="cpu")
+    model = RunPPO.load(path, env=env, device="cpu")
     model.num_timesteps = steps
     env.seed(seed + steps)
     return model

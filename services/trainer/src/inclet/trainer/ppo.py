@@ -1,10 +1,15 @@
-"""The PPO a run trains: SB3's PPO on `[state, vector]` observations, read through `InstructionFeatures`."""
+"""The PPO a run trains: SB3's PPO on `[state, vector]` observations, read through `InstructionFeatures`, with a
+leaner rollout loop (`RunPPO`)."""
 
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
+from gymnasium import spaces
 from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -35,11 +40,11 @@ def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> P
         "share_features_extractor": False,  # policy and value nets fully separate (Table 2)
         "net_arch": {"pi": list(p.pi_layers), "vf": list(p.vf_layers)},
         "activation_fn": torch.nn.Tanh,
-        # One multi-tensor Adam step instead of a Python loop over the parameters: the same update, and cheaper
-        # for nets this small (bench/trainer_speed.md).
-        "optimizer_kwargs": {"foreach": True},
+        # Adam's fused kernel: the same update in one call over all parameters, where the multi-tensor one still
+        # loops over them on a CPU (bench/trainer_speed.md).
+        "optimizer_kwargs": {"fused": True},
     }
-    model = PPO(
+    model = RunPPO(
         "MlpPolicy",
         env,
         learning_rate=p.learning_rate,
@@ -77,3 +82,68 @@ def start_task_columns_at_zero(policy: ActorCriticPolicy, state_dim: int) -> Non
         with torch.no_grad():
             first.weight[:, :state_dim] = state_columns
             first.weight[:, state_dim:] = 0.0
+
+
+class RunPPO(PPO):
+    """SB3's PPO, its update untouched, with the rollout loop written out for discrete actions.
+
+    The same steps as SB3's `collect_rollouts`, the same samples, buffer and callbacks, less work around the env:
+    the policy's step is written out as the few tensor ops it is (SB3 goes through a distribution object and its
+    wrappers every step), and the truncated episodes' values are bootstrapped in one forward over all of them
+    (SB3: one per episode). Other action spaces take SB3's loop.
+    """
+
+    def collect_rollouts(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
+    ) -> bool:
+        if not isinstance(self.action_space, spaces.Discrete) or self.use_sde:
+            return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        for _ in range(n_rollout_steps):
+            actions, values, log_probs = self._act(self._last_obs)
+            new_obs, rewards, dones, infos = env.step(actions)
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            self._bootstrap_truncated(rewards, dones, infos)
+            rollout_buffer.add(
+                self._last_obs, actions.reshape(-1, 1), rewards, self._last_episode_starts, values, log_probs
+            )
+            self._last_obs = new_obs
+            self._last_episode_starts = dones
+        with torch.no_grad():
+            values = self.policy.predict_values(torch.as_tensor(self._last_obs))
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=self._last_episode_starts)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    @torch.no_grad()
+    def _act(self, obs: np.ndarray) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+        """Sampled actions, values and the actions' log-probabilities for a batch of observations."""
+        policy = self.policy
+        features = policy.extract_features(torch.as_tensor(obs))
+        pi_features, vf_features = features if isinstance(features, tuple) else (features, features)
+        logits = policy.action_net(policy.mlp_extractor.forward_actor(pi_features))
+        # The very ops of torch's Categorical(logits=...).sample() and .log_prob(): SB3's samples, bit for bit.
+        log_p = logits - logits.logsumexp(dim=1, keepdim=True)
+        actions = torch.multinomial(torch.softmax(log_p, dim=1), 1, True)
+        values = policy.value_net(policy.mlp_extractor.forward_critic(vf_features))
+        return actions.squeeze(1).numpy(), values, log_p.gather(1, actions).squeeze(1)
+
+    def _bootstrap_truncated(self, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]) -> None:
+        """Add gamma x V(final observation) to the reward of each episode cut by its time limit (SB3 issue #633)."""
+        cut = [
+            i
+            for i in np.flatnonzero(dones)
+            if infos[i].get("TimeLimit.truncated", False) and infos[i].get("terminal_observation") is not None
+        ]
+        if cut:
+            final = torch.as_tensor(np.stack([infos[i]["terminal_observation"] for i in cut]))
+            with torch.no_grad():
+                rewards[cut] += self.gamma * self.policy.predict_values(final).flatten().numpy()
