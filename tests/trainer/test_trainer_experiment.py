@@ -56,6 +56,12 @@ def test_experiment_writes_results_and_figure_then_resumes(tmp_path: Path, tiny_
         # From Ray's object store (put there once for both seeds); no encoder call of its own.
         assert "loaded 144 vectors (dim 16) from the vectors shipped with the run" in log and "fetched" not in log
 
+    # One physics thread a run, but for a last round too small to fill the CPUs (local Ray: every CPU here).
+    submitted = ["oracle-s0", "inclet-s0", "oracle-s1", "inclet-s1"]  # seed by seed
+    threads = [json.loads((out / "runs" / run / "config.json").read_text())["env_threads"] for run in submitted]
+    cpus = os.cpu_count() or 1
+    assert threads == Experiment.threads_per_run(4, cpus, cpus)
+
     results = json.loads((out / "results.json").read_text())
     assert [(r["method"], r["seed"]) for r in results["runs"]] == [
         ("oracle", 0), ("oracle", 1), ("inclet", 0), ("inclet", 1)

@@ -18,7 +18,7 @@ from inclet.trainer.commands.main_job import main_config
 from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
 from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, METHODS, RunConfig, merge_overrides
 from inclet.trainer.evaluation import wilson_interval
-from inclet.trainer.experiment import ExperimentSpec
+from inclet.trainer.experiment import Experiment, ExperimentSpec
 from inclet.trainer.policy import InstructionFeatures
 from inclet.trainer.ppo import build_ppo
 from inclet.trainer.report import experiment_command
@@ -366,3 +366,12 @@ def test_an_open_envs_oracle_codes_the_parts_its_declaration_names() -> None:
     assert oracle.dim == 3 + 3  # each part's words and a slot for "names none"
     assert oracle.vector("walk to the left end", -1).tolist() == [1, 0, 0, 1, 0, 0]
     assert oracle.vector("go right", -1).tolist() == [0, 1, 0, 0, 0, 1]
+
+
+def test_a_grid_gives_the_runs_of_an_unfilled_last_round_the_idle_cpus() -> None:
+    assert Experiment.threads_per_run(15, 2, 2) == [1] * 14 + [2]  # the 15 runs of a 5 x 3 grid on 2 cores
+    assert Experiment.threads_per_run(16, 2, 2) == [1] * 16
+    assert Experiment.threads_per_run(1, 2, 2) == [2]
+    assert Experiment.threads_per_run(13, 4, 2) == [1] * 12 + [2]  # 2 nodes of 2 CPUs: at most a node's
+    assert Experiment.threads_per_run(3, 8, 8) == [2, 2, 2]
+    assert Experiment.threads_per_run(0, 2, 2) == []

@@ -180,14 +180,17 @@ class Experiment:
         if done:
             log(f"{len(done)} of {len(grid)} runs already succeeded; running the other {len(todo)}")
         vectors = self.vector_refs() if todo else {}
-        for method, seed in todo:
+        threads = self.threads_per_run(len(todo), runs.cluster_cpus()["total"], runs.largest_node_cpus())
+        for (method, seed), run_threads in zip(todo, threads, strict=True):
             rid = run_id(method, seed)
             state = self.store.get(rid)
             if state is None:
                 # Relative to the run folder, which `RunPaths.vector_table` reads it from: no machine path in a
                 # folder that may be committed or moved.
                 table = os.path.relpath(self.vector_path(method), self.store.dir(rid))
-                fields = {"vector_table": table} if method in vectors else {}
+                fields: dict[str, Any] = {"vector_table": table} if method in vectors else {}
+                if "env_threads" not in self.spec.overrides:
+                    fields["env_threads"] = run_threads
                 config = runs.connection.resolve(self.spec.run_config(method, seed, **fields))
                 runs.submit(config, run_id=rid, vectors=vectors.get(method))
             elif state.status in ("FAILED", "STOPPED"):
@@ -207,6 +210,19 @@ class Experiment:
 
             runs.wait([run_id(m, s) for m, s in grid], on_poll)
         return sum(self.status(m, s) == "FAILED" for m, s in grid)
+
+    @staticmethod
+    def threads_per_run(runs: int, cluster_cpus: float, node_cpus: float) -> list[int]:
+        """Each run's physics threads, in the order the runs are submitted: one, so that as many runs train at once
+        as there are CPUs, but for the runs of a last round that would leave CPUs idle, which share them (at most
+        a node's each). 15 runs on 2 CPUs: 14 train two at a time, then the 15th on both CPUs, not beside an
+        idle one. A run's trajectories do not depend on its threads."""
+        slots = max(1, int(cluster_cpus))
+        last_round = runs % slots or slots
+        if last_round == slots:
+            return [1] * runs
+        shared = max(1, min(int(node_cpus), slots // last_round))
+        return [1] * (runs - last_round) + [shared] * last_round
 
     def _steps(self, method: str, seed: int) -> int:
         state = self.store.get(run_id(method, seed))

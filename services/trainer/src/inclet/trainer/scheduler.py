@@ -200,8 +200,11 @@ class RayRuns:
         if self.run_cpus:
             return self.run_cpus
         wanted = {"batched": config.env_threads or config.n_envs, "subproc": config.n_envs}.get(config.vec_env, 1)
-        largest = max((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["Alive"]), default=1.0)
-        return max(1.0, min(float(wanted), largest))
+        return max(1.0, min(float(wanted), self.largest_node_cpus()))
+
+    def largest_node_cpus(self) -> float:
+        """CPUs of the cluster's largest live node: the most one run can reserve."""
+        return max((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n["Alive"]), default=1.0)
 
     def _launch(self, run_id: str, vectors: ray.ObjectRef | None = None) -> None:
         stale = self._find(run_id)  # a finished attempt's actor nobody collected
