@@ -11,6 +11,7 @@ Measured, all in one run of this script:
 
     .venv/bin/python bench/trainer_speed.py                 # ~10 min on 2 cores
     .venv/bin/python bench/trainer_speed.py --steps 40960 --repeats 1 --no-ray --no-kitchen
+    .venv/bin/python bench/trainer_speed.py --paths batched --repeats 3 --no-ray --no-kitchen   # the default path
 """
 
 import argparse
@@ -160,12 +161,13 @@ def clevr(args: argparse.Namespace, root: Path, settings: TrainerSettings, cores
     print(f"CLEVR-Robot bare loop, 1 process: {single:.0f} steps/s; bound on {cores} cores: {bound:.0f} steps/s")
     table = vector_table(root / "vectors.json", "clevr_robot")
     cases = {
-        "oracle, batched": run_config("oracle", args.steps, "batched"),
-        "oracle, subproc (before)": run_config("oracle", args.steps, "subproc"),
-        "inclet (vectors prefetched), batched": run_config("inclet", args.steps, "batched", vector_table=table),
-        "inclet (vectors prefetched), subproc (before)": run_config(
-            "inclet", args.steps, "subproc", vector_table=table
-        ),
+        f"{name}, {label}": run_config(method, args.steps, path, **extra)
+        for name, method, extra in (
+            ("oracle", "oracle", {}),
+            ("inclet (vectors prefetched)", "inclet", {"vector_table": table}),
+        )
+        for path, label in (("batched", "batched"), ("subproc", "subproc (before)"))
+        if path in args.paths
     }
     best: dict[str, tuple[RunState, float, dict[str, float]]] = {}
     # Alternate the paths, so that a load change on a shared machine hits all alike; keep the best of each.
@@ -178,12 +180,12 @@ def clevr(args: argparse.Namespace, root: Path, settings: TrainerSettings, cores
     for name, (state, wall, _) in best.items():
         ratio = state.steps_per_s / bound
         print(f"  {name:48s} {state.steps_per_s:6.0f} steps/s  ({ratio:.2f} x bound, wall {wall:5.1f} s)")
-    for method in ("oracle", "inclet (vectors prefetched)"):
-        new, old = best[f"{method}, batched"][0].steps_per_s, best[f"{method}, subproc (before)"][0].steps_per_s
-        print(f"  {method}: batched / subproc = {new / old:.2f}x")
-    print_profile(
-        "Where the time goes, oracle run", {n: best[n][2] for n in ("oracle, batched", "oracle, subproc (before)")}
-    )
+    if len(args.paths) == 2:
+        for method in ("oracle", "inclet (vectors prefetched)"):
+            new, old = best[f"{method}, batched"][0].steps_per_s, best[f"{method}, subproc (before)"][0].steps_per_s
+            print(f"  {method}: batched / subproc = {new / old:.2f}x")
+    oracle_runs = [n for n in ("oracle, batched", "oracle, subproc (before)") if n in best]
+    print_profile("Where the time goes, oracle run", {n: best[n][2] for n in oracle_runs})
 
 
 def ray_paths(args: argparse.Namespace, root: Path) -> None:
@@ -232,9 +234,17 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="Alternating measurements of each in-process path.")
     parser.add_argument("--bare-steps", type=int, default=10_000, help="Steps of the bare physics loop.")
     parser.add_argument("--kitchen-steps", type=int, default=20_480)
+    parser.add_argument(
+        "--paths",
+        type=lambda v: v.split(","),
+        default=["batched", "subproc"],
+        help="The in-process paths compared (comma-separated): batched, subproc.",
+    )
     parser.add_argument("--no-ray", action="store_true")
     parser.add_argument("--no-kitchen", action="store_true")
     args = parser.parse_args()
+    if not args.paths or not set(args.paths) <= {"batched", "subproc"}:
+        parser.error(f"--paths: expected batched and/or subproc, got {','.join(args.paths)!r}")
     cores = reserved_cpus()
     print(f"{cores} cores, {os.cpu_count()} CPUs; batched runs step their physics on {cores} threads")
     with tempfile.TemporaryDirectory() as tmp:
