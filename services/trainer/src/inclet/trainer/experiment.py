@@ -189,7 +189,9 @@ class Experiment:
                 # folder that may be committed or moved.
                 table = os.path.relpath(self.vector_path(method), self.store.dir(rid))
                 fields: dict[str, Any] = {"vector_table": table} if method in vectors else {}
-                if "env_threads" not in self.spec.overrides:
+                # Not where the user set the threads, nor where every run's reservation is fixed (`run_cpus`):
+                # there a shared round's threads would not get the CPUs to run on.
+                if "env_threads" not in self.spec.overrides and not runs.run_cpus:
                     fields["env_threads"] = run_threads
                 config = runs.connection.resolve(self.spec.run_config(method, seed, **fields))
                 runs.submit(config, run_id=rid, vectors=vectors.get(method))
