@@ -2,6 +2,7 @@
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -133,6 +134,26 @@ def test_seeding_reproduces_episodes():
     (text_a, trace_a), (text_b, trace_b) = rollout(11), rollout(11)
     assert text_a == text_b and np.array_equal(trace_a, trace_b)
     assert not np.array_equal(trace_a[0], rollout(12)[1][0])
+
+
+def test_the_scene_without_midphase_makes_the_same_contacts_as_with_it():
+    """The scene skips MuJoCo's midphase for speed; that must not move a ball (walls and pushes included)."""
+
+    def trace(midphase: bool) -> np.ndarray:
+        env = ClevrRobotEnv(split="all")
+        if midphase:
+            env.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+        env.reset(seed=3)
+        xs = []
+        for a in np.random.default_rng(3).integers(40, size=400):
+            obs, _, terminated, truncated, _ = env.step(int(a))
+            xs.append(obs)
+            if terminated or truncated:
+                xs.append(env.reset()[0])
+        return np.array(xs)
+
+    assert ClevrRobotEnv().model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_MIDPHASE
+    assert np.array_equal(trace(midphase=True), trace(midphase=False))
 
 
 def test_reset_options_and_splits():

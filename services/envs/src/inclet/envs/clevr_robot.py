@@ -48,7 +48,11 @@ def scene_xml() -> str:
         for c in ins.clevr_colours()
     )
     return f"""<mujoco model="clevr_robot">
-  <option timestep="0.01" integrator="Euler" iterations="20" gravity="0 0 -9.81"/>
+  <option timestep="0.01" integrator="Euler" iterations="20" gravity="0 0 -9.81">
+    <!-- The world body's five geoms are few enough that testing every pair beats walking their bounding-volume
+         tree: the same contacts, physics 10-16% faster (bench/trainer_speed.md). -->
+    <flag midphase="disable"/>
+  </option>
   <default>
     <joint armature="0.04" damping="1"/>
     <geom friction="0.8 0.005 0.0001" margin="0.002" contype="1" conaffinity="1"/>
