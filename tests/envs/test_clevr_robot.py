@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from inclet.envs import instructions as ins
-from inclet.envs.clevr_robot import BOX_HIGH, BOX_LOW, DIRECTIONS, ClevrRobotEnv
+from inclet.envs.clevr_robot import BALL_RADIUS, BOX_HIGH, BOX_LOW, DIRECTIONS, ClevrRobotEnv, sample_start
 from inclet.envs.clevr_solver import ClevrSolver
 
 # Balls well apart, none touching a wall: red, blue, green, purple, cyan.
@@ -118,6 +118,24 @@ def test_starts_are_inside_the_box_apart_and_unsolved():
         gaps = [math.dist(xy[i], xy[j]) for i in range(5) for j in range(i)]
         assert min(gaps) >= 0.26 - 1e-6
         assert not info["is_success"] and not env.is_success()
+
+
+def test_starts_are_uniform_draws_in_the_box_rejected_while_balls_overlap():
+    """The very starts of the plain rejection sampler (one `rng.uniform` over the box per candidate)."""
+
+    def reference(rng: np.random.Generator) -> np.ndarray:
+        xy = []
+        while len(xy) < 5:
+            candidate = rng.uniform(BOX_LOW, BOX_HIGH)
+            if all(np.hypot(*(candidate - p)) >= 2 * BALL_RADIUS for p in xy):
+                xy.append(candidate)
+        return np.array(xy)
+
+    for seed in range(20):
+        ours, theirs = np.random.default_rng(seed), np.random.default_rng(seed)
+        for _ in range(50):
+            assert np.array_equal(sample_start(ours), reference(theirs))
+        assert ours.random() == theirs.random()
 
 
 def test_seeding_reproduces_episodes():

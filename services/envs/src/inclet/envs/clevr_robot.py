@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -86,14 +87,17 @@ AGENT_QVEL = 6 * N_BALLS
 
 def sample_start(rng: np.random.Generator) -> np.ndarray:
     """Uniform ball centres inside the reachable box, pairwise at least one diameter apart, shape (5, 2)."""
-    low, high = np.array(BOX_LOW), np.array(BOX_HIGH)
-    xy = np.empty((N_BALLS, 2))
-    i = 0
-    while i < N_BALLS:
-        xy[i] = rng.uniform(low, high)
-        if i == 0 or np.min(np.hypot(*(xy[:i] - xy[i]).T)) >= 2 * BALL_RADIUS:
-            i += 1
-    return xy
+    # Scalar draws, in the order and with the arithmetic of `rng.uniform(BOX_LOW, BOX_HIGH)` per candidate (the
+    # same starts for a seed), at a tenth of its cost: a reset rejects a dozen candidates.
+    (x_low, y_low), (x_high, y_high) = BOX_LOW, BOX_HIGH
+    x_range, y_range = x_high - x_low, y_high - y_low
+    xy: list[tuple[float, float]] = []
+    while len(xy) < N_BALLS:
+        x = x_low + x_range * rng.random()
+        y = y_low + y_range * rng.random()
+        if all(math.hypot(x - px, y - py) >= 2 * BALL_RADIUS for px, py in xy):
+            xy.append((x, y))
+    return np.array(xy)
 
 
 def place_balls(model: mujoco.MjModel, data: mujoco.MjData, xy: np.ndarray) -> None:
