@@ -384,7 +384,8 @@ class RayRuns:
             on_poll(states)
             if all(s.status in FINISHED for s in states) and not any(r in self._tracked for r in run_ids):
                 return
-            time.sleep(0.5)
+            # Runs last minutes and Ray starts the queued ones itself: polling faster only takes CPU from them.
+            time.sleep(1.5)
 
     def close(self, timeout_s: float = 30.0) -> None:
         """A local Ray: checkpoint and stop the running runs, then stop Ray (PENDING runs are submitted again by the
