@@ -51,7 +51,7 @@ def scene_xml() -> str:
     return f"""<mujoco model="clevr_robot">
   <option timestep="0.01" integrator="Euler" iterations="20" gravity="0 0 -9.81">
     <!-- The world body's five geoms are few enough that testing every pair beats walking their bounding-volume
-         tree: the same contacts, physics 10-16% faster (bench/trainer_speed.md). -->
+         tree, and it finds the same contacts (bench/trainer_speed.md, "The scene's own cost"). -->
     <flag midphase="disable"/>
   </option>
   <default>
@@ -88,7 +88,7 @@ AGENT_QVEL = 6 * N_BALLS
 def sample_start(rng: np.random.Generator) -> np.ndarray:
     """Uniform ball centres inside the reachable box, pairwise at least one diameter apart, shape (5, 2)."""
     # Scalar draws, in the order and with the arithmetic of `rng.uniform(BOX_LOW, BOX_HIGH)` per candidate (the
-    # same starts for a seed), at a tenth of its cost: a reset rejects a dozen candidates.
+    # same starts for a seed), without numpy's per-call cost: a reset rejects about a dozen candidates.
     (x_low, y_low), (x_high, y_high) = BOX_LOW, BOX_HIGH
     x_range, y_range = x_high - x_low, y_high - y_low
     xy: list[tuple[float, float]] = []
