@@ -5,7 +5,7 @@ import pytest
 from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
 
 from inclet.envs import instructions as ins
-from inclet.envs.franka_kitchen import FrankaKitchenEnv
+from inclet.envs.franka_kitchen import FrankaKitchenEnv, robot_joint_obs
 
 TASKS = ins.tasks("franka_kitchen")
 
@@ -26,6 +26,20 @@ def test_spaces_and_observation_layout(env):
     # Robot joints carry the env's observation noise (amplitude 0.01 x 0.1); object joints far less.
     assert np.allclose(obs[:9], qpos[:9], atol=2e-3)
     assert np.allclose(obs[9:], qpos[9:30], atol=1e-4)
+
+
+def test_the_robot_reads_its_nine_joints_by_name(env):
+    env.reset(seed=3)
+    env.step(env.action_space.sample())
+    model, data = env.kitchen.model, env.kitchen.data
+    names = env.kitchen.robot_env.model_names.joint_names
+    qpos, qvel = robot_joint_obs(model, data, names)
+    robot = [n for n in names if n.startswith("robot")]
+    assert len(robot) == 9 and np.any(qvel != 0.0)
+    assert np.array_equal(qpos, [data.joint(n).qpos[0] for n in robot])
+    assert np.array_equal(qvel, [data.joint(n).qvel[0] for n in robot])
+    qpos += 1.0  # the robot adds its noise in place: the reads are copies
+    assert not np.array_equal(qpos, [data.joint(n).qpos[0] for n in robot])
 
 
 @pytest.mark.parametrize("task", TASKS, ids=lambda t: t.id)

@@ -9,6 +9,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from gymnasium_robotics.envs.franka_kitchen import franka_env
 from gymnasium_robotics.envs.franka_kitchen.kitchen_env import (
     BONUS_THRESH,
     OBS_ELEMENT_GOALS,
@@ -32,6 +33,22 @@ TASK_SITE = {
     "light switch": "light_site",
     "slide cabinet": "slide_site",
 }
+
+
+def robot_joint_obs(model: mujoco.MjModel, data: mujoco.MjData, joint_names: Sequence[str]) -> tuple[np.ndarray, ...]:
+    """The robot's joint positions and velocities, as gymnasium-robotics' ``robot_get_obs`` reads them, by address.
+
+    Its reader asserts ``model.jnt_type[j] in (mjJNT_HINGE, mjJNT_SLIDE)``, which fails on MuJoCo 4 (its enums
+    compare unequal to numpy's integers). The robot's joints are all hinges and slides, one value each.
+    """
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in joint_names if n.startswith("robot")]
+    if any(int(model.jnt_type[j]) not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE) for j in ids):
+        raise ValueError("the robot's joints must be hinges or slides")
+    return data.qpos[model.jnt_qposadr[ids]], data.qvel[model.jnt_dofadr[ids]]
+
+
+# The robot reads its observation through this module-level name (`FrankaRobot._get_obs`).
+franka_env.robot_get_obs = robot_joint_obs
 
 
 class FrankaKitchenEnv(gym.Env):

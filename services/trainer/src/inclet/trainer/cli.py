@@ -13,9 +13,10 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, PRESETS
 from inclet.trainer.settings import TrainerSettings
 
-# The main job's budget, 7 evaluations' worth: sized for a small CPU machine, encoding included (bench/main_job.md).
-MAIN_STEPS = 430_080
-MAIN_EVAL_EVERY = 61_440
+# The main job's budget: an experiment's 1M steps, evaluated as often, in about 15 minutes on 2 cores, encoding
+# included (bench/main_job.md).
+MAIN_STEPS = 1_000_000
+MAIN_EVAL_EVERY = 100_000
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
