@@ -35,7 +35,9 @@ TASK_SITE = {
 }
 
 
-def robot_joint_obs(model: mujoco.MjModel, data: mujoco.MjData, joint_names: Sequence[str]) -> tuple[np.ndarray, ...]:
+def robot_joint_obs(
+    model: mujoco.MjModel, data: mujoco.MjData, joint_names: Sequence[str]
+) -> tuple[np.ndarray, np.ndarray]:
     """The robot's joint positions and velocities, as gymnasium-robotics' ``robot_get_obs`` reads them, by address.
 
     Its reader asserts ``model.jnt_type[j] in (mjJNT_HINGE, mjJNT_SLIDE)``, which fails on MuJoCo 4 (its enums
