@@ -4,8 +4,9 @@ Measured, all in one run of this script:
 - the bound: the bare CLEVR-Robot loop (random pushes, resets included) in one process, times the cores used;
 - PPO on CLEVR-Robot through `execute_run` (the product's own path), oracle and an encoder method (`inclet`, its
   vectors prefetched from a table, so no encoder is in the loop), with `vec_env=batched` (the default) and
-  `vec_env=subproc` (16 forked env processes, the default before), alternating, best of `--repeats`; each run's
-  time split into physics, env Python, policy forward, PPO update, evaluation and inter-process traffic;
+  `vec_env=subproc` with SB3's own rollout loop and update (16 forked env processes: the default before),
+  alternating, best of `--repeats`; each run's time split into physics, env Python, policy forward, PPO update,
+  evaluation and inter-process traffic;
 - the same run through Ray, and two runs at once on Ray (one CPU each);
 - FrankaKitchen, batched (threaded) vs subproc, against its own bound.
 
@@ -21,7 +22,7 @@ import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -86,13 +87,24 @@ def profiled() -> Iterator[dict[str, float]]:
     timed(InProcessVecEnv, "step_wait", "env step")
     timed(SubprocVecEnv, "step_wait", "env step")
     timed(RunPPO, "collect_rollouts", "collect")  # its own loop, or SB3's that it calls
-    timed(PPO, "train", "PPO update")
+    timed(RunPPO, "train", "PPO update")
     timed(Evaluator, "__call__", "evaluation")
     try:
         yield totals
     finally:
         for cls, name, original in reversed(patches):
             setattr(cls, name, original)
+
+
+@contextmanager
+def sb3_loops() -> Iterator[None]:
+    """Runs inside the block take SB3's own rollout loop and update, as every run did before `RunPPO`."""
+    ours = RunPPO.collect_rollouts, RunPPO.train
+    RunPPO.collect_rollouts, RunPPO.train = PPO.collect_rollouts, PPO.train
+    try:
+        yield
+    finally:
+        RunPPO.collect_rollouts, RunPPO.train = ours
 
 
 def stage_table(totals: dict[str, float], steps: int, wall: float) -> dict[str, float]:
@@ -123,9 +135,10 @@ def run_config(
 
 
 def in_process(config: RunConfig, root: Path, settings: TrainerSettings) -> tuple[RunState, float, dict[str, float]]:
+    """A run trained here, its wall time and its stages; a `subproc` run as before (SB3's loops)."""
     store = RunStore(root)
     run_id = store.create(config).id
-    with profiled() as totals:
+    with sb3_loops() if config.vec_env == "subproc" else nullcontext(), profiled() as totals:
         start = time.perf_counter()
         execute_run(store, run_id, settings.encoder())
         wall = time.perf_counter() - start
