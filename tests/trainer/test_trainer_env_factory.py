@@ -8,6 +8,7 @@ from inclet.trainer.conditioning import OneHotVectors, OracleVectors, VecInstruc
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import env_threads, make_vec_env, reserved_cpus
 from inclet.trainer.evaluation import evaluate_split
+from inclet.trainer.ppo import update_threads
 
 
 class RecordingOneHot(OneHotVectors):
@@ -73,6 +74,12 @@ def test_physics_threads_follow_the_setting_or_the_reserved_cpus() -> None:
     env = make_vec_env(config.model_copy(update={"env_threads": 2}), OracleVectors("clevr_robot"), "train", 4)
     assert env.unwrapped.threads == 2
     env.close()
+
+
+def test_the_update_takes_a_second_thread_only_where_the_run_has_a_second_cpu() -> None:
+    config = RunConfig(env="clevr_robot", method="oracle", total_steps=1024)
+    threads = {n: update_threads(config.model_copy(update={"env_threads": n})) for n in (1, 2, 4)}
+    assert threads == {1: 1, 2: 2, 4: 2}  # one thread per net at most
 
 
 @pytest.mark.parametrize("vec_env", ["batched", "dummy"])

@@ -111,6 +111,7 @@ def test_inclet_run_end_to_end(trainer: httpx.Client) -> None:
     environment = json.loads((run_dir / "environment.json").read_text())
     assert environment["packages"]["stable-baselines3"] and environment["git"]["revision"]
     assert environment["seed"] == 0 and environment["torch_threads"] == 1
+    assert environment["update_threads"] == min(2, environment["env_threads"])  # one thread per net at most
     assert list((run_dir / "tb").rglob("events.out.tfevents.*"))
     assert (run_dir / "model.zip").exists() and list((run_dir / "checkpoints").glob("ppo_*.zip"))
 

@@ -27,14 +27,15 @@ def save_checkpoint(model: PPO, paths: RunPaths, steps: int) -> Path:
     return path
 
 
-def load_checkpoint(path: Path, steps: int, env: VecEnv, seed: int) -> PPO:
-    """The PPO saved at `path` after `steps` steps, training on `env` with the reward statistics saved beside it.
+def load_checkpoint(path: Path, steps: int, env: VecEnv, seed: int, update_threads: int) -> PPO:
+    """The PPO saved at `path` after `steps` steps, training on `env` with the reward statistics saved beside it,
+    its update on `update_threads` threads (this start's CPUs, not the first one's).
 
     The envs are reseeded with `seed + steps`: the resumed run plays fresh episodes, not a replay of its first.
     """
     log.info("resuming from %s (%d steps)", path.name, steps)
     env = restore_reward_stats(env, path)
-    model = RunPPO.load(path, env=env, device="cpu")
+    model = RunPPO.load(path, env=env, device="cpu", update_threads=update_threads)
     model.num_timesteps = steps
     env.seed(seed + steps)
     return model

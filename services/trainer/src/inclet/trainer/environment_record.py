@@ -11,6 +11,7 @@ import torch
 from inclet.trainer.config import RunConfig
 from inclet.trainer.env_factory import env_threads
 from inclet.trainer.evaluation import EVAL_SEED_OFFSET
+from inclet.trainer.ppo import update_threads
 
 PACKAGES = (
     "torch",
@@ -36,6 +37,7 @@ def environment_record(config: RunConfig) -> dict[str, Any]:
         "git": git_revision(),
         "torch_threads": torch.get_num_threads(),
         "env_threads": env_threads(config) if config.vec_env == "batched" else None,
+        "update_threads": update_threads(config),
     }
 
 

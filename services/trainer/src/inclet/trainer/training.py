@@ -27,7 +27,7 @@ from inclet.trainer.env_factory import make_train_env, sample_instructions
 from inclet.trainer.environment_record import environment_record
 from inclet.trainer.evaluator import Evaluator
 from inclet.trainer.listener import RunListener
-from inclet.trainer.ppo import build_ppo, configure_torch
+from inclet.trainer.ppo import build_ppo, configure_torch, update_threads
 from inclet.trainer.run_folder import RunPaths, read_json, write_atomic, write_json
 from inclet.trainer.settings import TrainerSettings
 
@@ -72,7 +72,7 @@ def train(
         if checkpoint is None:
             model = build_ppo(config, env, int(env.observation_space.shape[0]) - provider.dim, paths.tensorboard)
         else:
-            model = load_checkpoint(*checkpoint, env, config.seed)
+            model = load_checkpoint(*checkpoint, env, config.seed, update_threads(config))
         evaluator.truncate(model.num_timesteps)
         callback = RunCallback(config, paths, evaluator, listener, should_stop, trained_steps=model.num_timesteps)
         remaining = config.total_steps - model.num_timesteps
