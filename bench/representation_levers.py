@@ -43,6 +43,8 @@ TASK_WEIGHTS = (0.1, 0.25, 0.5, 1.0)
 # Robust fusions of an instruction's demos, mixed with its own state as `inclet-grounded-task` mixes the mean: an
 # odd demo (off topic, a garbled state) pulls a mean, less so a median or a trimmed mean.
 DEMO_FUSIONS = ("median", "trim1", "trim2", "soft20")
+# Weights of an instruction's own state, from any layer, mixed into its demos' mean with both at unit length.
+UNIT_MIX_WEIGHTS = (0.25, 0.5, 1.0)
 
 
 def _config(**sampling: float) -> GenerationConfig:
@@ -244,6 +246,15 @@ def run_generation(
         task_reads[f"terminal+task L{final} mix w={weight}, counted demos only"] = lambda s, w=weight: _mix(
             [x[1] for x in counted[s]], [x[2] for x in counted[s]], w
         )
+    # The instruction's state from another layer than the demos' read: each part scaled to unit length first, as
+    # the layers' states differ in scale (an inner layer's residual stream is not normalised).
+    for layer in layers:
+        for weight in UNIT_MIX_WEIGHTS:
+            task_reads[f"terminal L{final} + task L{layer} unit mix w={weight}, counted demos only"] = (
+                lambda s, layer=layer, w=weight: _unit_mix(
+                    [x[1] for x in counted[s]], [x[layer][2] for x in states[s]], w
+                )
+            )
     for fusion in DEMO_FUSIONS:
         task_reads[f"terminal+task L{final} mix w=0.25, {fusion} of the demos"] = lambda s, f=fusion: _mix(
             [x[final][1] for x in states[s]], [x[final][2] for x in states[s]], 0.25, f
@@ -274,6 +285,11 @@ def _mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float, fusi
     """Per instruction: (its demos' terminal reads fused + weight x its own state) / (1 + weight)."""
     fused = [_demo_fusion(t, fusion) for t in terminal]
     return np.stack([(f + weight * i) / (1 + weight) for f, i in zip(fused, task, strict=True)])
+
+
+def _unit_mix(terminal: list[np.ndarray], task: list[np.ndarray], weight: float) -> np.ndarray:
+    """Per instruction: the unit vector of its demos' mean read + weight x the unit vector of its own state."""
+    return np.stack([_unit(t.mean(axis=0)) + weight * _unit(i) for t, i in zip(terminal, task, strict=True)])
 
 
 def _counted_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], layer: int, read: dict):
