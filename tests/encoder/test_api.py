@@ -28,11 +28,18 @@ def test_health_ready_info(tiny_encoder_url):
         "inclet-grounded": 10,
         "inclet-grounded-norp": 10,
         "inclet-grounded-task": 10,
+        "inclet-grounded-inner": 10,
     }
 
 
 @pytest.mark.parametrize(
-    ("method", "dim"), [("inclet-grounded", 16), ("inclet-grounded-norp", 64), ("inclet-grounded-task", 64)]
+    ("method", "dim"),
+    [
+        ("inclet-grounded", 16),
+        ("inclet-grounded-norp", 64),
+        ("inclet-grounded-task", 64),
+        ("inclet-grounded-inner", 64),
+    ],
 )
 def test_grounded_methods_over_http(tiny_encoder_url, method, dim):
     body = {"instruction": CLEVR + " (grounded)", "method": method, "n": 2, "return_demos": True}

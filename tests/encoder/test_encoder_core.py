@@ -12,7 +12,7 @@ from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import MemoryCache, TieredCache
 from inclet.encoder.core.encoder import InstructionEncoder, UnparsableDemos
-from inclet.encoder.core.methods import METHODS, PAPER, layer_index
+from inclet.encoder.core.methods import METHODS, PAPER, layer_index, task_layer_index
 from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
 from inclet.shared.methods import DEMO_METHODS, ENCODER_METHODS, LLM_METHODS, PROJECTED_METHODS
@@ -318,6 +318,22 @@ def test_the_task_read_mixes_the_instructions_own_state_into_the_grounded_read(t
     assert encoder.key(text, EncodeOptions("inclet-grounded-task", 3, 16, 0, 0)) != encoder.key(
         text, EncodeOptions("inclet-grounded-norp", 3, 16, 0, 0)
     )
+
+
+def test_the_inner_read_mixes_the_instructions_inner_state_at_unit_length(tiny_lm):
+    encoder = make_encoder(tiny_lm)
+    text = "Can you open the door?"
+    ((norp, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-norp", 3, 16, 0, 0))[0]
+    ((inner, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-inner", 3, 16, 0, 0))[0]
+    spec = METHODS["inclet-grounded-inner"]
+    layer = task_layer_index(spec, tiny_lm.num_layers)
+    assert 1 <= layer < tiny_lm.num_layers and inner.demos == norp.demos
+    extraction = prompts.extraction_text(text, inner.demos)
+    end = next(e for e in tiny_lm.token_ends(extraction.text) if e >= extraction.instruction_end)
+    own = tiny_lm.hidden_states_at(extraction.text, [end], layer)[0]  # the whole prompt: the same state, causally
+    unit = lambda x: x / np.linalg.norm(x)  # noqa: E731
+    np.testing.assert_allclose(inner.vector, unit(norp.vector) + spec.task_weight * unit(own), atol=1e-5)
+    assert not np.allclose(own, tiny_lm.hidden_states_at(extraction.text, [end])[0], atol=1e-3)  # not the final's
 
 
 def test_the_encoder_defines_the_registrys_llm_methods_as_the_registry_says():

@@ -133,7 +133,8 @@ def test_the_main_job_reads_the_chosen_method_as_chosen_and_other_methods_by_def
 
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
     paper = {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
-    assert set(METHODS) == paper | {"inclet-grounded", "inclet-grounded-norp", "inclet-grounded-task", "sentence-rp"}
+    ours = {"inclet-grounded", "inclet-grounded-norp", "inclet-grounded-task", "inclet-grounded-inner", "sentence-rp"}
+    assert set(METHODS) == paper | ours
 
 
 def test_an_experiments_command_is_rebuilt_from_its_grid() -> None:

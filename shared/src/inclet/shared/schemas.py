@@ -43,7 +43,9 @@ class EncodeRequest(BaseModel):
             "projected), `inclet-norp` (mean, unprojected, hidden-size dims), `inclet-grounded` (not the paper's: "
             "demos kept on the instruction's objects, mean over each terminal state's tokens, projected; the "
             "best with small models), `inclet-grounded-norp` (the same, unprojected), `inclet-grounded-task` (not the "
-            "paper's: the same with the instruction's own state mixed in at a quarter weight), `llm` (final-layer "
+            "paper's: the same with the instruction's own state mixed in at a quarter weight), `inclet-grounded-inner` "
+            "(not the paper's: the same with the instruction's state from a third of the model's depth, both parts "
+            "at unit length), `llm` (final-layer "
             "state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding), "
             "`sentence-rp` (not the paper's: `sentence` projected)."
         ),

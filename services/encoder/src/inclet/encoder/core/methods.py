@@ -41,6 +41,12 @@ class MethodSpec:
     # Weight w of the state at the instruction's last token in the task prefix (same pass, same layer), mixed
     # into every demo's read: (read + w * instruction) / (1 + w). 0: the demos alone.
     task_weight: float = 0.0
+    # Which layer the instruction's state comes from, as a share of the model's depth (None: the read's layer), and
+    # how it is mixed: `raw` into every demo's read as above; `unit` into the demos' fused read, both parts at unit
+    # length first, as (fused / |fused| + w * instruction / |instruction|): states of different layers differ in
+    # scale (an inner layer's residual stream is not normalised).
+    task_depth: float | None = None
+    task_mix: Literal["raw", "unit"] = "raw"
     # Whether the fallbacks are read: when fewer than n samples counted within the sample budget, the rest of the
     # n are its samples that did not (off topic, unparsable). False: only the demos that counted are read (in the
     # extraction prompt and the fusion), the fallbacks only when none counted.
@@ -65,6 +71,12 @@ METHODS: dict[str, MethodSpec] = {
     # model's demos rename an object or leave out a relation (`bench/vector_confusion.md`); w chosen on the
     # held-out phrasings of both envs (bench/representation_levers.md).
     "inclet-grounded-task": MethodSpec(GROUNDED, **GROUNDED_READ, projection=None, task_weight=0.25),
+    # Not the paper's: the same with the instruction's state from a third of the way up the model, where a small
+    # model's states still keep an instruction's wording near its surface (on CLEVR-Robot, its colours and
+    # relation); chosen on both envs' held-out phrasings (bench/representation_levers.md).
+    "inclet-grounded-inner": MethodSpec(
+        GROUNDED, **GROUNDED_READ, projection=None, task_weight=0.25, task_depth=1 / 3, task_mix="unit"
+    ),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),
 }
@@ -73,3 +85,9 @@ METHODS: dict[str, MethodSpec] = {
 def layer_index(spec: MethodSpec, num_layers: int) -> int:
     """The layer a spec reads, for a model of `num_layers` blocks (0 the embeddings, num_layers the final)."""
     return max(1, round(spec.depth * num_layers))
+
+
+def task_layer_index(spec: MethodSpec, num_layers: int) -> int:
+    """The layer a spec reads the instruction's own state at (`task_depth`, else the read's layer)."""
+    depth = spec.depth if spec.task_depth is None else spec.task_depth
+    return max(1, round(depth * num_layers))

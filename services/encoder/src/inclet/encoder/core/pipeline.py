@@ -28,7 +28,15 @@ from inclet.encoder.backends.base import (
 )
 from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import cache_key
-from inclet.encoder.core.methods import METHODS, PAPER, SAMPLING_PRESETS, Imagination, MethodSpec, layer_index
+from inclet.encoder.core.methods import (
+    METHODS,
+    PAPER,
+    SAMPLING_PRESETS,
+    Imagination,
+    MethodSpec,
+    layer_index,
+    task_layer_index,
+)
 from inclet.encoder.core.metrics import EncoderMetrics
 from inclet.encoder.core.projection import project
 from inclet.shared.methods import PROJECTED_METHODS, SENTENCE_METHODS
@@ -224,8 +232,9 @@ class EncodingPipeline:
 
     def extract(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
         """The extractor's states of one instruction, one row per demo read (without demos, the instruction's last
-        token: `llm`, `llm-rp`). With a `task_weight` the instruction's state in the task prefix is mixed into
-        every row, so a mean over the rows mixes it into the demos' mean by the same weight."""
+        token: `llm`, `llm-rp`). With a `task_weight` the instruction's state in the task prefix is mixed in: into
+        every row (`raw`, so a mean over the rows mixes it into the demos' mean by the same weight), or into the
+        fused rows, both at unit length (`unit`: one row)."""
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
         if not spec.read_fallbacks:
@@ -239,16 +248,24 @@ class EncodingPipeline:
             spans = [[e for e in ends if start < e <= stop] for start, stop in extraction.terminal_spans]
             spans = [span or [start] for span, (start, _) in zip(spans, extraction.terminal_spans, strict=True)]
         wanted = {e for span in spans for e in span}
+        task_layer = task_layer_index(spec, self.extractor.num_layers)
         if spec.task_weight:
             # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
             task_end = next(e for e in ends if e >= extraction.instruction_end)
-            wanted.add(task_end)
+            if task_layer == layer:
+                wanted.add(task_end)
         positions = sorted(wanted)
         states = dict(zip(positions, self.extractor.hidden_states_at(extraction.text, positions, layer), strict=True))
         per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
         if not spec.task_weight:
             return per_demo
-        return (per_demo + spec.task_weight * states[task_end]) / (1 + spec.task_weight)
+        if task_layer == layer:
+            own = states[task_end]
+        else:  # the task prefix comes before the demos, so a forward over it alone gives its states
+            own = self.extractor.hidden_states_at(extraction.text[:task_end], [task_end], task_layer)[0]
+        if spec.task_mix == "unit":
+            return (_unit(fuse(per_demo, spec)) + spec.task_weight * _unit(own))[None]
+        return (per_demo + spec.task_weight * own) / (1 + spec.task_weight)
 
     def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
         """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,
@@ -339,6 +356,10 @@ class EncodingPipeline:
 
 
 Imagined = tuple[list[prompts.DemoText], tuple[int, int, int]]  # demos, (parsed, resampled, fallback)
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / max(float(np.linalg.norm(x)), 1e-12)
 
 
 def fuse(per_demo: np.ndarray, spec: MethodSpec) -> np.ndarray:
