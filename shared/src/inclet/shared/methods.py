@@ -40,7 +40,7 @@ TRAITS: dict[str, MethodTraits] = {
     # Not the paper's: demos kept on the instruction's objects (`inclet.encoder.core.methods.GROUNDED`).
     "inclet-grounded": MethodTraits("llm", demos=True, projected=True, default_n=GROUNDED_N),
     "inclet-grounded-norp": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
-    # Not the paper's: that, beside the instruction's own state from the same forward pass (twice the hidden size).
+    # Not the paper's: that, with the instruction's own state from the same forward pass mixed in.
     "inclet-grounded-task": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # Not the paper's: the same, the instruction's state from an inner layer (`inclet.encoder.core.methods`).
     "inclet-grounded-inner": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),

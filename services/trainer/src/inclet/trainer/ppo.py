@@ -19,7 +19,7 @@ from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.common.vec_env import VecEnv
 
 from inclet.trainer.config import RunConfig
-from inclet.trainer.env_factory import reserved_cpus
+from inclet.trainer.env_factory import env_threads
 from inclet.trainer.policy import InstructionFeatures
 
 
@@ -34,7 +34,7 @@ def configure_torch() -> None:
 
 def update_threads(config: RunConfig) -> int:
     """Threads of the run's PPO update: two (the policy net's, the value net's) where the run reserved two CPUs."""
-    return min(2, config.env_threads or reserved_cpus())
+    return min(2, env_threads(config))
 
 
 def build_ppo(config: RunConfig, env: VecEnv, state_dim: int, tb_dir: Path) -> PPO:

@@ -84,10 +84,13 @@ METHODS: dict[str, MethodSpec] = {
 
 def layer_index(spec: MethodSpec, num_layers: int) -> int:
     """The layer a spec reads, for a model of `num_layers` blocks (0 the embeddings, num_layers the final)."""
-    return max(1, round(spec.depth * num_layers))
+    return _layer_at(spec.depth, num_layers)
 
 
 def task_layer_index(spec: MethodSpec, num_layers: int) -> int:
     """The layer a spec reads the instruction's own state at (`task_depth`, else the read's layer)."""
-    depth = spec.depth if spec.task_depth is None else spec.task_depth
+    return _layer_at(spec.depth if spec.task_depth is None else spec.task_depth, num_layers)
+
+
+def _layer_at(depth: float, num_layers: int) -> int:
     return max(1, round(depth * num_layers))
