@@ -1,8 +1,10 @@
-"""Which tasks a method's vectors confuse: 1-NN (cosine, train-standardised) of each test instruction among the
-train ones, from an experiment's vector table, as a confusion table by goal.
+"""Which tasks a method's vectors confuse: 1-NN (cosine, train-standardised) of each test (or new-phrasing)
+instruction among the train ones, from an experiment's vector table, as a confusion table by goal, and the
+instructions placed wrong.
 
     .venv/bin/python bench/vector_confusion.py bench/results/clevr_fig3_1m/vectors/inclet-grounded-norp.json
     .venv/bin/python bench/vector_confusion.py ... --components 16   # as a `vector_components=16` policy reads them
+    .venv/bin/python bench/vector_confusion.py ... --split novel     # the new phrasings (`evaluate-vectors` tables)
 
 For CLEVR-Robot each wrong neighbour is also named by what it gets wrong: a colour, or nothing but the order and
 relation of the same two colours. The first line also gives the two train-only scores a configuration is chosen
@@ -41,27 +43,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("table", type=Path, help="A vector table {instruction: vector} (an experiment's vectors/).")
     parser.add_argument("--env", choices=ins.ENVS, help="Default: the env of the experiment the table is in.")
-    parser.add_argument("--components", type=int, help="Score on the train vectors' first k principal axes.")
+    parser.add_argument("--components", type=int, help="Score on the train vectors' first k principal axes (0: none).")
+    parser.add_argument("--split", choices=("test", "novel"), default="test", help="The instructions to place.")
     args = parser.parse_args()
     table = read_json(args.table)
     if table is None:
         raise SystemExit(f"{args.table}: no such vector table")
     env = args.env or table_env(args.table)
-    sets = {split: ins.instructions(env, split) for split in ("train", "test")}
+    placed = ins.instructions(env, "test") if args.split == "test" else list(ins.novel_phrasings(env))
+    sets = {"train": ins.instructions(env, "train"), "test": placed}
     missing = [i.text for split in sets.values() for i in split if i.text not in table]
     if missing:
         raise SystemExit(f"{args.table} has no vector for {len(missing)} {env} instructions "
                          f"(first: {missing[0]!r}); is it another env's table? (--env)")  # fmt: skip
     vectors = {s: np.array([table[i.text] for i in sets[s]], dtype=np.float64) for s in sets}
     labels = {s: np.array([i.task_index for i in sets[s]]) for s in sets}
-    scale = Standardization.fit(vectors["train"], components=args.components)
+    scale = Standardization.fit(vectors["train"], components=args.components or None)
     train = scale(vectors["train"])
     guessed = one_nn_labels(train, labels["train"], scale(vectors["test"]))
     tasks = ins.tasks(env)
-    print(f"{args.table}: test 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions; "
+    print(f"{args.table}: {args.split} 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions; "
           f"train leave-one-out {loo_accuracy(train, labels['train']):.2f}, "
           f"held-out phrasings {held_out_phrasing_accuracy(train, labels['train']):.2f}\n")  # fmt: skip
-    print("| test goal | right | nearest train goals when wrong |")
+    print(f"| {args.split} goal | right | nearest train goals when wrong |")
     print("|---|---|---|")
     kinds: Counter[str] = Counter()
     for task in tasks:
@@ -72,6 +76,9 @@ def main() -> None:
         print(f"| {task.id} | {np.sum(mine == task.index)}/{len(mine)} | "
               + (", ".join(f"{t} x{n}" for t, n in wrong.most_common()) or "-") + " |")  # fmt: skip
     print("\nwrong neighbours by what differs: " + (", ".join(f"{k} {n}" for k, n in kinds.most_common()) or "none"))
+    for instruction, guess in zip(sets["test"], guessed, strict=True):
+        if guess != instruction.task_index:
+            print(f"- {instruction.text!r} ({instruction.task_id}) -> {tasks[guess].id}")
 
 
 if __name__ == "__main__":
