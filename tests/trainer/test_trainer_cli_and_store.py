@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from inclet.trainer.commands.main_references import main_references
-from inclet.trainer.config import RunConfig
+from inclet.trainer.config import CHOSEN_METHOD, RunConfig
 from inclet.trainer.report import Reference, write_report
 from inclet.trainer.runs import RunStore
 from inclet.trainer.scheduler import RayRuns
@@ -43,7 +43,7 @@ def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
 
     ceiling = Reference("oracle (same defaults)", "inclet-trainer experiment ...", "2026-12-13", 2,
                         {1_000: (0.5, 0.25), 300_000: (0.9, 0.95)})  # fmt: skip
-    committed = main_references("inclet-grounded-norp")  # the main job's, from committed results
+    committed = main_references(CHOSEN_METHOD)  # the main job's, from committed results
     assert [r.label.split()[0] for r in committed] == ["oracle", "inclet"]
     assert committed[1].command == (  # rebuilt from the grid its results.json records
         "inclet-trainer experiment --env clevr_robot --methods inclet-grounded-norp,inclet --seeds 0,1 --steps 1000000"

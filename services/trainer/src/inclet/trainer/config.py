@@ -34,9 +34,10 @@ ENV_DESCRIPTION = (
 # here, no encoder) and EMBEDDING_METHODS (read through a linear layer by default); a Literal for validation.
 MethodName = Literal[METHOD_NAMES]  # type: ignore[valid-type]
 METHODS: tuple[str, ...] = METHOD_NAMES
-# The InCLET configuration this project recommends (chosen in bench/representation_levers.md): the main job's
-# method and part of every default grid.
-CHOSEN_METHOD: MethodName = "inclet-grounded-norp"
+# The InCLET configuration this project recommends: the main job's method and part of every default grid. Chosen
+# on the train instructions' held-out phrasings of both envs (bench/representation_levers.md, "The choice");
+# `inclet-grounded-norp` until 2026-12-23.
+CHOSEN_METHOD: MethodName = "inclet-grounded-inner"
 # How the chosen method's policy reads its 576-d vector: standardised, projected on the train instructions' first
 # 16 principal axes, and fed to the nets as 16 numbers (bench/figure3.md, "The read").
 CHOSEN_READ: dict[str, Any] = {"vector_components": 16}

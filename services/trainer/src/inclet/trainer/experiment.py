@@ -37,7 +37,7 @@ from inclet.trainer.runs import RunState, RunStore
 from inclet.trainer.scheduler import FINISHED, RayRuns
 
 # The paper's Figure 3 (the oracle, one-hot, BERT's stand-in, the LLM embedding with and without projection, the
-# paper's InCLET) and this project's grounded InCLET, projected to 16 dims and as it is.
+# paper's InCLET), this project's grounded InCLET through the paper's 16-d projection, and the chosen method.
 DEFAULT_METHODS: list[MethodName] = [
     "oracle",
     "onehot",
