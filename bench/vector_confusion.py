@@ -51,7 +51,7 @@ def main() -> None:
         raise SystemExit(f"{args.table}: no such vector table")
     env = args.env or table_env(args.table)
     placed = ins.instructions(env, "test") if args.split == "test" else list(ins.novel_phrasings(env))
-    sets = {"train": ins.instructions(env, "train"), "test": placed}
+    sets = {"train": ins.instructions(env, "train"), "placed": placed}
     missing = [i.text for split in sets.values() for i in split if i.text not in table]
     if missing:
         raise SystemExit(f"{args.table} has no vector for {len(missing)} {env} instructions "
@@ -60,23 +60,24 @@ def main() -> None:
     labels = {s: np.array([i.task_index for i in sets[s]]) for s in sets}
     scale = Standardization.fit(vectors["train"], components=args.components or None)
     train = scale(vectors["train"])
-    guessed = one_nn_labels(train, labels["train"], scale(vectors["test"]))
+    guessed = one_nn_labels(train, labels["train"], scale(vectors["placed"]))
     tasks = ins.tasks(env)
-    print(f"{args.table}: {args.split} 1-NN {np.mean(guessed == labels['test']):.2f} over {len(guessed)} instructions; "
+    print(f"{args.table}: {args.split} 1-NN {np.mean(guessed == labels['placed']):.2f} "
+          f"over {len(guessed)} instructions; "
           f"train leave-one-out {loo_accuracy(train, labels['train']):.2f}, "
           f"held-out phrasings {held_out_phrasing_accuracy(train, labels['train']):.2f}\n")  # fmt: skip
     print(f"| {args.split} goal | right | nearest train goals when wrong |")
     print("|---|---|---|")
     kinds: Counter[str] = Counter()
     for task in tasks:
-        mine = guessed[labels["test"] == task.index]
+        mine = guessed[labels["placed"] == task.index]
         wrong = Counter(tasks[g].id for g in mine if g != task.index)
         for g in mine[mine != task.index]:
             kinds[clevr_mistake(task, tasks[g]) if env == ins.CLEVR_ROBOT else "other task"] += 1
         print(f"| {task.id} | {np.sum(mine == task.index)}/{len(mine)} | "
               + (", ".join(f"{t} x{n}" for t, n in wrong.most_common()) or "-") + " |")  # fmt: skip
     print("\nwrong neighbours by what differs: " + (", ".join(f"{k} {n}" for k, n in kinds.most_common()) or "none"))
-    for instruction, guess in zip(sets["test"], guessed, strict=True):
+    for instruction, guess in zip(placed, guessed, strict=True):
         if guess != instruction.task_index:
             print(f"- {instruction.text!r} ({instruction.task_id}) -> {tasks[guess].id}")
 
