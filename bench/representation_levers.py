@@ -26,7 +26,7 @@ from inclet.encoder.backends.hf import TransformersLM, _token_ending_at
 from inclet.encoder.backends.registry import load_sentence_embedder
 from inclet.encoder.backends.sources import load_model
 from inclet.encoder.core import prompts
-from inclet.encoder.core.methods import GROUNDED, Imagination
+from inclet.encoder.core.methods import GROUNDED, GROUNDED_COPY, Imagination
 from inclet.encoder.core.pipeline import EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
 from inclet.trainer.vector_quality.scores import scores
@@ -73,6 +73,8 @@ GENERATIONS: dict[str, tuple[str, str, Imagination, GenerationConfig]] = {
         _config(),
     ),
     "example-ontopic-T0.3": ("smollm2", "bfloat16", Imagination("a3-example", on_topic=True), _config(temperature=0.3)),
+    # The copy bias (+2 on the logits of the instruction's own words' first tokens): `inclet-grounded-copy`'s demos.
+    "grounded-copy2": ("smollm2", "bfloat16", GROUNDED_COPY, _config()),
     "gemma-grounded": ("gemma3-270m", "bfloat16", GROUNDED, _config()),
     "grounded-fp32": ("smollm2", "float32", GROUNDED, _config()),
     "grounded-min-p": ("smollm2", "bfloat16", GROUNDED, _config(temperature=1.0, top_p=1.0, min_p=0.1)),
@@ -129,8 +131,8 @@ def imagine(models: Models, env: str, generation: str, seed: int, n: int = N) ->
 
 
 def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], layers: list[int], wording: str):
-    """Per layer: arrow states (n, d), mean states over each terminal state's tokens (n, d), and the state at the
-    instruction's last token in the task prefix (d,)."""
+    """Per layer: arrow states (n, d), mean states over each terminal state's tokens (n, d), the state at the
+    instruction's last token in the task prefix (d,), and the mean state over the instruction's tokens (d,)."""
     extraction = prompts.extraction_text(text, demos)
     body = extraction.text
     if wording == "four":  # the paper's own wording, with the last demo as an `init->` query
@@ -145,7 +147,9 @@ def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], la
     spans = [[e for s, e in offsets if e > s and s >= a and e <= end] for a, end in zip(arrows, line_ends, strict=True)]
     # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
     task_end = next(e for s, e in offsets if e > s and e >= extraction.instruction_end)
-    ends = sorted({*arrows, *(e for span in spans for e in span), task_end})
+    task_start = prompts.EXTRACTION_PREFIX.index("{instruction}")
+    task_span = [e for s, e in offsets if e > s and e > task_start and e <= task_end]
+    ends = sorted({*arrows, *(e for span in spans for e in span), *task_span})
     out = {}
     per_layer = all_layer_states(lm, body, ends, layers)
     for layer in layers:
@@ -153,7 +157,7 @@ def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], la
         arrow = np.stack([states[a] for a in arrows])
         terminal = np.stack([np.mean([states[e] for e in span], axis=0) if span else states[a]
                              for a, span in zip(arrows, spans, strict=True)])  # fmt: skip
-        out[layer] = (arrow, terminal, states[task_end])
+        out[layer] = (arrow, terminal, states[task_end], np.mean([states[e] for e in task_span], axis=0))
     return out
 
 
@@ -253,6 +257,15 @@ def run_generation(
             task_reads[f"terminal L{final} + task L{layer} unit mix w={weight}, counted demos only"] = (
                 lambda s, layer=layer, w=weight: _unit_mix(
                     [x[1] for x in counted[s]], [x[layer][2] for x in states[s]], w
+                )
+            )
+    # The same with the mean over the instruction's tokens, where a word the demos lose (a rare colour) keeps its
+    # own token's state rather than what the last token remembers of it.
+    for layer in layers:
+        for weight in UNIT_MIX_WEIGHTS:
+            task_reads[f"terminal L{final} + task-tokens L{layer} unit mix w={weight}, counted demos only"] = (
+                lambda s, layer=layer, w=weight: _unit_mix(
+                    [x[1] for x in counted[s]], [x[layer][3] for x in states[s]], w
                 )
             )
     for fusion in DEMO_FUSIONS:

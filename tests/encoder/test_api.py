@@ -29,6 +29,7 @@ def test_health_ready_info(tiny_encoder_url):
         "inclet-grounded-norp": 10,
         "inclet-grounded-task": 10,
         "inclet-grounded-inner": 10,
+        "inclet-grounded-copy": 10,
     }
 
 
@@ -39,6 +40,7 @@ def test_health_ready_info(tiny_encoder_url):
         ("inclet-grounded-norp", 64),
         ("inclet-grounded-task", 64),
         ("inclet-grounded-inner", 64),
+        ("inclet-grounded-copy", 64),
     ],
 )
 def test_grounded_methods_over_http(tiny_encoder_url, method, dim):

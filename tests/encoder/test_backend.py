@@ -176,6 +176,28 @@ def test_sampling_cuts_follow_their_definitions():
     assert penalised[0, 0] < 0.5 and penalised[1, 0] == pytest.approx(0.5, abs=1e-6)
 
 
+def test_the_copy_bias_raises_a_rows_own_words_only(tiny_lm):
+    import torch
+
+    from inclet.encoder.backends.hf import next_token_probs
+
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.15, 0.05]] * 2))
+    biased = next_token_probs(logits, [[], []], Sampling(copy_bias=1.0), [[3], []])
+    assert biased[0, 3] / biased[0, 0] == pytest.approx(0.1 * np.e, rel=1e-5)  # e^1 times likelier than before
+    np.testing.assert_allclose(biased[1], [0.5, 0.3, 0.15, 0.05], atol=1e-6)
+    assert Sampling().id == "T1-k0-p1-m0-r1" and Sampling(copy_bias=2.0).id == "T1-k0-p1-m0-r1-c2"
+
+    # Through generation: with a bias no other token can match, every sampled token starts one of the row's words.
+    words = ["sliding", "cabinet"]
+    allowed = set(tiny_lm._word_start_ids(words))
+    assert len(allowed) >= 2
+    rows = _generate(tiny_lm, PROMPTS[2:] * 2, [1, 2], sampling=Sampling(copy_bias=1e4), copy_words=[words, []])
+    sampled = tiny_lm.tokenizer(rows[0].text, add_special_tokens=False).input_ids
+    assert sampled and set(sampled) <= allowed
+    plain = _generate(tiny_lm, PROMPTS[2:], [2])[0]
+    assert rows[1].text == plain.text  # a row without words samples as with no bias
+
+
 def test_a_cold_sampler_draws_from_the_head(tiny_lm):
     hot = {g.text for g in _generate(tiny_lm, [PROMPTS[0]] * 6, list(range(6)))}
     cold = {g.text for g in _generate(tiny_lm, [PROMPTS[0]] * 6, list(range(6)), sampling=Sampling(top_k=1))}

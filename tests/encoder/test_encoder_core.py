@@ -336,6 +336,28 @@ def test_the_inner_read_mixes_the_instructions_inner_state_at_unit_length(tiny_l
     assert not np.allclose(own, tiny_lm.hidden_states_at(extraction.text, [end])[0], atol=1e-3)  # not the final's
 
 
+def test_the_copy_method_samples_with_the_instructions_own_words_made_likelier(tiny_lm):
+    seen = []
+
+    class Recording(CountingLM):
+        def generate(self, prompts, seeds, **kwargs):
+            seen.append((kwargs["sampling"], kwargs.get("copy_words")))
+            return super().generate(prompts, seeds, **kwargs)
+
+    encoder = make_encoder(Recording(tiny_lm))
+    text = "Can you open the sliding door?"
+    ((inner, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-inner", 3, 16, 0, 0))[0]
+    assert all(not sampling.copy_bias and not words for sampling, words in seen)
+    seen.clear()
+    ((copied, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-copy", 3, 16, 0, 0))[0]
+    assert seen and all(sampling.copy_bias == 2.0 for sampling, _ in seen)
+    assert all(list(words) == [["open", "sliding", "door"]] * len(words) for _, words in seen)
+    assert copied.demos != inner.demos  # other demos (their own cache key), the same read
+    assert encoder.pipeline.demos_key(text, 3, 0, METHODS["inclet-grounded-copy"].imagination) != (
+        encoder.pipeline.demos_key(text, 3, 0, METHODS["inclet-grounded-inner"].imagination)
+    )
+
+
 def test_the_encoder_defines_the_registrys_llm_methods_as_the_registry_says():
     assert set(METHODS) == LLM_METHODS and LLM_METHODS | {"sentence", "sentence-rp"} == set(ENCODER_METHODS)
     assert {m for m, s in METHODS.items() if s.imagination} == DEMO_METHODS

@@ -141,6 +141,12 @@ def test_transient_errors_are_retried_and_refusals_are_reported():
     )
     with pytest.raises(GeneratorUnavailable, match="answered 404"):
         refusing.generate(["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd())
+    # A logit bias names token ids, which a server's vocabulary may give other meanings: refused before any request.
+    with pytest.raises(GeneratorUnavailable, match="copy bias"):
+        generator.generate(
+            ["p"], [7], max_new_tokens=8, sampling=Sampling(copy_bias=2.0), guide=_StopAtLineEnd(), copy_words=[["p"]]
+        )
+    assert len(calls) == 2
 
 
 def test_openai_settings_need_a_url_and_a_model():

@@ -9,20 +9,25 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Sampling:
-    """How the next token is drawn from the logits, applied in this order (as transformers does): repetition
-    penalty on the row's own generated tokens, temperature, then the top-k, top-p (nucleus) and min-p cuts.
-    The defaults are plain sampling over the full vocabulary at T=1 (the paper's setting)."""
+    """How the next token is drawn from the logits, applied in this order (as transformers does, the copy bias
+    first, as a logit bias): copy bias on the row's copy words, repetition penalty on the row's own generated
+    tokens, temperature, then the top-k, top-p (nucleus) and min-p cuts. The defaults are plain sampling over the
+    full vocabulary at T=1 (the paper's setting)."""
 
     temperature: float = 1.0
     top_k: int = 0  # 0: no cut
     top_p: float = 1.0
     min_p: float = 0.0
     repetition_penalty: float = 1.0
+    # Added to the logits of the tokens that start each of the row's copy words (`Generator.generate`), so that
+    # a small model keeps a word of its prompt it would otherwise rename. 0: none.
+    copy_bias: float = 0.0
 
     @property
     def id(self) -> str:
         """A short stable name of these settings, for cache keys."""
-        return f"T{self.temperature:g}-k{self.top_k}-p{self.top_p:g}-m{self.min_p:g}-r{self.repetition_penalty:g}"
+        plain = f"T{self.temperature:g}-k{self.top_k}-p{self.top_p:g}-m{self.min_p:g}-r{self.repetition_penalty:g}"
+        return plain + (f"-c{self.copy_bias:g}" if self.copy_bias else "")  # unbiased keys as before the field
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,7 @@ class Generator(Protocol):
         response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
+        copy_words: Sequence[Sequence[str]] = (),
     ) -> list[Generation]:
         """Sample one completion per prompt (a user message; the backend applies any chat template).
 
@@ -79,6 +85,9 @@ class Generator(Protocol):
 
         Whenever rows finish, `abandon(finished)` (finished[i]: row i's text, or None while it runs) may name
         running rows whose result is no longer needed: they stop at once and come back with `complete=False`.
+
+        `copy_words` (one list per row, or none) are the words whose first tokens `sampling.copy_bias` raises in
+        that row; a backend that cannot bias its logits raises `GeneratorUnavailable` for a copy bias.
 
         Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the
         batch's shape, so callers that need exact reproducibility keep batch shapes fixed.)

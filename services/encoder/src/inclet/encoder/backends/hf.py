@@ -126,8 +126,11 @@ class TransformersLM:
         response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
+        copy_words: Sequence[Sequence[str]] = (),
     ) -> list[Generation]:
         prefixes = [response_prefix] * len(prompts) if isinstance(response_prefix, str) else list(response_prefix)
+        biased = [self._word_start_ids(words) for words in copy_words] if sampling.copy_bias else []
+        biased += [[]] * (len(prompts) - len(biased))
         prompt_ids = [self._prompt_ids(p, prefix) for p, prefix in zip(prompts, prefixes, strict=True)]
         head_ids = self._head_ids(prompt_head)
         finished: list[str | None] = [None] * len(prompts)
@@ -146,7 +149,14 @@ class TransformersLM:
             group_seeds = [seeds[r] for r in rows]
             jobs.append(
                 self._generate_rows(
-                    [prompt_ids[r] for r in rows], head_ids, group_seeds, max_new_tokens, sampling, guide_row, on_finish
+                    [prompt_ids[r] for r in rows],
+                    head_ids,
+                    group_seeds,
+                    max_new_tokens,
+                    sampling,
+                    guide_row,
+                    on_finish,
+                    [biased[r] for r in rows],
                 )
             )
         results: list[Generation] = [Generation("", 0, False)] * len(prompts)
@@ -154,6 +164,12 @@ class TransformersLM:
             for r, g in zip(rows, generations, strict=True):
                 results[r] = Generation(prefixes[r] + g.text, g.n_tokens, g.complete)
         return results
+
+    def _word_start_ids(self, words: Sequence[str]) -> list[int]:
+        """The tokens that start `words` as the model may write them: as given and in lower case, after a space
+        or not."""
+        forms = {form for w in words for form in (w, " " + w, w.lower(), " " + w.lower()) if w}
+        return sorted({self.tokenizer(form, add_special_tokens=False).input_ids[0] for form in forms})
 
     def _groups(self, prompt_ids: list[list[int]]) -> list[list[int]]:
         """Rows decoded as one batch, at most `max_batch_rows` each: one prompt's rows (an instruction's samples),
@@ -212,10 +228,11 @@ class TransformersLM:
         sampling: Sampling,
         guide: Callable[[int, str, int], bool | str],
         on_finish: Callable[[int, str], set[int]],
+        biased: list[list[int]],
     ) -> Decoding:
         """One batch's decoding loop: it yields each forward it needs (the arguments) and is sent the output."""
         batch = yield from self._prefill(prompt_ids, head_ids)
-        rows = _Rows(self.tokenizer, self._eos_ids, seeds, max_new_tokens, guide, on_finish)
+        rows = _Rows(self.tokenizer, self._eos_ids, seeds, max_new_tokens, guide, on_finish, biased)
         while rows.active:
             feed, keep = rows.step(batch.logits, sampling)
             if not keep:
@@ -308,7 +325,8 @@ class _Batch:
 
 class _Rows:
     """One batch's rows as they decode, each by its row id in the batch: its tokens and text, its own seeded random
-    stream, the text the guide wrote that is still to feed, and whether it ended or was abandoned."""
+    stream, the text the guide wrote that is still to feed, the tokens its copy bias raises, and whether it ended or
+    was abandoned."""
 
     def __init__(
         self,
@@ -318,8 +336,10 @@ class _Rows:
         max_new_tokens: int,
         guide: Callable[[int, str, int], bool | str],
         on_finish: Callable[[int, str], set[int]],
+        biased: list[list[int]],
     ) -> None:
         self._tokenizer, self._eos_ids, self._max_new_tokens = tokenizer, eos_ids, max_new_tokens
+        self._biased = biased
         self._guide, self._on_finish = guide, on_finish
         rows = len(seeds)
         self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
@@ -340,7 +360,8 @@ class _Rows:
         write_at_once = len(self.active) <= WIDE_WRITE_ROWS
         feed: dict[int, list[int]] = {}
         # Sampled on the CPU, where the per-row generators live, whatever device runs the model.
-        probs = next_token_probs(logits.float().cpu(), [self.tokens[r] for r in self.active], sampling)
+        generated, biased = [self.tokens[r] for r in self.active], [self._biased[r] for r in self.active]
+        probs = next_token_probs(logits.float().cpu(), generated, sampling, biased)
         drawn = draw_tokens(probs, [None if self.forced[r] else self.generators[r] for r in self.active])
         keep = []
         for i, r in enumerate(self.active):
@@ -390,10 +411,16 @@ class _Rows:
         ]
 
 
-def next_token_probs(logits: torch.Tensor, generated: Sequence[list[int]], sampling: Sampling) -> torch.Tensor:
+def next_token_probs(
+    logits: torch.Tensor, generated: Sequence[list[int]], sampling: Sampling, biased: Sequence[list[int]] = ()
+) -> torch.Tensor:
     """Rows of `logits` (float32) turned into the distributions to sample from; row i has generated
-    `generated[i]` so far (for the repetition penalty)."""
+    `generated[i]` so far (for the repetition penalty), and its copy bias raises `biased[i]` (none past its end)."""
     logits = logits.clone()
+    if sampling.copy_bias:
+        for row, ids in enumerate(biased):
+            if ids:
+                logits[row, ids] += sampling.copy_bias
     if sampling.repetition_penalty != 1.0:
         for row, seen in enumerate(generated):
             if seen:

@@ -76,7 +76,14 @@ class OpenAIGenerator:
         response_prefix: str | Sequence[str] = "",
         prompt_head: str = "",
         abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
+        copy_words: Sequence[Sequence[str]] = (),
     ) -> list[Generation]:
+        if sampling.copy_bias and copy_words:
+            # A logit bias names token ids, and the server's vocabulary is not known here.
+            raise GeneratorUnavailable(
+                f"the generator server {self.url} cannot apply a copy bias ({sampling.id}): "
+                "methods that sample with one need an in-process generator"
+            )
         # Every row runs to its end: rows finish on the server in an order that depends on its load, so stopping
         # some early would make the chosen demos depend on timing (the caller orders them by tokens instead).
         prefixes = [response_prefix] * len(prompts) if isinstance(response_prefix, str) else list(response_prefix)

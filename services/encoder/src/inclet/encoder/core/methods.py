@@ -17,6 +17,9 @@ SAMPLING_PRESETS: dict[str, Sampling] = {
     "paper": Sampling(),
     # A 135M model at T=1 reaches deep into the tail and its states turn to noise; this keeps to its head.
     "focused": Sampling(temperature=0.7, top_p=0.9),
+    # That, with the instruction's own words made likelier (+2 on their first tokens' logits): a small model keeps
+    # a word it would otherwise rename (CLEVR-Robot's "cyan" in 5% of its demos without, 38% with).
+    "focused-copy": Sampling(temperature=0.7, top_p=0.9, copy_bias=2.0),
 }
 
 
@@ -58,6 +61,8 @@ PAPER = Imagination()
 # instruction's objects (a worked example, the instruction restated in the answer, focused sampling, off-topic
 # samples drawn again), read as the mean state over each terminal state's tokens rather than at the arrow.
 GROUNDED = Imagination(prompt="a3-example-restate", sampling="focused", on_topic=True)
+# Not the paper's: the same, sampled with the copy bias (bench/representation_levers.md, "A copy bias").
+GROUNDED_COPY = Imagination(prompt="a3-example-restate", sampling="focused-copy", on_topic=True)
 # Their fallbacks are left out of the read: most copy the worked example, the same two states for every
 # instruction the model finds hard, which pulls those vectors together (bench/representation_levers.md).
 GROUNDED_READ = {"read": "terminal", "read_fallbacks": False}
@@ -76,6 +81,10 @@ METHODS: dict[str, MethodSpec] = {
     # relation); chosen on both envs' held-out phrasings (bench/representation_levers.md).
     "inclet-grounded-inner": MethodSpec(
         GROUNDED, **GROUNDED_READ, projection=None, task_weight=0.25, task_depth=1 / 3, task_mix="unit"
+    ),
+    # Not the paper's: that read of demos sampled with the copy bias.
+    "inclet-grounded-copy": MethodSpec(
+        GROUNDED_COPY, **GROUNDED_READ, projection=None, task_weight=0.25, task_depth=1 / 3, task_mix="unit"
     ),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),

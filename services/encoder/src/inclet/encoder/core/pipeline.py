@@ -338,15 +338,17 @@ class EncodingPipeline:
     ) -> list[Generation]:
         """One demonstration sample per (instruction, seed), kept to the format by the guide."""
         style = imagination.prompt
+        sampling = self.sampling(imagination)
         return self.generator.generate(
             [prompts.generation_prompt(t, style) for t in texts],
             seeds,
             max_new_tokens=max_new_tokens,
-            sampling=self.sampling(imagination),
+            sampling=sampling,
             guide=prompts.DemoGuide(self.generation.max_state_tokens),
             response_prefix=[prompts.response_prefix(t, style) for t in texts],
             prompt_head=prompts.generation_head(style),
             abandon=abandon,
+            copy_words=[prompts.content_words(t) for t in texts] if sampling.copy_bias else (),
         )
 
     def _sentence_embedder(self) -> TextEmbedder:

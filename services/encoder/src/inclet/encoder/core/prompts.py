@@ -134,9 +134,14 @@ _FILLER = frozenset(
 )
 
 
+def content_words(instruction: str) -> list[str]:
+    """The instruction's words that say which task is meant, as written."""
+    return [w for w in re.findall(r"[A-Za-z]+", instruction) if w.lower() not in _FILLER and len(w) > 2]
+
+
 def task_words(instruction: str) -> frozenset[str]:
     """The instruction's content words, cut to a 4-letter stem so that 'turning' meets 'turned'."""
-    return frozenset(w[:4] for w in re.findall(r"[a-z]+", instruction.lower()) if w not in _FILLER and len(w) > 2)
+    return frozenset(w.lower()[:4] for w in content_words(instruction))
 
 
 # Words of the worked example: a demo that only shares these with the instruction copied the example.
