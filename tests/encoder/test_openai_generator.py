@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from inclet.encoder.backends.base import GeneratorUnavailable, Sampling
+from inclet.encoder.backends.base import GeneratorUnavailable, Sampling, SamplingUnsupported
 from inclet.encoder.backends.openai_api import OpenAIGenerator
 from inclet.encoder.backends.sources import SMOLLM2_FILE
 from inclet.encoder.core import prompts
@@ -111,6 +111,10 @@ def test_a_generator_that_is_down_gives_503_with_the_reason_and_hits_still_answe
         assert f"generator server http://127.0.0.1:{port}/v1 unreachable" in ready["detail"]
         # What needs no generator still works.
         assert httpx.post(encoder + "/encode", json={"instruction": INSTRUCTION, "method": "llm"}).status_code == 200
+        # A method this generator cannot sample is the request's error, with the reason, and not to retry.
+        copy = httpx.post(encoder + "/encode", json={"instruction": INSTRUCTION, "method": "inclet-grounded-copy"})
+        assert copy.status_code == 422 and "cannot apply a copy bias" in copy.json()["detail"]
+        assert "Retry-After" not in copy.headers
 
 
 class _StopAtLineEnd:
@@ -142,7 +146,7 @@ def test_transient_errors_are_retried_and_refusals_are_reported():
     with pytest.raises(GeneratorUnavailable, match="answered 404"):
         refusing.generate(["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd())
     # A logit bias names token ids, which a server's vocabulary may give other meanings: refused before any request.
-    with pytest.raises(GeneratorUnavailable, match="copy bias"):
+    with pytest.raises(SamplingUnsupported, match="copy bias"):
         generator.generate(
             ["p"], [7], max_new_tokens=8, sampling=Sampling(copy_bias=2.0), guide=_StopAtLineEnd(), copy_words=[["p"]]
         )

@@ -98,7 +98,8 @@ def test_service_sigkilled_mid_run_then_restarted_resumes_without_lost_or_duplic
 ) -> None:
     """The local Ray shares the service's fate: SIGKILLed, its runs die with it, mid-update. The restarted service
     marks the run interrupted and resumes it from its last checkpoint, each evaluation step exactly once."""
-    total = 4096
+    # Long enough that the run cannot end in the seconds its worker outlives the service, on a fast host too.
+    total = 16384
     with trainer_on(tmp_path) as client:
         # Forked env processes (the `subproc` option), so the kill must take them down too.
         run = submit(client, total, method="oracle", vec_env="subproc", **DENSE)

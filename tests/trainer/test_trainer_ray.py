@@ -95,7 +95,7 @@ def test_stop_checkpoints_and_frees_the_cpus(runs_dir: Path, ray_cluster: str) -
 
 
 def test_a_restarted_trainer_finds_the_run_still_training_on_the_cluster(runs_dir: Path, ray_cluster: str) -> None:
-    total = 6144
+    total = 16384  # long enough to go on through the trainer's shutdown and the 3 s below, on a fast host too
     with trainer_on(runs_dir, ray_cluster) as client:
         run = submit(client, total, method="oracle", **DENSE)
         state, _ = wait_for(client, run["id"], lambda s: s["steps"] >= 1024 or finished(s))

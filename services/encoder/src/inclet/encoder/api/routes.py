@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from inclet.encoder.api.deps import EncoderDep, SettingsDep
-from inclet.encoder.backends.base import GeneratorUnavailable
+from inclet.encoder.backends.base import GeneratorUnavailable, SamplingUnsupported
 from inclet.encoder.core.admission import DeadlineExceeded, Overloaded
 from inclet.encoder.core.encoder import ClientGone, InstructionEncoder, UnparsableDemos
 from inclet.encoder.core.metrics import EncoderMetrics
@@ -77,7 +77,7 @@ async def _encoded_or_refusal(
             deadline_s=settings.request_deadline_s,
             disconnected=http.is_disconnected,
         )
-    except UnparsableDemos as exc:
+    except (UnparsableDemos, SamplingUnsupported) as exc:
         metrics.requests.labels(request.method, "422").inc()
         raise HTTPException(422, str(exc)) from None
     except Overloaded as exc:

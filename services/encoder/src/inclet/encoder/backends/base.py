@@ -87,7 +87,7 @@ class Generator(Protocol):
         running rows whose result is no longer needed: they stop at once and come back with `complete=False`.
 
         `copy_words` (one list per row, or none) are the words whose first tokens `sampling.copy_bias` raises in
-        that row; a backend that cannot bias its logits raises `GeneratorUnavailable` for a copy bias.
+        that row; a backend that cannot bias its logits raises `SamplingUnsupported` for a copy bias.
 
         Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the
         batch's shape, so callers that need exact reproducibility keep batch shapes fixed.)
@@ -138,6 +138,10 @@ class TextEmbedder(Protocol):
 
 class GeneratorUnavailable(RuntimeError):
     """The generator (a server) cannot be reached or refused the work; the message says why."""
+
+
+class SamplingUnsupported(ValueError):
+    """The generator has no way to apply a sampling setting a method asks for; the message says which."""
 
 
 class TokenBoundaryError(ValueError):

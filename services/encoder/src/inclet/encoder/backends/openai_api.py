@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable, Sequence
 
 import httpx
 
-from inclet.encoder.backends.base import Generation, GeneratorUnavailable, Guide, Sampling
+from inclet.encoder.backends.base import Generation, GeneratorUnavailable, Guide, Sampling, SamplingUnsupported
 
 # Status codes worth another try: the server is busy or restarting.
 _TRANSIENT = {408, 425, 429, 500, 502, 503, 504}
@@ -80,7 +80,7 @@ class OpenAIGenerator:
     ) -> list[Generation]:
         if sampling.copy_bias and copy_words:
             # A logit bias names token ids, and the server's vocabulary is not known here.
-            raise GeneratorUnavailable(
+            raise SamplingUnsupported(
                 f"the generator server {self.url} cannot apply a copy bias ({sampling.id}): "
                 "methods that sample with one need an in-process generator"
             )

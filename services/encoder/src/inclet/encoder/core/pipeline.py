@@ -24,6 +24,7 @@ from inclet.encoder.backends.base import (
     GeneratorUnavailable,
     LanguageModel,
     Sampling,
+    SamplingUnsupported,
     TextEmbedder,
 )
 from inclet.encoder.core import prompts
@@ -145,11 +146,15 @@ class EncodingPipeline:
     def warm_up(self) -> None:
         """Run both stages once (nothing cached): each method's prompt head KV cache and the kernels' first-call
         set-up are then paid at start-up rather than by the first request. A generator server that does not
-        answer yet is logged, not fatal: requests that need it get 503 until it does."""
+        answer yet is logged, not fatal: requests that need it get 503 until it does. A method whose sampling the
+        generator cannot apply is skipped: its requests get 422."""
         text = "Turn on the lights"
         try:
             for imagination in dict.fromkeys(spec.imagination for spec in METHODS.values() if spec.imagination):
-                self._sample([text], [0], imagination, max_new_tokens=2)
+                try:
+                    self._sample([text], [0], imagination, max_new_tokens=2)
+                except SamplingUnsupported as exc:
+                    log.info("warm-up skips the %s sampling: %s", imagination.sampling, exc)
         except GeneratorUnavailable as exc:
             log.warning("warm-up without the generator: %s", exc)
         extraction = prompts.extraction_text(text, [prompts.DemoText("dark", "bright", True)])
