@@ -61,7 +61,8 @@ PAPER = Imagination()
 # instruction's objects (a worked example, the instruction restated in the answer, focused sampling, off-topic
 # samples drawn again), read as the mean state over each terminal state's tokens rather than at the arrow.
 GROUNDED = Imagination(prompt="a3-example-restate", sampling="focused", on_topic=True)
-# Not the paper's: the same, sampled with the copy bias (bench/representation_levers.md, "A copy bias").
+# Not the paper's: the same, sampled with the copy bias (bench/representation_levers.md, "Keeping the
+# instruction's words in the demos").
 GROUNDED_COPY = Imagination(prompt="a3-example-restate", sampling="focused-copy", on_topic=True)
 # Their fallbacks are left out of the read: most copy the worked example, the same two states for every
 # instruction the model finds hard, which pulls those vectors together (bench/representation_levers.md).
