@@ -147,7 +147,7 @@ def demo_states(lm: TransformersLM, text: str, demos: list[prompts.DemoText], la
     spans = [[e for s, e in offsets if e > s and s >= a and e <= end] for a, end in zip(arrows, line_ends, strict=True)]
     # The token holding the instruction's last character (with "?" it may merge with the prefix's ".").
     task_end = next(e for s, e in offsets if e > s and e >= extraction.instruction_end)
-    task_start = prompts.EXTRACTION_PREFIX.index("{instruction}")
+    task_start = extraction.instruction_end - len(text)
     task_span = [e for s, e in offsets if e > s and e > task_start and e <= task_end]
     ends = sorted({*arrows, *(e for span in spans for e in span), *task_span})
     out = {}

@@ -129,7 +129,9 @@ class TransformersLM:
         copy_words: Sequence[Sequence[str]] = (),
     ) -> list[Generation]:
         prefixes = [response_prefix] * len(prompts) if isinstance(response_prefix, str) else list(response_prefix)
-        biased = [self._word_start_ids(words) for words in copy_words] if sampling.copy_bias else []
+        # An instruction's n samples share its words: each distinct list is tokenised once.
+        ids_of = {tuple(words): self._word_start_ids(words) for words in copy_words} if sampling.copy_bias else {}
+        biased = [ids_of[tuple(words)] for words in copy_words] if ids_of else []
         biased += [[]] * (len(prompts) - len(biased))
         prompt_ids = [self._prompt_ids(p, prefix) for p, prefix in zip(prompts, prefixes, strict=True)]
         head_ids = self._head_ids(prompt_head)

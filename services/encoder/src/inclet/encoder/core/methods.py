@@ -18,7 +18,7 @@ SAMPLING_PRESETS: dict[str, Sampling] = {
     # A 135M model at T=1 reaches deep into the tail and its states turn to noise; this keeps to its head.
     "focused": Sampling(temperature=0.7, top_p=0.9),
     # That, with the instruction's own words made likelier (+2 on their first tokens' logits): a small model keeps
-    # a word it would otherwise rename (CLEVR-Robot's "cyan" in 5% of its demos without, 38% with).
+    # a word it would otherwise rename (CLEVR-Robot's "cyan", measured in bench/representation_levers.md).
     "focused-copy": Sampling(temperature=0.7, top_p=0.9, copy_bias=2.0),
 }
 
