@@ -45,10 +45,10 @@ class EncodeRequest(BaseModel):
             "best with small models), `inclet-grounded-norp` (the same, unprojected), `inclet-grounded-task` (not the "
             "paper's: the same with the instruction's own state mixed in at a quarter weight), `inclet-grounded-inner` "
             "(not the paper's: the same with the instruction's state from a third of the model's depth, both parts "
-            "at unit length; the recommended one), `inclet-grounded-copy` (not the paper's: that read over demos "
-            "sampled with the instruction's own words made likelier; in-process generators only), `llm` (final-layer "
-            "state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence embedding), "
-            "`sentence-rp` (not the paper's: `sentence` projected)."
+            "at unit length), `inclet-grounded-copy` (not the paper's: that read over demos sampled with the "
+            "instruction's own words made likelier; in-process generators only; the recommended one), `llm` "
+            "(final-layer state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence "
+            "embedding), `sentence-rp` (not the paper's: `sentence` projected)."
         ),
     )
     n: Annotated[int, Field(ge=1, le=MAX_DEMOS)] | SkipJsonSchema[None] = Field(

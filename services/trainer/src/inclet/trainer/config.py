@@ -35,9 +35,10 @@ ENV_DESCRIPTION = (
 MethodName = Literal[METHOD_NAMES]  # type: ignore[valid-type]
 METHODS: tuple[str, ...] = METHOD_NAMES
 # The InCLET configuration this project recommends: the main job's method and part of every default grid. Chosen
-# on the train instructions' held-out phrasings of both envs (bench/representation_levers.md, "The choice");
-# `inclet-grounded-norp` until 2026-12-23.
-CHOSEN_METHOD: MethodName = "inclet-grounded-inner"
+# on the train instructions' held-out phrasings of both envs and four generation seeds
+# (bench/representation_levers.md, "Keeping the instruction's words in the demos"); `inclet-grounded-inner` on
+# 2026-12-23, `inclet-grounded-norp` before.
+CHOSEN_METHOD: MethodName = "inclet-grounded-copy"
 # How the chosen method's policy reads its 576-d vector: standardised, projected on the train instructions' first
 # 16 principal axes, and fed to the nets as 16 numbers (bench/figure3.md, "The read").
 CHOSEN_READ: dict[str, Any] = {"vector_components": 16}
