@@ -133,8 +133,14 @@ def test_the_main_job_reads_the_chosen_method_as_chosen_and_other_methods_by_def
 
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
     paper = {"inclet", "inclet-last", "inclet-norp", "llm", "llm-rp", "sentence", "onehot", "oracle"}
-    ours = {"inclet-grounded", "inclet-grounded-norp", "inclet-grounded-task", "inclet-grounded-inner", "sentence-rp"}
-    ours |= {"inclet-grounded-copy"}
+    ours = {
+        "inclet-grounded",
+        "inclet-grounded-norp",
+        "inclet-grounded-task",
+        "inclet-grounded-inner",
+        "inclet-grounded-copy",
+        "sentence-rp",
+    }
     assert set(METHODS) == paper | ours
 
 
