@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 PROJECTS := shared/pyproject.toml services/encoder/pyproject.toml services/envs/pyproject.toml \
             services/trainer/pyproject.toml requirements-dev.txt
 
-.PHONY: install run test lint bench
+.PHONY: install run test lint audit bench
 
 # llama-cpp-python compiles llama.cpp at install (~3 min on 2 cores): the library alone, portable x86-64 kernels
 # (AVX2) rather than -march=native, whose AMX path crashed on a host that has AMX.
@@ -41,7 +41,7 @@ $(STAMP): $(PROJECTS)
 	touch $(STAMP)
 
 run: install
-	$(VENV)/bin/inclet-trainer main
+	$(VENV)/bin/inclet-trainer main --references bench/results/main_job/references.json
 
 # Redis, Docker's engine and debootstrap come up (installed from Debian's packages where missing) for the
 # tests and go down after them.
@@ -51,6 +51,11 @@ test: install
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+
+# Known vulnerabilities of the installed packages (pip-audit asks PyPI's vulnerability data for each release);
+# the findings and why any does not apply: docs/security.md, "Dependency audit".
+audit: $(STAMP)
+	$(VENV)/bin/pip-audit --skip-editable --progress-spinner off --strict
 
 bench: $(STAMP)
 	$(PY) bench/encoder_latency.py

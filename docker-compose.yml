@@ -88,6 +88,7 @@ services:
       INCLET_ENCODER_MAX_BODY_BYTES:
       INCLET_ENCODER_CORS_ORIGINS:
       INCLET_ENCODER_LOG_LEVEL:
+      INCLET_ENCODER_PUBLIC_DOCS:
       # Hugging Face ids: set HF_TOKEN for gated models (e.g. Llama-3.1-8B-Instruct); HF_HUB_OFFLINE=1 to forbid downloads.
       HF_TOKEN:
       HF_HUB_OFFLINE:
@@ -136,6 +137,7 @@ services:
       INCLET_TRAINER_MAX_BODY_BYTES:
       INCLET_TRAINER_CORS_ORIGINS:
       INCLET_TRAINER_LOG_LEVEL:
+      INCLET_TRAINER_PUBLIC_DOCS:
     volumes:
       - runs:/data/runs
     ports:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from inclet.shared.client import EncoderClient, EncoderRequestError
+from inclet.shared.schemas import EncodeOptions
 from tests.conftest import TINY_ENCODER_ENV, running_service
 
 CLEVR = "Push the red ball behind the blue ball"
@@ -178,10 +179,10 @@ def test_openapi_describes_every_field(tiny_encoder_url):
 def test_typed_client(tiny_encoder_url):
     with EncoderClient(tiny_encoder_url, deadline_s=5) as client:
         assert client.info().hidden_size == 64
-        vectors = client.encode(["Turn the lights on, please"] * 2, n=1)
+        vectors = client.encode(["Turn the lights on, please"] * 2, EncodeOptions(n=1))
         assert len(vectors) == 2 and vectors[0].shape == (16,) and vectors[0].dtype == np.float32
         with pytest.raises(EncoderRequestError) as error:
-            client.encode(["x"], k=1000)
+            client.encode(["x"], EncodeOptions(k=1000))
         assert error.value.status_code == 422
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from inclet.encoder.backends import hf
-from inclet.encoder.backends.base import Sampling, TokenBoundaryError
+from inclet.encoder.backends.base import GenerationRequest, Sampling, TokenBoundaryError
 from inclet.encoder.backends.hf import TransformersLM, _token_ending_at
 from inclet.encoder.backends.sources import load_model
 
@@ -19,7 +19,7 @@ def tiny_lm(request) -> TransformersLM:
 
 def _generate(lm, prompts, seeds, **kw):
     options = dict(max_new_tokens=16, sampling=Sampling(), guide=lambda text, sampled: False)
-    return lm.generate(prompts, seeds, **{**options, **kw})
+    return lm.generate(GenerationRequest(prompts, seeds, **{**options, **kw}))
 
 
 def test_a_row_depends_only_on_its_prompt_and_seed(tiny_lm):

@@ -37,16 +37,16 @@ class CountingLM:
         self.name, self.revision, self.hidden_size, self.backend = lm.name, lm.revision, lm.hidden_size, lm.backend
         self.sampler_id, self.num_layers = lm.sampler_id, lm.num_layers
 
-    def generate(self, prompts, seeds, **kwargs):
+    def generate(self, request):
         self.calls += 1
-        self.rows += len(prompts)
+        self.rows += len(request.prompts)
         if self.scripted is not None:
-            return [Generation(*self.scripted[k % len(self.scripted)]) for k in range(len(seeds))]
+            return [Generation(*self.scripted[k % len(self.scripted)]) for k in range(len(request.seeds))]
         if not self.abandons:
-            kwargs["abandon"] = None
+            request = dataclasses.replace(request, abandon=None)
         if self.guide is not None:
-            kwargs["guide"] = self.guide
-        generations = self.lm.generate(prompts, seeds, **kwargs)
+            request = dataclasses.replace(request, guide=self.guide)
+        generations = self.lm.generate(request)
         self.stopped_early += sum(not g.complete for g in generations)
         return generations
 
@@ -340,9 +340,9 @@ def test_the_copy_method_samples_with_the_instructions_own_words_made_likelier(t
     seen = []
 
     class Recording(CountingLM):
-        def generate(self, prompts, seeds, **kwargs):
-            seen.append((kwargs["sampling"], kwargs.get("copy_words")))
-            return super().generate(prompts, seeds, **kwargs)
+        def generate(self, request):
+            seen.append((request.sampling, request.copy_words))
+            return super().generate(request)
 
     encoder = make_encoder(Recording(tiny_lm))
     text = "Can you open the sliding door?"

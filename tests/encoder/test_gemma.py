@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from inclet.encoder.backends.base import Sampling
+from inclet.encoder.backends.base import GenerationRequest, Sampling
 from inclet.encoder.backends.registry import load_language_model
 from inclet.encoder.core import prompts
 from inclet.encoder.settings import EncoderSettings
@@ -14,12 +14,14 @@ def test_gemma3_loads_from_settings_and_encodes(monkeypatch):
     assert lm.name == "gemma-3-270m" and lm.hidden_size == 640
     assert lm.decoder == "transformers"  # not a Llama: `auto` samples with transformers' own forward
     (generation,) = lm.generate(
-        [prompts.generation_prompt("Please turn on the lights")],
-        [3],
-        max_new_tokens=12,
-        sampling=Sampling(),
-        guide=prompts.DemoGuide(),
-        response_prefix=prompts.RESPONSE_PREFIX,
+        GenerationRequest(
+            [prompts.generation_prompt("Please turn on the lights")],
+            [3],
+            max_new_tokens=12,
+            sampling=Sampling(),
+            guide=prompts.DemoGuide(),
+            response_prefix=prompts.RESPONSE_PREFIX,
+        )
     )
     assert generation.text.startswith(prompts.RESPONSE_PREFIX) and 0 < generation.n_tokens <= 12
     demo = prompts.parse_demo(generation.text) or prompts.fallback_demo(generation.text)

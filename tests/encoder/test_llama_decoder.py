@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from inclet.encoder.backends import llama_decoder
+from inclet.encoder.backends.base import GenerationRequest
 from inclet.encoder.backends.hf import TransformersLM
 from inclet.encoder.backends.llama_decoder import LlamaDecoder
 from inclet.encoder.backends.sources import load_model
@@ -108,13 +109,15 @@ def test_instructions_decoded_together_come_out_as_alone(smollm2_lm, monkeypatch
 
     def generate(instructions: list[str], per: int = 4) -> list:
         return smollm2_lm.generate(
-            [prompts.generation_prompt(t) for t in instructions for _ in range(per)],
-            [zlib.crc32(f"{t}{j}".encode()) for t in instructions for j in range(per)],
-            max_new_tokens=40,
-            sampling=Sampling(),
-            guide=prompts.DemoGuide(),
-            response_prefix=[prompts.response_prefix(t) for t in instructions for _ in range(per)],
-            prompt_head=prompts.generation_head(),
+            GenerationRequest(
+                [prompts.generation_prompt(t) for t in instructions for _ in range(per)],
+                [zlib.crc32(f"{t}{j}".encode()) for t in instructions for j in range(per)],
+                max_new_tokens=40,
+                sampling=Sampling(),
+                guide=prompts.DemoGuide(),
+                response_prefix=[prompts.response_prefix(t) for t in instructions for _ in range(per)],
+                prompt_head=prompts.generation_head(),
+            )
         )
 
     instructions = ["Push the red ball behind the blue ball", "Turn on the lights", "Open the microwave door"]

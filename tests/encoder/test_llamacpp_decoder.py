@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from inclet.encoder.backends.base import Sampling
+from inclet.encoder.backends.base import GenerationRequest, Sampling
 from inclet.encoder.backends.hf import TransformersLM
 from inclet.encoder.backends.llamacpp_decoder import LlamaCppDecoder, LlamaCppError
 from inclet.encoder.backends.sources import ModelSourceError, load_model
@@ -58,13 +58,15 @@ def test_selected_repeated_and_copied_caches_continue_as_fresh_rows(lm):
 
 def _generate(lm: TransformersLM, texts: list[str], seeds: list[int]) -> list[str]:
     rows = lm.generate(
-        [prompts.generation_prompt(t) for t in texts],
-        seeds,
-        max_new_tokens=40,
-        sampling=Sampling(),
-        guide=prompts.DemoGuide(12),
-        response_prefix=prompts.RESPONSE_PREFIX,
-        prompt_head=prompts.generation_head(),
+        GenerationRequest(
+            [prompts.generation_prompt(t) for t in texts],
+            seeds,
+            max_new_tokens=40,
+            sampling=Sampling(),
+            guide=prompts.DemoGuide(12),
+            response_prefix=prompts.RESPONSE_PREFIX,
+            prompt_head=prompts.generation_head(),
+        )
     )
     return [r.text for r in rows]
 

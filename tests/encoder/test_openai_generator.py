@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from inclet.encoder.backends.base import GeneratorUnavailable, Sampling, SamplingUnsupported
+from inclet.encoder.backends.base import GenerationRequest, GeneratorUnavailable, Sampling, SamplingUnsupported
 from inclet.encoder.backends.openai_api import OpenAIGenerator
 from inclet.encoder.backends.sources import SMOLLM2_FILE
 from inclet.encoder.core import prompts
@@ -83,12 +83,14 @@ def test_the_guided_format_and_state_caps_hold_on_the_server(openai_server):
     generator = OpenAIGenerator(url, model, extractor.render_prompt, concurrency=1, extra_body=extra_body)
     guide = prompts.DemoGuide(max_line_tokens=6)
     rows = generator.generate(
-        [prompts.generation_prompt(INSTRUCTION)] * 3,
-        [1, 2, 3],
-        max_new_tokens=40,
-        sampling=Sampling(),
-        guide=guide,
-        response_prefix=prompts.RESPONSE_PREFIX,
+        GenerationRequest(
+            [prompts.generation_prompt(INSTRUCTION)] * 3,
+            [1, 2, 3],
+            max_new_tokens=40,
+            sampling=Sampling(),
+            guide=guide,
+            response_prefix=prompts.RESPONSE_PREFIX,
+        )
     )
     for row in rows:
         assert row.text.startswith(prompts.RESPONSE_PREFIX) and row.complete
@@ -135,7 +137,9 @@ def test_transient_errors_are_retried_and_refusals_are_reported():
 
     generator = OpenAIGenerator("http://gpu-box/v1", "m", lambda p, r: p, transport=httpx.MockTransport(flaky))
     (row,) = generator.generate(
-        ["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd(), response_prefix="State:"
+        GenerationRequest(
+            ["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd(), response_prefix="State:"
+        )
     )
     assert row.text == "State: on\n" and len(calls) == 2
     assert calls[0]["seed"] == calls[1]["seed"] and calls[0]["stop"] == ["\n"] and calls[0]["prompt"] == "pState:"
@@ -144,11 +148,18 @@ def test_transient_errors_are_retried_and_refusals_are_reported():
         "http://gpu-box/v1", "m", lambda p, r: p, transport=httpx.MockTransport(lambda r: httpx.Response(404))
     )
     with pytest.raises(GeneratorUnavailable, match="answered 404"):
-        refusing.generate(["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd())
+        refusing.generate(GenerationRequest(["p"], [7], max_new_tokens=8, sampling=Sampling(), guide=_StopAtLineEnd()))
     # A logit bias names token ids, which a server's vocabulary may give other meanings: refused before any request.
     with pytest.raises(SamplingUnsupported, match="copy bias"):
         generator.generate(
-            ["p"], [7], max_new_tokens=8, sampling=Sampling(copy_bias=2.0), guide=_StopAtLineEnd(), copy_words=[["p"]]
+            GenerationRequest(
+                ["p"],
+                [7],
+                max_new_tokens=8,
+                sampling=Sampling(copy_bias=2.0),
+                guide=_StopAtLineEnd(),
+                copy_words=[["p"]],
+            )
         )
     assert len(calls) == 2
 

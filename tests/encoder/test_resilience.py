@@ -16,6 +16,7 @@ import redis
 from inclet.encoder.core.cache import CLAIM_PREFIX
 from inclet.shared.client import EncoderClient
 from inclet.shared.process import start_service
+from inclet.shared.schemas import EncodeOptions
 from tests.conftest import TINY_ENCODER_ENV, running_service, wait_until
 
 # Long demos: a few seconds of tiny-model decoding per request, enough to overlap requests on purpose.
@@ -137,7 +138,7 @@ def test_a_flood_of_expensive_requests_is_refused_while_hits_are_served():
         in_background(url, expensive("busy again"))
         wait_until(lambda: metric(url, "inclet_encoder_queued_samples") > 0, what="work queued")
         with EncoderClient(url, deadline_s=120, backoff_s=0.05) as client:
-            vectors = client.encode(expensive("patient")["instructions"], n=16)
+            vectors = client.encode(expensive("patient")["instructions"], EncodeOptions(n=16))
         assert len(vectors) == 4
         assert metric(url, 'inclet_encoder_requests_total{method="inclet",status="429"}') > before
 

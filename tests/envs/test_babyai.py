@@ -6,8 +6,8 @@ import pytest
 from minigrid.utils.baby_ai_bot import BabyAIBot
 
 from inclet.envs import instructions as ins
+from inclet.envs.adapter import DeclaredEnv
 from inclet.envs.declaration import builtin
-from inclet.envs.declared import DeclaredEnv
 from inclet.envs.vector import ThreadedVecEnv
 
 ENV = ins.BABYAI_GOTOLOCAL
@@ -104,8 +104,8 @@ def test_the_pickuploc_example_fits_its_level_and_its_oracle_reads_every_mission
     """The worked example of the README, as a user runs it: an open set of PickupLoc missions, purple held out."""
     from pathlib import Path
 
+    from inclet.envs.adapter import probe
     from inclet.envs.declaration import load
-    from inclet.envs.declared import probe
 
     path = Path(__file__).resolve().parents[2] / "examples" / "envs" / "babyai_pickuploc.json"
     decl = load(path)

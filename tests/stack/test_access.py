@@ -6,12 +6,13 @@ from collections.abc import Iterator
 import httpx
 import pytest
 
+from inclet.trainer.web.auth import COOKIE, session_value
 from tests.conftest import TINY_ENCODER_ENV, running_service
 from tests.stack.conftest import BODY_LIMIT, TOKEN
 
 HEALTH = {"/healthz", "/readyz"}
-# Always open: the health probes and the API's own description (FastAPI's docs pages).
-OPEN = HEALTH | {"/openapi.json", "/docs", "/redoc"}
+# The API's description and its pages: behind the token unless the service's `public_docs` opens them.
+DOCS = {"/openapi.json", "/docs", "/redoc"}
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
@@ -22,7 +23,7 @@ def service(request: pytest.FixtureRequest) -> str:
 
 def operations(url: str) -> list[tuple[str, str]]:
     """(method, path with placeholders filled) for every operation of the service's OpenAPI schema."""
-    schema = httpx.get(url + "/openapi.json", timeout=10).json()
+    schema = httpx.get(url + "/openapi.json", headers=AUTH, timeout=10).json()
     out = []
     for path, item in schema["paths"].items():
         for method in item:
@@ -51,12 +52,64 @@ def test_every_protected_route_needs_the_token(service: str) -> None:
             assert right.status_code not in (401, 403), (method, path, right.text)
 
 
-def test_health_and_docs_stay_open(service: str) -> None:
-    for path in sorted(OPEN):
+def docs_assets(client: httpx.Client, headers: dict[str, str]) -> list[str]:
+    """The scripts and styles the docs pages load, each checked to come from the service and to load."""
+    assets = []
+    for page in ("/docs", "/redoc"):
+        html = client.get(page, headers=headers).text
+        assert not re.search(r"https?://", html), f"{page} loads something from another host"
+        assets += re.findall(r'(?:src|href)="([^"]+)"', html)
+    for asset in assets:
+        assert client.get(asset, headers=headers).status_code == 200, asset
+    return assets
+
+
+def test_health_stays_open_and_the_docs_need_the_token(service: str) -> None:
+    for path in sorted(HEALTH):
         response = httpx.get(service + path, timeout=30)
         assert response.status_code == 200, (path, response.text)
     # a wrong token does not lock the probes out either
     assert httpx.get(service + "/healthz", headers={"Authorization": "Bearer wrong"}).status_code == 200
+    with httpx.Client(base_url=service, timeout=30) as client:
+        for path in sorted(DOCS):
+            assert client.get(path).status_code == 401, path
+            assert client.get(path, headers=AUTH).status_code == 200, path
+        assets = docs_assets(client, AUTH)
+        assert any(a.endswith("swagger-ui-bundle.js") for a in assets) and any(
+            a.endswith(".standalone.js") for a in assets
+        )
+        assert client.get(assets[0]).status_code == 401  # behind the token like the pages that load them
+
+
+def test_public_docs_open_the_docs_and_nothing_else(redis_url: str) -> None:
+    env = {**TINY_ENCODER_ENV, "INCLET_ENCODER_API_TOKEN": TOKEN, "INCLET_ENCODER_PUBLIC_DOCS": "true"}
+    with running_service("inclet-encoder", env, ready_path="/healthz") as url, httpx.Client(base_url=url) as client:
+        for path in sorted(DOCS):
+            assert client.get(path).status_code == 200, path
+        assert docs_assets(client, {})
+        assert client.get("/info").status_code == 401 and client.post("/encode", json={}).status_code == 401
+
+
+CONTROL = ["%00", "a%00b", "%0a", "x%7f", "%1b%5b31m"]
+
+
+@pytest.mark.parametrize("bad", CONTROL)
+def test_a_path_with_a_control_character_is_404_not_500(trainer_url: str, bad: str) -> None:
+    paths = [
+        f"/runs/{bad}",
+        f"/runs/{bad}/logs",
+        f"/ui/runs/{bad}",
+        f"/ui/runs/{bad}/watch",
+        f"/ui/experiments?name={bad}",
+        f"/ui/experiments/figure3.png?name={bad}",
+    ]
+    signed_in = {COOKIE: session_value(TOKEN)}  # the pages' session, so that they answer rather than redirect
+    with httpx.Client(base_url=trainer_url, headers={**AUTH, "Origin": trainer_url}, cookies=signed_in) as client:
+        for path in paths:
+            response = client.get(path)
+            assert response.status_code == 404, (path, response.text)
+        for path in (f"/runs/{bad}/stop", f"/ui/runs/{bad}/stop", f"/runs/{bad}/resume"):
+            assert client.post(path).status_code == 404, path
 
 
 def test_token_is_checked_before_the_body(service: str) -> None:
@@ -70,9 +123,9 @@ def test_trainer_client_sends_the_token(encoder_url: str, monkeypatch: pytest.Mo
     """The trainer's setting reaches its workers' encoder client, which sends it; without it the encoder says 401."""
     from inclet.shared.client import EncoderRequestError
     from inclet.shared.settings import load_settings
-    from inclet.trainer.conditioning import build_provider
-    from inclet.trainer.config import RunConfig
+    from inclet.trainer.run.config import RunConfig
     from inclet.trainer.settings import TrainerSettings
+    from inclet.trainer.vectors.providers import build_provider
 
     config = RunConfig(env="clevr_robot", method="inclet", total_steps=1, encoder_url=encoder_url)
     text = "Push the red ball behind the blue ball"

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import httpx
 import pytest
 
 from tests.stack.conftest import TOKEN
@@ -22,8 +23,11 @@ CHECKS = "not_a_server_error,response_schema_conformance"
 @pytest.mark.parametrize("service", ["encoder", "trainer"])
 def test_schemathesis_finds_no_server_error(service: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
     url = request.getfixturevalue(f"{service}_url")
+    # The schema is behind the token like the API it describes: read it here, hand schemathesis the file.
+    schema = tmp_path / "openapi.json"
+    schema.write_text(httpx.get(f"{url}/openapi.json", headers={"Authorization": f"Bearer {TOKEN}"}).text)
     command = [
-        str(ST), "run", f"{url}/openapi.json",
+        str(ST), "run", str(schema), "--url", url,
         "--header", f"Authorization: Bearer {TOKEN}",
         "--checks", CHECKS,
         "--max-examples", str(MAX_EXAMPLES),

@@ -1,13 +1,16 @@
-"""The README against the code and the committed results.
+"""The README and the pages of docs/ against the code and the committed results.
 
-- The configuration table lists every setting of both services, with its real default.
+- The README is a guide: at most 25,000 characters, no dates, each rate pair stated once; the history of choices
+  lives in CHANGELOG.md.
+- `docs/configuration.md` lists every setting of both services with its real default, and every run setting.
 - The quick start names its commands, and the API section every route.
-- The results tables quote only what the committed result files hold: each row names its result folder, and every
-  figure of the row is checked against that folder's `results.json`.
-- The quick start's main-job figures come from `bench/results/main_job/`; every `bench/` path the README names
-  exists; the table of contents links to real headings.
+- The results tables (the README's one, and those of `docs/results.md`) quote only what the committed result
+  files hold: each row names its result folder, and every figure of the row is checked against that folder's
+  `results.json`.
+- The quick start's main-job figures come from `bench/results/main_job/`; every `bench/` path the guide and the
+  docs name exists; the table of contents and every relative link between the README and docs/ resolve.
 
-Adding a row to the policy results table (header `| result | env | method | steps | seeds | train | test | ...`):
+Adding a row to a policy results table (header `| result | env | method | steps | seeds | train | test | ...`):
 
 1. Run the experiment into the repository, e.g. `inclet-trainer experiment --out bench/results/<folder> ...`, and
    commit the folder (at least its `results.json`; `results.md` and `figure3.png` are for readers).
@@ -18,7 +21,8 @@ Adding a row to the policy results table (header `| result | env | method | step
    rates rounded to two decimals. Other columns (the paper's figure) are free text and are not checked.
 3. Run `pytest tests/stack/test_readme.py`.
 
-Columns are found by their header names, so a column may be added anywhere. The vector-quality table (header
+The README holds one such table, with the key rows; `docs/results.md` holds the rest. Columns are found by their
+header names, so a column may be added anywhere. The vector-quality table of `docs/results.md` (header
 `| result | env | method | dim | 1-NN test | 1-NN novel |`) works the same way, its folders under
 `bench/results/representation_quality/` (an `inclet-trainer evaluate-vectors --out` folder), each 1-NN cell
 `raw / standardised`, or `raw / standardised / on 16 principal components` where the folder scored them. So
@@ -33,30 +37,111 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
 from inclet.encoder.settings import EncoderSettings
+from inclet.trainer.run.config import RunConfig
 from inclet.trainer.settings import TrainerSettings
 from tests.stack._static import ROOT
 
 SETTINGS = [(EncoderSettings, "INCLET_ENCODER_"), (TrainerSettings, "INCLET_TRAINER_")]
-README = (ROOT / "README.md").read_text()
+README_PATH = ROOT / "README.md"
+README = README_PATH.read_text()
+DOCS = ROOT / "docs"
+# The guide and every page it leads to, by path relative to the root.
+PAGES: dict[str, str] = {
+    path.relative_to(ROOT).as_posix(): path.read_text()
+    for path in [README_PATH, *sorted(DOCS.glob("*.md")), ROOT / "CONTRIBUTING.md", ROOT / "CHANGELOG.md"]
+}
+CONFIGURATION = "docs/configuration.md"
+RESULTS_PAGE = "docs/results.md"
 RESULTS = ROOT / "bench" / "results"
+README_LIMIT = 25_000
 # A table is known by the first cells of its header row.
 POLICY_HEADER = ("result", "env", "method", "steps", "seeds", "train", "test")
 QUALITY_HEADER = ("result", "env", "method", "dim", "1-NN test", "1-NN novel")
+RUN_SETTINGS_HEADER = ("setting", "default", "meaning")
+BENCH_HEADER = ("`bench/` script", "latest headline", "history")
 # A comparison table (Figure 3, the kitchen's): mean +- the 95% interval over seeds at the budgets its
 # `train at 0.5M` columns name, each read from the curve's first evaluation at or past the budget.
 COMPARISON_HEADER = ("result", "method", "seeds")
 BUDGET_COLUMN = re.compile(r"train at (\d*\.?\d+)M")
-# The README states rates to two decimals: a cell may differ from the file's value by half a unit of the last digit.
+# The docs state rates to two decimals: a cell may differ from the file's value by half a unit of the last digit.
 ROUNDING = 0.005 + 1e-9
+# The jargon the guide uses, each defined in the glossary under a heading of its own.
+GLOSSARY_TERMS = (
+    "1-NN",
+    "Copy bias",
+    "Fallbacks",
+    "Grounded demos",
+    "ICL",
+    "Nearest centroid",
+    "One-hot",
+    "Oracle",
+    "Principal components",
+    "Random projection",
+    "Read",
+    "Silhouette",
+    "TALAR",
+)
 
 
-def table_rows() -> dict[str, tuple[str, str]]:
+def prose(text: str) -> list[str]:
+    """The lines of `text` outside fenced code blocks."""
+    lines, fenced = [], False
+    for line in text.splitlines():
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+        elif not fenced:
+            lines.append(line)
+    return lines
+
+
+# --- the guide ----------------------------------------------------------------------------------------------
+
+
+def test_readme_is_at_most_25000_characters() -> None:
+    assert len(README) <= README_LIMIT, f"README.md has {len(README):,} characters; the guide's limit is 25,000"
+
+
+def test_readme_has_no_dates() -> None:
+    dates = re.findall(r"\b20\d\d-\d\d-\d\d\b", README)
+    assert not dates, f"the README dates things ({dates}); the history belongs in CHANGELOG.md"
+
+
+def test_readme_states_each_rate_pair_once() -> None:
+    """A `train / test` pair such as `.95 / .96` is a fact: the guide's text states it once (tables aside)."""
+    pairs: dict[str, int] = {}
+    for line in prose(README):
+        if not line.lstrip().startswith("|"):
+            for pair in re.findall(r"(?<![\d.])\d?\.\d\d / \d?\.\d\d(?!\d|\.\d)", line):
+                pairs[pair] = pairs.get(pair, 0) + 1
+    repeated = {pair: n for pair, n in pairs.items() if n > 1}
+    assert not repeated, f"stated more than once in the README: {repeated}"
+
+
+def test_glossary_defines_the_jargon() -> None:
+    glossary = PAGES["docs/glossary.md"]
+    headings = {line[4:].strip() for line in glossary.splitlines() if line.startswith("### ")}
+    missing = [term for term in GLOSSARY_TERMS if term not in headings]
+    assert not missing, f"docs/glossary.md defines no {missing}"
+    assert "](docs/glossary.md" in README, "the README does not link the glossary"
+
+
+def test_packaging_files_exist() -> None:
+    for name in ("LICENSE", "CHANGELOG.md", "CONTRIBUTING.md"):
+        assert (ROOT / name).is_file(), f"no {name}"
+        assert (ROOT / name).read_text().strip(), f"{name} is empty"
+
+
+# --- the settings tables ------------------------------------------------------------------------------------
+
+
+def table_rows(text: str) -> dict[str, tuple[str, str]]:
     """variable -> (default, meaning) for every row of a table whose first cell is an `INCLET_*` variable."""
     rows = {}
-    for line in README.splitlines():
+    for line in text.splitlines():
         match = re.match(r"^\|\s*`(INCLET_[A-Z0-9_]+)`\s*\|(.*)\|(.*)\|\s*$", line)
         if match:
             rows[match[1]] = (match[2].strip(), match[3].strip())
@@ -71,8 +156,8 @@ def documented_default(field: FieldInfo) -> str:
 
 
 @pytest.mark.parametrize(("settings_cls", "prefix"), SETTINGS)
-def test_table_lists_every_setting(settings_cls: type, prefix: str) -> None:
-    rows = table_rows()
+def test_configuration_lists_every_setting(settings_cls: type, prefix: str) -> None:
+    rows = table_rows(PAGES[CONFIGURATION])
     expected = {prefix + name.upper() for name in settings_cls.model_fields}
     documented = {name for name in rows if name.startswith(prefix)}
     assert documented == expected, f"missing: {expected - documented}, unknown: {documented - expected}"
@@ -80,6 +165,33 @@ def test_table_lists_every_setting(settings_cls: type, prefix: str) -> None:
         default, meaning = rows[prefix + name.upper()]
         assert default.startswith(documented_default(field)), (name, default, documented_default(field))
         assert meaning, name
+
+
+def test_settings_tables_live_in_one_place() -> None:
+    elsewhere = [page for page, text in PAGES.items() if page != CONFIGURATION and table_rows(text)]
+    assert not elsewhere, f"settings tables outside {CONFIGURATION}: {elsewhere}"
+
+
+def run_config_fields() -> set[str]:
+    """Every run setting: `RunConfig`'s fields, `ppo.*` and `encoder.*` for its two nested models."""
+    names = set()
+    for name, field in RunConfig.model_fields.items():
+        nested = field.annotation
+        if isinstance(nested, type) and issubclass(nested, BaseModel):
+            names |= {f"{name}.{sub}" for sub in nested.model_fields}
+        else:
+            names.add(name)
+    return names
+
+
+def test_configuration_lists_every_run_setting() -> None:
+    documented = set()
+    for row in table(CONFIGURATION, RUN_SETTINGS_HEADER):
+        names = re.findall(r"`([\w.]+)`", row["setting"])
+        assert names, f"a run-settings row names no setting: {row}"
+        documented |= set(names)
+    expected = run_config_fields()
+    assert documented == expected, f"missing: {expected - documented}, unknown: {documented - expected}"
 
 
 def test_quick_start_commands() -> None:
@@ -110,12 +222,16 @@ def tables(text: str) -> list[tuple[list[str], list[list[str]]]]:
     return found
 
 
-def table(header: tuple[str, ...]) -> list[dict[str, str]]:
-    """The rows of the one README table whose header starts with `header`, as {column name: cell}."""
-    matches = [(names, rows) for names, rows in tables(README) if tuple(names[: len(header)]) == header]
-    assert len(matches) == 1, f"expected one README table with header {header}, found {len(matches)}"
+def tables_with(page: str, header: tuple[str, ...]) -> list[tuple[list[str], list[list[str]]]]:
+    return [(names, rows) for names, rows in tables(PAGES[page]) if tuple(names[: len(header)]) == header]
+
+
+def table(page: str, header: tuple[str, ...]) -> list[dict[str, str]]:
+    """The rows of the one table of `page` whose header starts with `header`, as {column name: cell}."""
+    matches = tables_with(page, header)
+    assert len(matches) == 1, f"expected one table with header {header} in {page}, found {len(matches)}"
     names, rows = matches[0]
-    assert rows, f"the table {header} has no rows"
+    assert rows, f"the table {header} of {page} has no rows"
     return by_column(names, rows)
 
 
@@ -143,36 +259,49 @@ def read(path: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
-def policy_rows() -> list[dict[str, str]]:
-    return table(POLICY_HEADER)
+def policy_rows() -> list[tuple[str, dict[str, str]]]:
+    """(page, row) for every row of the README's results table and of the policy tables of docs/."""
+    found = [("README.md", row) for row in table("README.md", POLICY_HEADER)]
+    for page in PAGES:
+        if page != "README.md":
+            for names, rows in tables_with(page, POLICY_HEADER):
+                found += [(page, row) for row in by_column(names, rows)]
+    return found
 
 
 def row_id(row: dict[str, str]) -> str:
     return f"{code(row['result'])}:{code(row['method'])}"
 
 
-@pytest.mark.parametrize("row", policy_rows(), ids=row_id)
-def test_results_table_matches_committed_results(row: dict[str, str]) -> None:
+def test_results_tables_live_in_the_readme_and_the_results_page() -> None:
+    pages = {page for page, _ in policy_rows()}
+    assert pages == {"README.md", RESULTS_PAGE}, f"policy results tables in {sorted(pages)}"
+
+
+@pytest.mark.parametrize(("page", "row"), policy_rows(), ids=lambda v: row_id(v) if isinstance(v, dict) else v)
+def test_results_tables_match_committed_results(page: str, row: dict[str, str]) -> None:
     folder, method = code(row["result"]), code(row["method"])
     results = read(RESULTS / folder / "results.json")
     env = results["experiment"]["env"]  # a built-in env's name, or a declared env's declaration
-    assert row["env"] == (env["name"] if isinstance(env, dict) else env), (folder, row["env"])
+    assert row["env"] == (env["name"] if isinstance(env, dict) else env), (page, folder, row["env"])
     assert method in results["methods"], f"{folder} has no {method!r}; it has {sorted(results['methods'])}"
     final = results["methods"][method]["final"]
-    assert int(row["steps"].replace(",", "")) == final["steps"], (folder, method, row["steps"], final["steps"])
-    assert int(row["seeds"]) == final["train"]["n"] == final["test"]["n"], (folder, method, row["seeds"])
+    assert int(row["steps"].replace(",", "")) == final["steps"], (page, folder, method, row["steps"], final["steps"])
+    assert int(row["seeds"]) == final["train"]["n"] == final["test"]["n"], (page, folder, method, row["seeds"])
     for split in ("train", "test"):
         mean = final[split]["mean"]
-        assert abs(rate(row[split]) - mean) <= ROUNDING, f"{folder} {method} {split}: README {row[split]}, file {mean}"
+        assert abs(rate(row[split]) - mean) <= ROUNDING, f"{page} {folder} {method} {split}: {row[split]}, file {mean}"
 
 
-def test_results_table_rows_are_distinct() -> None:
-    keys = [(code(row["result"]), code(row["method"]), row["method"]) for row in policy_rows()]
-    assert len(keys) == len(set(keys)), "a result is quoted twice"
+def test_results_rows_are_distinct() -> None:
+    """A result is quoted once: in the README's table or in docs/results.md, not in both, and once there."""
+    keys = [(code(row["result"]), code(row["method"])) for _, row in policy_rows()]
+    repeated = {key for key in keys if keys.count(key) > 1}
+    assert not repeated, f"quoted twice: {sorted(repeated)}"
 
 
 def quality_rows() -> list[dict[str, str]]:
-    return table(QUALITY_HEADER)
+    return table(RESULTS_PAGE, QUALITY_HEADER)
 
 
 def scalings(cell: str) -> dict[str, float]:
@@ -198,16 +327,17 @@ def test_quality_table_matches_committed_results(row: dict[str, str]) -> None:
         for scaling, shown in scalings(row[column]).items():
             assert scaling in entry, f"{folder} {method}: not scored on principal components"
             value = entry[scaling][key]
-            assert abs(shown - value) <= ROUNDING, f"{folder} {method} {column} {scaling}: README {shown}, file {value}"
+            assert abs(shown - value) <= ROUNDING, f"{folder} {method} {column} {scaling}: shown {shown}, file {value}"
 
 
 def comparison_rows() -> list[dict[str, str]]:
-    """The rows of every comparison table, each with its table's columns."""
+    """The rows of every comparison table of the docs, each with its table's columns."""
     found = []
-    for names, rows in tables(README):
-        if tuple(names[:3]) == COMPARISON_HEADER and BUDGET_COLUMN.fullmatch(names[3]):
-            found += by_column(names, rows)
-    assert found, "the README has no comparison table"
+    for text in PAGES.values():
+        for names, rows in tables(text):
+            if tuple(names[:3]) == COMPARISON_HEADER and BUDGET_COLUMN.fullmatch(names[3]):
+                found += by_column(names, rows)
+    assert found, "the docs have no comparison table"
     return found
 
 
@@ -268,16 +398,21 @@ def test_quick_start_figures_come_from_the_main_job_files() -> None:
         assert figure in record, f"the quick start's {figure!r} is in no file of bench/results/main_job/"
 
 
-def test_bench_paths_exist() -> None:
-    named = {path.rstrip(".,;:)") for path in re.findall(r"bench/[\w./<>-]*", README)}
+@pytest.mark.parametrize("page", [page for page in PAGES if page != "CHANGELOG.md"])
+def test_bench_paths_exist(page: str) -> None:
+    named = {path.rstrip(".,;:)") for path in re.findall(r"(?<!\w)bench/[\w./<>*-]*", PAGES[page])}
     for path in sorted(named):
-        if "<" in path:  # a pattern such as bench/<script>
+        if "<" in path or "*" in path:  # a pattern such as bench/<script>
             continue
-        assert (ROOT / path).exists(), f"the README names {path}, which does not exist"
-    for row in table(("`bench/` script", "latest headline", "history")):
-        for script in re.findall(r"`([\w.]+\.py)`", row["`bench/` script"]):
+        assert (ROOT / path).exists(), f"{page} names {path}, which does not exist"
+
+
+def test_bench_table_names_real_scripts() -> None:
+    for row in table("docs/benchmarks.md", BENCH_HEADER):
+        for script in re.findall(r"`([\w.]+\.py)`", row[BENCH_HEADER[0]]):
             assert (ROOT / "bench" / script).is_file(), script
-        assert (ROOT / "bench" / code(row["history"])).is_file(), row["history"]
+        for history in re.findall(r"`([\w.]+\.md)`", row["history"]):
+            assert (ROOT / "bench" / history).is_file(), history
 
 
 def slug(heading: str) -> str:
@@ -285,13 +420,44 @@ def slug(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
 
 
+def headings(text: str) -> list[str]:
+    return [line.lstrip("#").strip() for line in prose(text) if re.match(r"^#{1,6} ", line)]
+
+
+def anchors(text: str) -> set[str]:
+    return {slug(heading) for heading in headings(text)}
+
+
 def test_table_of_contents_links_to_headings() -> None:
-    anchors = {slug(line.lstrip("#")) for line in README.splitlines() if re.match(r"^#{1,6} ", line)}
     links = re.findall(r"\]\(#([^)]+)\)", README)
     assert links, "no table of contents"
     for link in links:
-        assert link in anchors, f"#{link} is no heading's anchor"
+        assert link in anchors(README), f"#{link} is no heading's anchor"
     contents = section("Contents")
-    for line in README.splitlines():
+    for line in prose(README):
         if line.startswith("## ") and line[3:] != "Contents":
             assert f"(#{slug(line[3:])})" in contents, f"the contents leave out {line!r}"
+
+
+def relative_links(text: str) -> list[str]:
+    """The targets of the markdown links of `text` that are not web addresses."""
+    targets = re.findall(r"\]\(([^)\s]+)\)", "\n".join(prose(text)))
+    return [t for t in targets if not re.match(r"[a-z]+:", t)]
+
+
+@pytest.mark.parametrize("page", list(PAGES))
+def test_relative_links_resolve(page: str) -> None:
+    """Every link between the README, docs/ and the root's files points at a file, and at a heading in it."""
+    base = (ROOT / page).parent
+    for target in relative_links(PAGES[page]):
+        path, _, anchor = target.partition("#")
+        file = (base / path).resolve() if path else ROOT / page
+        assert file.exists(), f"{page} links {target}, and {file.relative_to(ROOT)} does not exist"
+        if anchor and file.suffix == ".md":
+            assert anchor in anchors(file.read_text()), f"{page} links {target}: no such heading in {file.name}"
+
+
+def test_the_readme_leads_to_every_page_of_docs() -> None:
+    linked = {(ROOT / t.partition("#")[0]).resolve() for t in relative_links(README)}
+    unlinked = [p.name for p in sorted(DOCS.glob("*.md")) if p.resolve() not in linked]
+    assert not unlinked, f"the README links no {unlinked}"

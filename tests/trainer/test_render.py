@@ -13,19 +13,20 @@ from PIL import Image
 
 from inclet.envs.instructions import instruction_texts, instructions
 from inclet.shared.client import EncoderClient, EncoderError
-from inclet.shared.schemas import EncodeResult
-from inclet.trainer import render
+from inclet.shared.schemas import EncodeOptions, EncodeResult
 from inclet.trainer.cli import build_parser
 from inclet.trainer.commands.render import render_command
-from inclet.trainer.conditioning import EncoderVectors, split_texts
-from inclet.trainer.config import PPOConfig, RunConfig
-from inclet.trainer.connection import EncoderConnection
-from inclet.trainer.render import RenderUnavailable, render_clips, render_episode
-from inclet.trainer.report import write_report
-from inclet.trainer.run_folder import RunPaths, read_json, write_json
-from inclet.trainer.runs import RunStore, execute_run
+from inclet.trainer.outputs import episodes
+from inclet.trainer.outputs.episodes import RenderUnavailable, render_clips, render_episode
+from inclet.trainer.outputs.report import write_report
+from inclet.trainer.run.config import PPOConfig, RunConfig
+from inclet.trainer.run.training import train
+from inclet.trainer.runs.execute import execute_run
+from inclet.trainer.runs.folder import RunPaths, read_json, write_json
+from inclet.trainer.runs.store import RunStore
 from inclet.trainer.settings import TrainerSettings
-from inclet.trainer.training import train
+from inclet.trainer.vectors.connection import EncoderConnection
+from inclet.trainer.vectors.providers import EncoderVectors, split_texts
 
 TRAIN = instructions("clevr_robot", "train")[0]  # "Push the red ball behind the blue ball"
 TINY = RunConfig(
@@ -95,11 +96,11 @@ def test_an_encoder_run_reads_its_vector_table_scaled_as_in_training(tmp_path: P
     again = render_episode(tmp_path / "run", TRAIN.text, connection=nowhere, width=64, height=48)
     assert first.actions == again.actions and len(first.frames) == len(first.actions) + 1
 
-    trained = EncoderVectors(nowhere, config.encoder_request_options())  # what training fed the policy
+    trained = EncoderVectors(nowhere, config.encode_options())  # what training fed the policy
     trained.load_table(table, "the table")
     trained.standardize(split_texts(config, "train"), unit_norm=True, components=components)
-    scored, known = render._resolve_task(config.declaration, TRAIN.text, None)
-    rendered = render._task_vector(config, RunPaths(tmp_path / "run"), TRAIN.text, scored, known, nowhere, None)
+    scored, known = episodes._resolve_task(config.declaration, TRAIN.text, None)
+    rendered = episodes._task_vector(config, RunPaths(tmp_path / "run"), TRAIN.text, scored, known, nowhere, None)
     assert np.array_equal(rendered, trained.vector(TRAIN.text, 0)) and len(rendered) == (components or 16)
     with pytest.raises(EncoderError):  # outside the table: the encoder is asked
         render_episode(tmp_path / "run", "Dance", "red_behind_blue", connection=nowhere)
@@ -112,9 +113,9 @@ def test_an_encoder_run_asks_for_each_instruction_once_clips_included(
     asked: list[str] = []
     real_encode = EncoderClient.encode_results  # every way of the client to the encoder goes through it
 
-    def counted(self: EncoderClient, texts: Sequence[str], **options: object) -> list[EncodeResult]:
+    def counted(self: EncoderClient, texts: Sequence[str], options: EncodeOptions | None = None) -> list[EncodeResult]:
         asked.extend(texts)
-        return real_encode(self, texts, **options)
+        return real_encode(self, texts, options)
 
     monkeypatch.setattr(EncoderClient, "encode_results", counted)
     store = RunStore(tmp_path / "runs")
@@ -166,7 +167,7 @@ def test_the_cli_says_what_is_wrong_in_one_line(
     else:
         instruction = "Dance with the balls"
     args = build_parser().parse_args(["render", str(folder), "--instruction", instruction, *task])
-    assert render_command(TrainerSettings(), args) == 1
+    assert render_command(TrainerSettings(), args) == 2  # bad input, as every command's
     err = capsys.readouterr().err
     assert err.startswith("render: ") and message in err and err.count("\n") == 1
 

@@ -1,17 +1,20 @@
 """The CLI path of a run (progress bar, resume) and the run store's recovery after a service restart."""
 
+import argparse
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
-from inclet.trainer.commands.main_references import main_references
-from inclet.trainer.config import CHOSEN_METHOD, RunConfig
-from inclet.trainer.report import Reference, write_report
-from inclet.trainer.runs import RunStore
-from inclet.trainer.scheduler import RayRuns
+import pytest
+
+from inclet.trainer.outputs.report import Reference, write_report
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.runs.ray_runs import RayRuns
+from inclet.trainer.runs.store import RunStore
 from inclet.trainer.settings import TrainerSettings
+from tests.stack._static import ROOT
 
 BIN = Path(sys.executable).parent
 SMALL = [
@@ -43,7 +46,8 @@ def test_cli_train_then_resume_with_a_larger_budget(tmp_path: Path) -> None:
 
     ceiling = Reference("oracle (same defaults)", "inclet-trainer experiment ...", "2026-12-13", 2,
                         {1_000: (0.5, 0.25), 300_000: (0.9, 0.95)})  # fmt: skip
-    committed = main_references(CHOSEN_METHOD)  # the main job's, from committed results
+    # the main job's, from the committed references file `make run` passes (`main --references`)
+    committed = Reference.from_file(ROOT / "bench/results/main_job/references.json", "inclet-grounded-copy")
     assert [r.label.split()[0] for r in committed] == ["oracle", "inclet"]
     assert committed[1].command == (  # rebuilt from the grid its results.json records
         "inclet-trainer experiment --env clevr_robot --methods inclet-grounded-norp,inclet --seeds 0,1 --steps 1000000"
@@ -92,3 +96,48 @@ def test_a_run_store_can_move_and_its_status_files_name_no_path(tmp_path: Path) 
     moved = RunStore(tmp_path / "there").get("oracle-s0")
     assert moved is not None and moved.status == "PENDING"
     assert moved.run_dir == str((tmp_path / "there" / "oracle-s0").resolve())
+
+
+BAD_INPUTS = [
+    (["train", "--resume", "{tmp}/missing"], "not a run folder"),
+    (["train", "--set", "nonsense=1"], "nonsense: Extra inputs are not permitted"),
+    (["train", "--set", "ppo.batch_size=-1"], "ppo.batch_size"),
+    (["train", "--method", "bogus"], "invalid choice: 'bogus'"),
+    (["train", "--env", "{tmp}/missing.json"], "cannot read the env declaration"),
+    (["train", "--env", "{tmp}/bad_env.json"], "env.declaration"),
+    (["main", "--set", "nonsense=1"], "nonsense: Extra inputs are not permitted"),
+    (["main", "--method", "bogus"], "invalid choice: 'bogus'"),
+    (["main", "--references", "{tmp}/missing.json"], "no references file"),
+    (["experiment", "--out", "{tmp}/runs/exp", "--methods", "bogus"], "methods.0"),
+    (["experiment", "--out", "{tmp}/runs/exp", "--set", "nonsense=1"], "nonsense"),
+    (["evaluate-vectors", "--out", "{tmp}/runs/ev", "--methods", "bogus"], "method"),
+    (["evaluate-vectors", "--out", "{tmp}/runs/ev", "--set", "n=99"], "less than or equal to 16"),
+    (["render", "{tmp}/missing"], "not a run folder"),
+]
+
+
+@pytest.mark.parametrize(("args", "says"), BAD_INPUTS, ids=[" ".join(a[:3]) for a, _ in BAD_INPUTS])
+def test_bad_input_exits_2_with_a_plain_line_and_creates_nothing(tmp_path: Path, args: list[str], says: str) -> None:
+    (tmp_path / "bad_env.json").write_text('{"name": "x"}')
+    runs = tmp_path / "runs"
+    done = cli(*(a.format(tmp=tmp_path) for a in args), runs_dir=runs)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert 1 <= len(lines) <= 2 and says in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr and "errors.pydantic.dev" not in done.stderr
+    assert not runs.exists()
+
+
+def test_every_subcommand_and_option_says_what_it_does() -> None:
+    from inclet.trainer.cli import build_parser
+
+    parser = build_parser()
+    (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    for name, sub in commands.choices.items():
+        assert sub.description and len(sub.description) > 30, name
+        for action in sub._actions:
+            if action.option_strings and action.dest != "help":
+                assert action.help, (name, action.option_strings)
+                # an option with a default names it in its help
+                if action.default not in (None, [], False):
+                    assert "default" in action.help, (name, action.option_strings)

@@ -11,15 +11,17 @@ import pytest
 import inclet.envs  # noqa: F401
 from inclet.envs.instructions import instructions
 from inclet.shared.client import EncoderClient, EncoderUnavailable
-from inclet.trainer.conditioning import EncoderVectors, InstructionConditioned
-from inclet.trainer.config import RunConfig
-from inclet.trainer.connection import EncoderConnection
-from inclet.trainer.env_factory import make_vec_env
+from inclet.shared.schemas import EncodeOptions
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.run.envs import make_vec_env
+from inclet.trainer.vectors.connection import EncoderConnection
+from inclet.trainer.vectors.providers import EncoderVectors
+from inclet.trainer.vectors.wrappers import InstructionConditioned
 from tests.conftest import free_port, wait_until
 from tests.envs.tiny_mission_env import MISSIONS
 from tests.envs.tiny_mission_env import declaration as mission_declaration
 
-OPTIONS = {"method": "inclet", "k": 16, "n": 5, "seed": 0, "projection_seed": 0}
+OPTIONS = EncodeOptions(**{"method": "inclet", "k": 16, "n": 5, "seed": 0, "projection_seed": 0})
 
 
 def link(url: str, deadline_s: float = 30.0) -> EncoderConnection:
@@ -31,9 +33,9 @@ class CountingClient(EncoderClient):
         super().__init__(*args, **kwargs)
         self.calls: list[int] = []
 
-    def encode_results(self, instructions, **options):  # type: ignore[no-untyped-def]
+    def encode_results(self, instructions, options=None):  # type: ignore[no-untyped-def]
         self.calls.append(len(instructions))
-        return super().encode_results(instructions, **options)
+        return super().encode_results(instructions, options)
 
 
 def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_encoder_url: str) -> None:
@@ -49,7 +51,7 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
         obs, info = env.reset(seed=seed)
         np.testing.assert_array_equal(obs[10:], provider.vector(info["instruction"], info["task_index"]))
     assert client.calls == [72]  # the rollout loop never went to the network
-    direct = EncoderClient(tiny_encoder_url).encode(train[:3], **OPTIONS)
+    direct = EncoderClient(tiny_encoder_url).encode(train[:3], OPTIONS)
     for text, vector in zip(train[:3], direct, strict=True):
         np.testing.assert_allclose(provider.vector(text, 0), vector, rtol=1e-6)
         assert np.any(vector != 0)
@@ -131,10 +133,10 @@ class HeldClient(EncoderClient):
         self.release = threading.Event()
         self.calls: list[list[str]] = []
 
-    def encode_results(self, instructions, **options):  # type: ignore[no-untyped-def]
+    def encode_results(self, instructions, options=None):  # type: ignore[no-untyped-def]
         self.calls.append(list(instructions))
         assert self.release.wait(60), "the test never released the request"
-        return super().encode_results(instructions, **options)
+        return super().encode_results(instructions, options)
 
 
 @pytest.mark.parametrize("vec_env", ["batched", "dummy", "subproc"])

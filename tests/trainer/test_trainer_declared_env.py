@@ -104,7 +104,7 @@ def test_an_open_env_meets_its_instructions_live(tmp_path: Path, tiny_encoder_ur
     assert watched.returncode == 0, watched.stderr
     assert "on its own mission '" in watched.stdout and out.stat().st_size > 0
     told = cli("render", str(run_dir), "--instruction", "go left", "--task", "left", runs_dir=runs)
-    assert told.returncode == 1 and "declared without tasks" in told.stderr
+    assert told.returncode == 2 and "declared without tasks" in told.stderr  # bad input
 
 
 @pytest.mark.parametrize(

@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from inclet.envs.instructions import tasks
-from inclet.trainer.conditioning import OneHotVectors, OracleVectors, VecInstructionConditioned
-from inclet.trainer.config import RunConfig
-from inclet.trainer.env_factory import env_threads, make_vec_env, reserved_cpus
-from inclet.trainer.evaluation import evaluate_split
-from inclet.trainer.ppo import update_threads
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.run.envs import env_threads, make_vec_env, reserved_cpus
+from inclet.trainer.run.evaluation import evaluate_split
+from inclet.trainer.run.ppo import update_threads
+from inclet.trainer.vectors.providers import OneHotVectors, OracleVectors
+from inclet.trainer.vectors.wrappers import VecInstructionConditioned
 
 
 class RecordingOneHot(OneHotVectors):

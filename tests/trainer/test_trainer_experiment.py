@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 from inclet.envs.instructions import instruction_texts, instructions
-from inclet.trainer.experiment import Experiment, plot_figure3
-from inclet.trainer.run_folder import RunPaths
+from inclet.trainer.runs.experiment import Experiment
+from inclet.trainer.runs.experiment_results import plot_figure3
+from inclet.trainer.runs.folder import RunPaths
 from tests.envs.tiny_mission_env import IMPORTABLE, MISSIONS, declaration
 
 BIN = Path(sys.executable).parent

@@ -14,9 +14,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from inclet.trainer.config import RunConfig
-from inclet.trainer.runs import RunStore, run_lock
-from inclet.trainer.training import train
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.run.training import train
+from inclet.trainer.runs.store import RunStore, run_lock
 from tests.conftest import running_service, wait_until
 from tests.trainer.test_trainer_service import AUTH, SMALL, TOKEN, finished, submit, wait_for
 

@@ -10,11 +10,11 @@ from pathlib import Path
 import gymnasium as gym
 
 from inclet.envs.instructions import instruction_texts
-from inclet.trainer.conditioning import OracleVectors
-from inclet.trainer.config import RunConfig
-from inclet.trainer.env_factory import make_vec_env
-from inclet.trainer.evaluation import EVAL_SEED_OFFSET, RandomPolicy, evaluate_split
-from inclet.trainer.training import train
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.run.envs import make_vec_env
+from inclet.trainer.run.evaluation import EVAL_SEED_OFFSET, RandomPolicy, evaluate_split
+from inclet.trainer.run.training import train
+from inclet.trainer.vectors.providers import OracleVectors
 
 TASKS = ["red_behind_blue"]  # one goal: learnable in tens of thousands of steps (all eight need far more)
 EPISODES = 60

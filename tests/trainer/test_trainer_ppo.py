@@ -10,11 +10,11 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
 import inclet.envs  # noqa: F401
-from inclet.trainer.conditioning import build_provider, split_texts
-from inclet.trainer.config import RunConfig
-from inclet.trainer.env_factory import make_train_env
-from inclet.trainer.ppo import RunPPO, build_ppo, configure_torch
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.run.envs import make_train_env
+from inclet.trainer.run.ppo import RunPPO, build_ppo, configure_torch
 from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.vectors.providers import build_provider, split_texts
 
 BUFFER_FIELDS = ("observations", "actions", "values", "log_probs", "episode_starts", "rewards", "advantages", "returns")
 

@@ -1,5 +1,6 @@
 """Model-free pieces: config validation, vector providers, the conditioning wrapper, the features layer, CIs."""
 
+import argparse
 from pathlib import Path
 
 import gymnasium as gym
@@ -15,39 +16,54 @@ from inclet.envs.instructions import task as ins_task
 from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.cli import _overrides, build_parser
 from inclet.trainer.commands.main_job import main_config
-from inclet.trainer.conditioning import InstructionConditioned, OneHotVectors, OracleVectors, split_texts
-from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, METHODS, RunConfig, merge_overrides
-from inclet.trainer.evaluation import wilson_interval
-from inclet.trainer.experiment import Experiment, ExperimentSpec
-from inclet.trainer.policy import InstructionFeatures
-from inclet.trainer.ppo import build_ppo
-from inclet.trainer.report import experiment_command
-from inclet.trainer.standardization import Standardization
+from inclet.trainer.outputs.report import experiment_command
+from inclet.trainer.run.config import DEFAULT_PRESET, METHODS, PRESETS, RunConfig, merge_overrides
+from inclet.trainer.run.evaluation import wilson_interval
+from inclet.trainer.run.policy import InstructionFeatures
+from inclet.trainer.run.ppo import build_ppo
+from inclet.trainer.runs.experiment import Experiment, ExperimentSpec
+from inclet.trainer.vectors.providers import OneHotVectors, OracleVectors, split_texts
+from inclet.trainer.vectors.standardization import Standardization
+from inclet.trainer.vectors.wrappers import InstructionConditioned
 from tests.envs.tiny_mission_env import declaration
 
 
 def test_config_defaults_are_the_measured_ones() -> None:
     config = RunConfig(env="inclet/ClevrRobot-v0", total_steps=1000)
-    assert config.env == "clevr_robot" and config.preset == "default"
+    assert config.env == "clevr_robot" and config.preset == "recommended"
+    assert config.method == "inclet-grounded-copy" and config.vector_components == 16  # the preset's method and read
     assert config.ppo.learning_rate == 1e-3
     assert config.ppo.batch_size == 256 and config.ppo.n_minibatches == 8
     assert config.ppo.rollout_size == 2_048 and config.n_steps * config.n_envs == 2_048
     assert config.ppo.ent_coef == 0.01 and config.ppo.normalize_reward
     assert not config.eval_deterministic
     assert config.ppo.pi_layers == config.ppo.vf_layers == [32, 64, 64]
-    assert config.encoder.k == 16 and config.encoder.n == 5
+    assert config.encoder.k == 16 and config.encoder.n == 10
     assert config.eval_episodes == 40
 
 
-def test_the_paper_table2_preset_gives_table_2() -> None:
-    config = RunConfig(env="clevr_robot", total_steps=1000, preset="paper-table2")
-    assert config.preset == "paper-table2"
+def test_the_recommended_preset_reads_its_own_method_through_components_and_others_as_before() -> None:
+    assert RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded-copy").vector_components == 16
+    other = RunConfig(env="clevr_robot", total_steps=1, method="sentence")
+    assert other.preset == "recommended" and other.vector_components is None and other.vector_linear_dim == 16
+    explicit = RunConfig(env="clevr_robot", total_steps=1, vector_components=None)  # explicit values win
+    assert explicit.method == PRESETS[DEFAULT_PRESET].method and explicit.vector_components is None
+    # a config.json of an earlier version names its preset by an earlier name and every field: nothing changes
+    saved = RunConfig(env="clevr_robot", total_steps=1, method="inclet").model_dump(mode="json")
+    old = RunConfig.model_validate({**saved, "preset": "default", "method": "inclet-grounded-copy"})
+    assert old.preset == "recommended" and old.vector_components is None and old.encoder.n == 5
+
+
+def test_the_paper_preset_gives_the_papers_method_and_table_2() -> None:
+    config = RunConfig(env="clevr_robot", total_steps=1000, preset="paper")
+    assert config.preset == "paper" and config.method == "inclet" and config.vector_components is None
+    assert RunConfig(env="clevr_robot", total_steps=1000, preset="paper-table2") == config  # its earlier name
     assert config.ppo.batch_size == 128 and config.ppo.n_minibatches == 160
     assert config.ppo.rollout_size == 20_480 and config.n_steps * config.n_envs == 20_480
     assert config.ppo.ent_coef == 0.1 and not config.ppo.normalize_reward
     assert config.ppo.learning_rate == 3e-4 and config.ppo.pi_layers == [32, 64, 64]
     # explicit values win over the preset, field by field
-    tuned = RunConfig(env="clevr_robot", total_steps=1000, preset="paper-table2", ppo={"ent_coef": 0.05})
+    tuned = RunConfig(env="clevr_robot", total_steps=1000, preset="paper", ppo={"ent_coef": 0.05})
     assert tuned.ppo.ent_coef == 0.05 and tuned.ppo.n_minibatches == 160
     # the saved config reloads to the same values
     assert RunConfig.model_validate(config.model_dump(mode="json")) == config
@@ -124,11 +140,18 @@ def test_projected_vectors_are_read_directly_and_need_a_scaling() -> None:
         RunConfig(**base, vector_components=16, vector_scaling="none")
 
 
-def test_the_main_job_reads_the_chosen_method_as_chosen_and_other_methods_by_default() -> None:
-    chosen = main_config(CHOSEN_METHOD, 430_080, 0, 61_440, {})
-    assert chosen.vector_components == CHOSEN_READ["vector_components"] and chosen.vector_linear_dim is None
-    assert main_config(CHOSEN_METHOD, 1000, 0, 0, {"vector_components": None}).vector_linear_dim == 16
-    assert main_config("inclet", 1000, 0, 0, {}).vector_components is None
+def test_the_main_job_trains_its_preset_and_a_named_method_by_the_same_rule() -> None:
+    def args(**given: object) -> argparse.Namespace:
+        return argparse.Namespace(**{"steps": 430_080, "seed": 0, "eval_every": 61_440, "preset": "recommended",
+                                     "method": None, **given})  # fmt: skip
+
+    chosen = main_config(args(), {})
+    assert chosen.method == PRESETS[DEFAULT_PRESET].method and chosen.vector_linear_dim is None
+    assert chosen.vector_components == PRESETS[DEFAULT_PRESET].read["vector_components"]
+    assert main_config(args(), {"vector_components": None}).vector_linear_dim == 16
+    assert main_config(args(method="inclet"), {}).vector_components is None
+    paper = main_config(args(preset="paper"), {})
+    assert paper.method == "inclet" and paper.ppo.n_minibatches == 160
 
 
 def test_every_encoder_method_plus_onehot_and_oracle() -> None:
@@ -323,7 +346,7 @@ def test_wilson_interval() -> None:
 
 def test_encoder_options_are_the_wire_schemas_fields() -> None:
     from inclet.shared.schemas import EncodeRequest
-    from inclet.trainer.config import EncoderOptions
+    from inclet.trainer.run.config import EncoderOptions
 
     for name, field in EncoderOptions.model_fields.items():
         wire = EncodeRequest.model_fields[name]
@@ -347,7 +370,7 @@ def test_the_encoder_connection_is_resolved_once_with_the_runs_own_url_first() -
 
 
 def test_a_runs_n_is_the_encoders_default_for_its_method_written_down() -> None:
-    assert RunConfig(env="clevr_robot", total_steps=1).encoder.n == 5  # the paper's, for `inclet`
+    assert RunConfig(env="clevr_robot", method="inclet", total_steps=1).encoder.n == 5  # the paper's n
     grounded = RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded-norp")
     assert grounded.encoder.n == 10 and grounded.model_dump()["encoder"]["n"] == 10
     assert RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded", encoder={"n": 3}).encoder.n == 3
@@ -357,7 +380,7 @@ def test_an_env_declaration_fills_unset_run_settings_with_its_measured_defaults(
     env = declaration(run_defaults={"ppo": {"pi_layers": [8]}, "n_envs": 8})
     config = RunConfig(env=env, method="oracle", total_steps=100)
     assert config.ppo.pi_layers == [8] and config.n_envs == 8 and config.ppo.vf_layers == [32, 64, 64]
-    explicit = RunConfig(env=env, method="oracle", total_steps=100, ppo={"pi_layers": [4]}, preset="paper-table2")
+    explicit = RunConfig(env=env, method="oracle", total_steps=100, ppo={"pi_layers": [4]}, preset="paper")
     assert explicit.ppo.pi_layers == [4] and explicit.n_envs == 16  # the run's own settings, then its preset's, win
     assert RunConfig.model_validate_json(config.model_dump_json()) == config  # config.json holds them resolved
 

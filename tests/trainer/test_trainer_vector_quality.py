@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from inclet.envs.instructions import novel_phrasings
-from inclet.trainer.vector_quality.scores import (
+from inclet.trainer.vectors.quality.scores import (
     centroid_accuracy,
     held_out_phrasing_accuracy,
     loo_accuracy,
@@ -19,7 +19,7 @@ from inclet.trainer.vector_quality.scores import (
     scores,
     silhouette,
 )
-from inclet.trainer.vector_quality.sets import instruction_sets
+from inclet.trainer.vectors.quality.sets import instruction_sets
 
 BIN = Path(sys.executable).parent
 

@@ -14,8 +14,8 @@ from fastapi.testclient import TestClient
 
 from inclet.shared.http import service_app
 from inclet.trainer.api.routes import api, health
-from inclet.trainer.config import RunConfig
-from inclet.trainer.runs import RunBusy, RunState, RunStore
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.runs.store import RunBusy, RunState, RunStore
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.web import routes as web
 from inclet.trainer.web import vendor
@@ -174,7 +174,7 @@ def test_stop_and_resume_call_the_manager_and_say_what_it_said(tmp_path: Path) -
 def test_an_open_env_run_plays_its_own_missions_on_the_watch_page(client: TestClient) -> None:
     """An env declared without tasks (its oracle reading each mission's side): nothing to pick, the seed's own
     mission plays, rendered through the env's own frames."""
-    from inclet.trainer.training import train
+    from inclet.trainer.run.training import train
     from tests.envs.tiny_mission_env import MISSIONS, declaration
 
     env = declaration(tasks=[], mission_parts={"side": ["left", "right"]})

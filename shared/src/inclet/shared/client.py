@@ -11,8 +11,10 @@ from collections.abc import Sequence
 import httpx
 import numpy as np
 
+from inclet.shared.errors import plain_errors
 from inclet.shared.schemas import (
     MAX_BATCH,
+    EncodeOptions,
     EncodeRequest,
     EncodeResponse,
     EncodeResult,
@@ -33,7 +35,8 @@ class EncoderRequestError(EncoderError):
     """The encoder rejected the request (4xx): retrying would not help."""
 
     def __init__(self, status_code: int, detail: object) -> None:
-        super().__init__(f"encoder rejected the request ({status_code}): {detail}")
+        said = plain_errors(detail) if isinstance(detail, list) and all(isinstance(d, dict) for d in detail) else detail
+        super().__init__(f"encoder rejected the request ({status_code}): {said}")
         self.status_code = status_code
         self.detail = detail
 
@@ -80,23 +83,25 @@ class EncoderClient:
     def ready(self) -> ReadyResponse:
         return ReadyResponse.model_validate(self._request("GET", "/readyz"))
 
-    def encode_batch(self, instructions: Sequence[str], **options: object) -> EncodeResponse:
-        """One `POST /encode` for at most MAX_BATCH instructions; options are `EncodeRequest` fields."""
-        request = EncodeRequest(instructions=list(instructions), **options)
+    def encode_batch(self, instructions: Sequence[str], options: EncodeOptions | None = None) -> EncodeResponse:
+        """One `POST /encode` for at most MAX_BATCH instructions, encoded as `options` say (default: the
+        service's defaults)."""
+        fields = (options or EncodeOptions()).model_dump(exclude_none=True)
+        request = EncodeRequest(instructions=list(instructions), **fields)
         body = request.model_dump(exclude_none=True)
         return EncodeResponse.model_validate(self._request("POST", "/encode", json=body))
 
-    def encode_results(self, instructions: Sequence[str], **options: object) -> list[EncodeResult]:
+    def encode_results(self, instructions: Sequence[str], options: EncodeOptions | None = None) -> list[EncodeResult]:
         """Results (vector, whether the cache served it, ...) for any number of instructions, in order, in as few
         calls as the batch limit allows."""
         results: list[EncodeResult] = []
         for start in range(0, len(instructions), MAX_BATCH):
-            results.extend(self.encode_batch(instructions[start : start + MAX_BATCH], **options).results)
+            results.extend(self.encode_batch(instructions[start : start + MAX_BATCH], options).results)
         return results
 
-    def encode(self, instructions: Sequence[str], **options: object) -> list[np.ndarray]:
+    def encode(self, instructions: Sequence[str], options: EncodeOptions | None = None) -> list[np.ndarray]:
         """Vectors for any number of instructions, in order, in as few calls as the batch limit allows."""
-        return [np.asarray(r.vector, dtype=np.float32) for r in self.encode_results(instructions, **options)]
+        return [np.asarray(r.vector, dtype=np.float32) for r in self.encode_results(instructions, options)]
 
     def _request(self, method: str, path: str, **kwargs: object) -> dict:
         give_up_at = time.monotonic() + self.deadline_s

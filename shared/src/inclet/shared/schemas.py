@@ -22,20 +22,12 @@ DEFAULT_SEED = 0
 DEFAULT_PROJECTION_SEED = 0
 
 
-class EncodeRequest(BaseModel):
-    """One instruction (`instruction`) or a batch (`instructions`) to turn into task vectors."""
+class EncodeOptions(BaseModel):
+    """How to encode: the method and its settings, every field of a request but the instructions. A client sends
+    one with each batch (`EncoderClient.encode(texts, options)`)."""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={"oneOf": [{"required": ["instruction"]}, {"required": ["instructions"]}]},
-    )
+    model_config = ConfigDict(extra="forbid")
 
-    instruction: str | SkipJsonSchema[None] = Field(
-        None, description="A single natural-language instruction. Give this or `instructions`, not both."
-    )
-    instructions: Annotated[list[str], Field(min_length=1, max_length=MAX_BATCH)] | SkipJsonSchema[None] = Field(
-        None, description=f"A batch of 1..{MAX_BATCH} instructions; results come back in the same order."
-    )
     method: Method = Field(
         "inclet",
         description=(
@@ -81,6 +73,23 @@ class EncodeRequest(BaseModel):
             "Fail with 422 when a demonstration still does not parse after the re-sampling bound, "
             "instead of falling back to its raw text."
         ),
+    )
+
+
+class EncodeRequest(EncodeOptions):
+    """One instruction (`instruction`) or a batch (`instructions`) to turn into task vectors, and how (the
+    `EncodeOptions` fields)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"oneOf": [{"required": ["instruction"]}, {"required": ["instructions"]}]},
+    )
+
+    instruction: str | SkipJsonSchema[None] = Field(
+        None, description="A single natural-language instruction. Give this or `instructions`, not both."
+    )
+    instructions: Annotated[list[str], Field(min_length=1, max_length=MAX_BATCH)] | SkipJsonSchema[None] = Field(
+        None, description=f"A batch of 1..{MAX_BATCH} instructions; results come back in the same order."
     )
 
     @field_validator("instruction")

@@ -17,6 +17,11 @@ class ServiceSettings(BaseSettings):
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Largest accepted request body (413 above).")
     cors_origins: list[str] = Field(default_factory=list, description="Allowed CORS origins; empty: CORS off.")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+    public_docs: bool = Field(
+        False,
+        description="Serve the API docs (/docs, /redoc, /openapi.json) without the token; with a token set they "
+        "need it otherwise. Their scripts are served by the service itself, so they work offline.",
+    )
 
     @field_validator("*", mode="before")
     @classmethod

@@ -6,7 +6,7 @@ episode's instruction is (an ``info`` key, or an observation field such as BabyA
 shows (an ``info`` key, or a step reward above a threshold), which observation parts form the state, and,
 where the user has them, the tasks with their train and test phrasings: splits, the oracle, the one-hot and
 the per-task reports need those; an open set may instead name held-out patterns and the parts of its missions
-(for the oracle). :class:`inclet.envs.declared.DeclaredEnv` makes the env it describes; CLEVR-Robot,
+(for the oracle). :class:`inclet.envs.adapter.DeclaredEnv` makes the env it describes; CLEVR-Robot,
 FrankaKitchen and BabyAI GoToLocal are declarations too (:func:`builtin`).
 """
 

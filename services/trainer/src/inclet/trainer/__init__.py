@@ -1,24 +1,19 @@
 """The InCLET trainer: PPO policies conditioned on task vectors, one run folder per run.
 
-The modules, in the order the data flows (instruction -> encoder vector -> policy input -> PPO -> run folder):
+The subpackages, in the order the data flows (instruction -> task vector -> policy input -> PPO -> run folder):
 
-- `config`: what a run trains and how (`RunConfig`); `settings`, `connection`: the service and its encoder link.
-- `conditioning`: a vector per instruction (oracle, one-hot, encoder) and the wrappers that append it to the state;
-  `standardization`: the per-dimension scaling of encoder vectors.
-- `env_factory`: the VecEnvs a run trains and evaluates on; `policy`: how the nets read `[state, vector]`.
-- `ppo`: the PPO a run trains; `callbacks`: what happens between its steps; `checkpoints`: save and resume.
-- `evaluation`: success rates of a policy on one split; `evaluator`: a run's evaluations, recorded.
-- `training`: `train()`, one run start to finish; `listener`: what a caller hears from it.
-- `run_folder`: the files of a run folder; `environment_record`: its `environment.json`; `report`: its
-  `report.md`.
-- `runs`: the run store and `execute_run`; `scheduler`: runs on Ray; `main`, `api`: the HTTP service.
-- `experiment`: a grid of runs and its results; `vector_quality`: offline scores of task vectors.
-- `render`: an episode of a trained policy as frames and a GIF, and the clips of a run's report.
+- `vectors`: where a run's task vectors come from (oracle, one-hot, the encoder over HTTP), how its policy reads
+  them (standardisation, principal components, the wrappers that append them to the state), their offline quality.
+- `run`: one run, start to finish: its config and presets, the VecEnvs, PPO, evaluation, checkpoints.
+- `runs`: many runs: the run store and folders, executing a stored run, Ray, experiment grids and their statistics.
+- `outputs`: what a run leaves for people: its report, learning curve and rendered episodes.
+- `api`, `web`: the HTTP service's JSON routes and pages (`main` builds the app, `settings` configures it).
 - `cli`, `commands`: the `inclet-trainer` command line, one module per command.
 """
 
 import os
 
 # MuJoCo binds its OpenGL backend from MUJOCO_GL when it is first imported; unset, that is GLFW, which needs a
-# display. Rendering episodes (`render`) is headless: Mesa's EGL, on the CPU, unless the caller chose a backend.
+# display. Rendering episodes (`outputs.episodes`) is headless: Mesa's EGL, on the CPU, unless the caller chose
+# a backend.
 os.environ.setdefault("MUJOCO_GL", "egl")

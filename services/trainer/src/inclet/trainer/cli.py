@@ -7,10 +7,11 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from inclet.shared.settings import load_settings
-from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, PRESETS
+from inclet.trainer.commands.usage import EXIT_USAGE, UsageError
+from inclet.trainer.run.config import DEFAULT_PRESET, METHODS, PRESETS
 from inclet.trainer.settings import TrainerSettings
 
 # The main job's budget: an experiment's 1M steps, evaluated as often, in about 15 minutes on 2 cores, encoding
@@ -61,10 +62,19 @@ def _overrides(pairs: list[tuple[list[str], Any]]) -> dict[str, Any]:
     return out
 
 
-def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
-    parser.add_argument("--runs-dir", type=Path, help="Folder of run folders (default: INCLET_TRAINER_RUNS_DIR).")
-    parser.add_argument("--seed", type=int, default=0)
+class _Parser(argparse.ArgumentParser):
+    """argparse, its errors in one line and a pointer to the help (not the whole usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser, encoder_help: str) -> None:
+    parser.add_argument("--encoder-url", help=encoder_help)
+    parser.add_argument(
+        "--runs-dir", type=Path, help="Folder of run folders (default: INCLET_TRAINER_RUNS_DIR, else ./runs)."
+    )
+    parser.add_argument("--seed", type=int, default=0, help="Seed of PPO, the envs and evaluations (default: 0).")
     _add_set_option(parser, "Override a run-config field, e.g. --set n_envs=8 --set ppo.ent_coef=0.05 (JSON values).")
 
 
@@ -75,39 +85,85 @@ def _add_set_option(parser: argparse.ArgumentParser, help: str) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="inclet-trainer", description="InCLET trainer.")
-    commands = parser.add_subparsers(dest="command", required=True)
-    serve = commands.add_parser("serve", help="Run the HTTP run service (settings from INCLET_TRAINER_*).")
-    serve.add_argument("--host", help="Bind address (default: INCLET_TRAINER_HOST or 127.0.0.1).")
-    serve.add_argument("--port", type=int, help="Port (default: INCLET_TRAINER_PORT or 8100).")
+def _add_preset_options(parser: argparse.ArgumentParser, *, preset_default: str | None = DEFAULT_PRESET) -> None:
+    presets = "; ".join(f"{name}: {preset.description}" for name, preset in PRESETS.items())
+    parser.add_argument(
+        "--method",
+        choices=METHODS,
+        metavar="METHOD",
+        help=f"Task representation, one of {', '.join(METHODS)} (default: the preset's).",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=preset_default,
+        help=f"Named defaults under the explicit options ({presets}; default: {DEFAULT_PRESET}).",
+    )
 
-    train = commands.add_parser("train", help="Train one run in this process, with a progress bar.")
+
+def _command(commands: Any, name: str, summary: str, description: str) -> argparse.ArgumentParser:
+    return commands.add_parser(name, help=summary, description=f"{summary} {description}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="inclet-trainer",
+        description="Train PPO policies on task vectors from the InCLET encoder: one run, a grid, or the main job; "
+        "serve the run service and its pages.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    serve = _command(
+        commands,
+        "serve",
+        "Run the HTTP run service and its pages.",
+        "Settings come from INCLET_TRAINER_* variables (docs/configuration.md); runs train on Ray.",
+    )
+    serve.add_argument("--host", help="Bind address (default: INCLET_TRAINER_HOST, else 127.0.0.1).")
+    serve.add_argument("--port", type=int, help="Port (default: INCLET_TRAINER_PORT, else 8100).")
+
+    train = _command(
+        commands,
+        "train",
+        "Train one run in this process, with a progress bar.",
+        "A new run gets a folder under --runs-dir; --resume continues one from its latest checkpoint. Ctrl-C "
+        "checkpoints and stops.",
+    )
     train.add_argument(
         "--env",
         type=_env,
         default="clevr_robot",
-        help="clevr_robot, franka_kitchen, babyai_gotolocal, or an env declaration file (ENV.json).",
+        help="clevr_robot, franka_kitchen, babyai_gotolocal, or an env declaration file ENV.json "
+        "(default: clevr_robot).",
     )
-    train.add_argument("--method", default="inclet", help="inclet, inclet-last, inclet-norp, llm, llm-rp, ...")
-    train.add_argument("--steps", type=int, help="Step budget (default: the paper's for the env).")
+    _add_preset_options(train)
+    train.add_argument("--steps", type=int, help="Step budget (default: the paper's for the env: 2.5M, kitchen 4.5M).")
     train.add_argument("--resume", metavar="RUN_DIR", type=Path, help="Continue the run in RUN_DIR.")
-    train.add_argument("--preset", choices=sorted(PRESETS), help="Named run defaults (e.g. paper-table2).")
-    _add_run_arguments(train)
+    _add_run_arguments(train, "Encoder base URL (default: INCLET_TRAINER_ENCODER_URL, else http://127.0.0.1:8000).")
 
-    experiment = commands.add_parser(
-        "experiment", help="A grid of methods x seeds on one env; results.md and figure3.png (resumable)."
+    experiment = _command(
+        commands,
+        "experiment",
+        "Train a grid of methods x seeds on one env; write results.md and figure3.png.",
+        "Resumable: the same command on the same folder skips finished runs and resumes the others.",
     )
     experiment.add_argument("--out", type=Path, required=True, help="Experiment folder (resumes when it exists).")
     experiment.add_argument(
-        "--env", type=_env, help="clevr_robot (default), franka_kitchen, babyai_gotolocal, or an env declaration file."
+        "--env",
+        type=_env,
+        help="clevr_robot, franka_kitchen, babyai_gotolocal, or an env declaration file (default: clevr_robot).",
     )
     experiment.add_argument(
-        "--methods", type=_csv(str), help="Comma-separated (default: the paper's Figure 3 and the grounded InCLET)."
+        "--methods",
+        type=_csv(str),
+        help="Comma-separated (default: the paper's Figure 3 methods and the preset's method).",
     )
     experiment.add_argument("--seeds", type=_csv(int), help="Comma-separated seeds (default: 0,1,2).")
     experiment.add_argument("--steps", type=int, help="Steps per run (default: the paper's for the env).")
-    experiment.add_argument("--preset", choices=sorted(PRESETS), help="Named run defaults (e.g. paper-table2).")
+    experiment.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help=f"Named defaults of every run (default: {DEFAULT_PRESET}, or the saved grid's when resuming).",
+    )
     experiment.add_argument("--encoder-url", help="Encoder base URL (default: start one when a method needs it).")
     experiment.add_argument(
         "--results-only",
@@ -117,29 +173,64 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_set_option(experiment, "Override a run-config field of every run (JSON values).")
 
-    vectors = commands.add_parser(
-        "evaluate-vectors", help="Offline quality of an encoder's task vectors: 1-NN, centroid, silhouette, PCA."
+    vectors = _command(
+        commands,
+        "evaluate-vectors",
+        "Score an encoder's task vectors offline: 1-NN, nearest centroid, silhouette, PCA figures.",
+        "Every train, test and novel instruction of each env is encoded through a running encoder.",
     )
     vectors.add_argument("--out", type=Path, required=True, help="Folder for results.{json,md}, PCA figures, demos.")
-    vectors.add_argument("--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL).")
-    vectors.add_argument("--envs", type=_csv(str), default=["clevr_robot", "franka_kitchen"], help="Comma-separated.")
-    vectors.add_argument("--methods", type=_csv(str), help="Comma-separated (default: the baselines and both InCLETs).")
+    vectors.add_argument(
+        "--encoder-url", help="Encoder base URL (default: INCLET_TRAINER_ENCODER_URL, else http://127.0.0.1:8000)."
+    )
+    vectors.add_argument(
+        "--envs",
+        type=_csv(str),
+        default=["clevr_robot", "franka_kitchen"],
+        help="Comma-separated (default: clevr_robot,franka_kitchen).",
+    )
+    vectors.add_argument(
+        "--methods", type=_csv(str), help="Comma-separated (default: sentence, llm, llm-rp, inclet and the preset's)."
+    )
+    components = PRESETS[DEFAULT_PRESET].read.get("vector_components", 0)
     vectors.add_argument(
         "--components",
         type=int,
-        default=CHOSEN_READ["vector_components"],
+        default=components,
         help="Also score on the train vectors' first K principal components, as a `vector_components=K` policy "
-        f"reads them (default {CHOSEN_READ['vector_components']}, the chosen read; 0: not).",
+        f"reads them (default: {components}, the {DEFAULT_PRESET} preset's read; 0: not).",
     )
     _add_set_option(vectors, "An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).")
 
-    main = commands.add_parser("main", help="The main job: encoder + InCLET on CLEVR-Robot + report.")
-    main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default {MAIN_STEPS}).")
-    main.add_argument("--eval-every", type=int, default=MAIN_EVAL_EVERY)
-    main.add_argument("--method", default=CHOSEN_METHOD, help=f"Task representation (default {CHOSEN_METHOD}).")
-    _add_run_arguments(main)
+    main = _command(
+        commands,
+        "main",
+        "The main job: an encoder, a policy on CLEVR-Robot, its evaluation and report.",
+        "Starts an embedded encoder unless --encoder-url names one, encodes the 144 instructions, trains, and "
+        "writes the run's report.md.",
+    )
+    main.add_argument("--steps", type=int, default=MAIN_STEPS, help=f"Step budget (default: {MAIN_STEPS:,}).")
+    main.add_argument(
+        "--eval-every",
+        type=int,
+        default=MAIN_EVAL_EVERY,
+        help=f"Steps between evaluations (default: {MAIN_EVAL_EVERY:,}).",
+    )
+    _add_preset_options(main)
+    main.add_argument(
+        "--references",
+        type=Path,
+        help="A references file (JSON listing experiments' results.json) whose policies the report shows beside the "
+        "run's (default: none; `make run` passes bench/results/main_job/references.json).",
+    )
+    _add_run_arguments(main, "Encoder base URL (default: start an embedded encoder for the job).")
 
-    render = commands.add_parser("render", help="Watch a trained run: one episode of its policy as an animated GIF.")
+    render = _command(
+        commands,
+        "render",
+        "Watch a trained run: one episode of its policy as an animated GIF.",
+        "The latest checkpoint plays; the verdict, return and frame count are printed.",
+    )
     render.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="The run folder (its latest checkpoint plays).")
     render.add_argument(
         "--instruction",
@@ -149,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument(
         "--task", help="Task id to score against (default: the instruction's own; required outside the catalogue)."
     )
-    render.add_argument("--seed", type=int, default=0, help="Seed of the episode's start (and sampled actions).")
+    render.add_argument("--seed", type=int, default=0, help="Seed of the episode's start and actions (default: 0).")
     render.add_argument("--out", type=Path, default=Path("episode.gif"), help="The GIF (default: episode.gif).")
     render.add_argument(
         "--encoder-url", help="Encoder for an instruction outside the run's vector table (default: the run's own)."
@@ -158,14 +249,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from inclet.trainer.scheduler import RayUnavailable
+    from inclet.trainer.runs.ray_runs import RayUnavailable
 
     args = build_parser().parse_args(argv)
     try:
         _run(args)
-    except RayUnavailable as exc:
+    except (RayUnavailable, UsageError) as exc:
         print(f"inclet-trainer {args.command}: {exc}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(EXIT_USAGE)
 
 
 def _run(args: argparse.Namespace) -> None:
@@ -202,7 +293,7 @@ def _run(args: argparse.Namespace) -> None:
 def _serve(settings: TrainerSettings, args: argparse.Namespace) -> None:
     from inclet.shared.http import serve
     from inclet.trainer.main import create_app
-    from inclet.trainer.scheduler import check_reachable, cluster_address
+    from inclet.trainer.runs.ray_runs import check_reachable, cluster_address
 
     check_reachable(cluster_address(settings))  # before uvicorn, which would report it as a traceback
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")

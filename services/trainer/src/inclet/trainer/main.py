@@ -7,8 +7,8 @@ from fastapi import FastAPI
 
 from inclet.shared.http import service_app
 from inclet.trainer.api.routes import api, health
-from inclet.trainer.runs import RunStore
-from inclet.trainer.scheduler import RayRuns
+from inclet.trainer.runs.ray_runs import RayRuns
+from inclet.trainer.runs.store import RunStore
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.web import routes as web
 

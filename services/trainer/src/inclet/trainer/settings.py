@@ -6,7 +6,7 @@ from pydantic import Field, SecretStr
 from pydantic_settings import SettingsConfigDict
 
 from inclet.shared.settings import ServiceSettings
-from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.vectors.connection import EncoderConnection
 
 
 class TrainerSettings(ServiceSettings):

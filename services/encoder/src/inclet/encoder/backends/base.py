@@ -50,6 +50,44 @@ class Guide(Protocol):
     def __call__(self, text: str, sampled: int) -> bool | str: ...
 
 
+@dataclass(frozen=True)
+class GenerationRequest:
+    """What a generator is asked: one completion per prompt (a user message; the backend applies any chat
+    template).
+
+    `prompt_head` is text every prompt starts with (a template before its variable part): a backend may compute it
+    once and reuse it. `response_prefix` (one for all rows, or one per row) is written as the start of the model's
+    answer; returned texts include it. `guide` says, as a row grows, whether it goes on, stops, or gets text
+    written for it. A row also stops at end of sequence or after `max_new_tokens` tokens (sampled or written).
+
+    Whenever rows finish, `abandon(finished)` (finished[i]: row i's text, or None while it runs) may name running
+    rows whose result is no longer needed: they stop at once and come back with `complete=False`.
+
+    `copy_words` (one list per row, or none) are the words whose first tokens `sampling.copy_bias` raises in that
+    row; a backend that cannot bias its logits raises `SamplingUnsupported` for a copy bias.
+
+    Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the batch's
+    shape, so callers that need exact reproducibility keep batch shapes fixed.)
+    """
+
+    prompts: Sequence[str]
+    seeds: Sequence[int]
+    max_new_tokens: int
+    sampling: Sampling
+    guide: Guide
+    response_prefix: str | Sequence[str] = ""
+    prompt_head: str = ""
+    abandon: Callable[[list[str | None]], Iterable[int]] | None = None
+    copy_words: Sequence[Sequence[str]] = ()
+
+    @property
+    def prefixes(self) -> list[str]:
+        """Each row's response prefix."""
+        if isinstance(self.response_prefix, str):
+            return [self.response_prefix] * len(self.prompts)
+        return list(self.response_prefix)
+
+
 class Generator(Protocol):
     """What imagines the demonstrations: a causal LM in process, or a server (see `backends.registry`)."""
 
@@ -62,36 +100,8 @@ class Generator(Protocol):
         """None when it can generate now, else why not (a server that does not answer)."""
         ...
 
-    def generate(
-        self,
-        prompts: Sequence[str],
-        seeds: Sequence[int],
-        *,
-        max_new_tokens: int,
-        sampling: Sampling,
-        guide: Guide,
-        response_prefix: str | Sequence[str] = "",
-        prompt_head: str = "",
-        abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
-        copy_words: Sequence[Sequence[str]] = (),
-    ) -> list[Generation]:
-        """Sample one completion per prompt (a user message; the backend applies any chat template).
-
-        `prompt_head` is text every prompt starts with (a template before its variable part): a backend may
-        compute it once and reuse it.
-        `response_prefix` (one for all rows, or one per row) is written as the start of the model's answer;
-        returned texts include it. `guide` says, as a row grows, whether it goes on, stops, or gets text
-        written for it. A row also stops at end of sequence or after max_new_tokens tokens (sampled or written).
-
-        Whenever rows finish, `abandon(finished)` (finished[i]: row i's text, or None while it runs) may name
-        running rows whose result is no longer needed: they stop at once and come back with `complete=False`.
-
-        `copy_words` (one list per row, or none) are the words whose first tokens `sampling.copy_bias` raises in
-        that row; a backend that cannot bias its logits raises `SamplingUnsupported` for a copy bias.
-
-        Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the
-        batch's shape, so callers that need exact reproducibility keep batch shapes fixed.)
-        """
+    def generate(self, request: "GenerationRequest") -> list[Generation]:
+        """Sample one completion per prompt of `request`, as it says (`GenerationRequest`)."""
         ...
 
 

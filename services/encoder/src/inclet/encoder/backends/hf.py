@@ -8,7 +8,7 @@ prompt prefix that all rows share (chat header and the template up to the instru
 import copy
 import logging
 from collections import deque
-from collections.abc import Callable, Generator, Iterable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -18,7 +18,7 @@ from transformers import PreTrainedModel
 from transformers.cache_utils import DynamicCache
 
 from inclet.encoder.backends import llama_decoder
-from inclet.encoder.backends.base import Generation, Guide, Sampling, TokenBoundaryError
+from inclet.encoder.backends.base import Generation, GenerationRequest, Sampling, TokenBoundaryError
 from inclet.encoder.backends.sources import LoadedModel, ModelSourceError
 
 if TYPE_CHECKING:
@@ -115,26 +115,17 @@ class TransformersLM:
         return self._prompt_ids(prompt_head, "") if prompt_head else []
 
     @torch.inference_mode()
-    def generate(
-        self,
-        prompts: Sequence[str],
-        seeds: Sequence[int],
-        *,
-        max_new_tokens: int,
-        sampling: Sampling,
-        guide: Guide,
-        response_prefix: str | Sequence[str] = "",
-        prompt_head: str = "",
-        abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
-        copy_words: Sequence[Sequence[str]] = (),
-    ) -> list[Generation]:
-        prefixes = [response_prefix] * len(prompts) if isinstance(response_prefix, str) else list(response_prefix)
+    def generate(self, request: GenerationRequest) -> list[Generation]:
+        prompts, seeds, sampling, guide, abandon = (
+            request.prompts, request.seeds, request.sampling, request.guide, request.abandon
+        )  # fmt: skip
+        copy_words, prefixes = request.copy_words, request.prefixes
         # An instruction's n samples share its words: each distinct list is tokenised once.
         ids_of = {tuple(words): self._word_start_ids(words) for words in copy_words} if sampling.copy_bias else {}
         biased = [ids_of[tuple(words)] for words in copy_words] if ids_of else []
         biased += [[]] * (len(prompts) - len(biased))
         prompt_ids = [self._prompt_ids(p, prefix) for p, prefix in zip(prompts, prefixes, strict=True)]
-        head_ids = self._head_ids(prompt_head)
+        head_ids = self._head_ids(request.prompt_head)
         finished: list[str | None] = [None] * len(prompts)
         groups = self._groups(prompt_ids)
         jobs = []
@@ -154,7 +145,7 @@ class TransformersLM:
                     [prompt_ids[r] for r in rows],
                     head_ids,
                     group_seeds,
-                    max_new_tokens,
+                    request.max_new_tokens,
                     sampling,
                     guide_row,
                     on_finish,

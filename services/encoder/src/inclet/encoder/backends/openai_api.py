@@ -9,11 +9,17 @@ guide's line budget, the guide then deciding what comes next, exactly as it does
 import asyncio
 import hashlib
 import random
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable
 
 import httpx
 
-from inclet.encoder.backends.base import Generation, GeneratorUnavailable, Guide, Sampling, SamplingUnsupported
+from inclet.encoder.backends.base import (
+    Generation,
+    GenerationRequest,
+    GeneratorUnavailable,
+    Sampling,
+    SamplingUnsupported,
+)
 
 # Status codes worth another try: the server is busy or restarting.
 _TRANSIENT = {408, 425, 429, 500, 502, 503, 504}
@@ -65,39 +71,18 @@ class OpenAIGenerator:
             return f"generator server {self.url}/models answered {response.status_code}"
         return None
 
-    def generate(
-        self,
-        prompts: Sequence[str],
-        seeds: Sequence[int],
-        *,
-        max_new_tokens: int,
-        sampling: Sampling,
-        guide: Guide,
-        response_prefix: str | Sequence[str] = "",
-        prompt_head: str = "",
-        abandon: Callable[[list[str | None]], Iterable[int]] | None = None,
-        copy_words: Sequence[Sequence[str]] = (),
-    ) -> list[Generation]:
-        if sampling.copy_bias and copy_words:
+    def generate(self, request: GenerationRequest) -> list[Generation]:
+        if request.sampling.copy_bias and request.copy_words:
             # A logit bias names token ids, and the server's vocabulary is not known here.
             raise SamplingUnsupported(
-                f"the generator server {self.url} cannot apply a copy bias ({sampling.id}): "
+                f"the generator server {self.url} cannot apply a copy bias ({request.sampling.id}): "
                 "methods that sample with one need an in-process generator"
             )
         # Every row runs to its end: rows finish on the server in an order that depends on its load, so stopping
         # some early would make the chosen demos depend on timing (the caller orders them by tokens instead).
-        prefixes = [response_prefix] * len(prompts) if isinstance(response_prefix, str) else list(response_prefix)
-        return asyncio.run(self._generate(prompts, seeds, prefixes, max_new_tokens, sampling, guide))
+        return asyncio.run(self._generate(request))
 
-    async def _generate(
-        self,
-        prompts: Sequence[str],
-        seeds: Sequence[int],
-        prefixes: list[str],
-        max_new_tokens: int,
-        sampling: Sampling,
-        guide: Guide,
-    ) -> list[Generation]:
+    async def _generate(self, request: GenerationRequest) -> list[Generation]:
         limit = asyncio.Semaphore(self._concurrency)
         timeout = httpx.Timeout(self._timeout_s, connect=min(self._timeout_s, 5.0))
         async with httpx.AsyncClient(
@@ -107,9 +92,10 @@ class OpenAIGenerator:
             async def row(prompt: str, seed: int, prefix: str) -> Generation:
                 async with limit:
                     rendered = self._render(prompt, "")
-                    return await self._row(client, rendered, seed, prefix, max_new_tokens, sampling, guide)
+                    return await self._row(client, rendered, seed, prefix, request)
 
-            return list(await asyncio.gather(*(row(*r) for r in zip(prompts, seeds, prefixes, strict=True))))
+            rows = zip(request.prompts, request.seeds, request.prefixes, strict=True)
+            return list(await asyncio.gather(*(row(*r) for r in rows)))
 
     async def _row(
         self,
@@ -117,11 +103,10 @@ class OpenAIGenerator:
         prompt: str,
         seed: int,
         prefix: str,
-        max_new_tokens: int,
-        sampling: Sampling,
-        guide: Guide,
+        request: GenerationRequest,
     ) -> Generation:
         """One sample, a line at a time: each request continues the text so far up to its next line break."""
+        max_new_tokens, sampling, guide = request.max_new_tokens, request.sampling, request.guide
         text, used, sampled = prefix, 0, 0
         for part in range(max_new_tokens):  # each request decodes at least one token
             budget = min(guide.max_line_tokens - sampled, max_new_tokens - used)

@@ -20,6 +20,7 @@ import numpy as np
 
 from inclet.encoder.backends.base import (
     Generation,
+    GenerationRequest,
     Generator,
     GeneratorUnavailable,
     LanguageModel,
@@ -344,7 +345,7 @@ class EncodingPipeline:
         """One demonstration sample per (instruction, seed), kept to the format by the guide."""
         style = imagination.prompt
         sampling = self.sampling(imagination)
-        return self.generator.generate(
+        request = GenerationRequest(
             [prompts.generation_prompt(t, style) for t in texts],
             seeds,
             max_new_tokens=max_new_tokens,
@@ -355,6 +356,7 @@ class EncodingPipeline:
             abandon=abandon,
             copy_words=[prompts.content_words(t) for t in texts] if sampling.copy_bias else (),
         )
+        return self.generator.generate(request)
 
     def _sentence_embedder(self) -> TextEmbedder:
         if self._embedder is None:

@@ -4,7 +4,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from inclet.trainer.scheduler import RayRuns
+from inclet.trainer.runs.ray_runs import RayRuns
 from inclet.trainer.settings import TrainerSettings
 
 

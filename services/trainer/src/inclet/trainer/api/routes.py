@@ -6,20 +6,23 @@ import httpx
 from fastapi import APIRouter, HTTPException, Query, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from inclet.envs.declared import DeclarationError
+from inclet.envs.adapter import DeclarationError
+from inclet.shared.http import json_safe
 from inclet.shared.schemas import ErrorResponse
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
-from inclet.trainer.config import (
+from inclet.trainer.run.config import (
+    DEFAULT_PRESET,
     ENV_DESCRIPTION,
     EnvChoice,
     MethodName,
+    PresetName,
     RunConfig,
     merge_overrides,
     refuse_owned_fields,
 )
-from inclet.trainer.env_factory import check_env
-from inclet.trainer.run_folder import RunPaths
-from inclet.trainer.runs import RunBusy, RunState
+from inclet.trainer.run.envs import check_env
+from inclet.trainer.runs.folder import RunPaths
+from inclet.trainer.runs.store import RunBusy, RunState
 from inclet.trainer.settings import TrainerSettings
 
 health = APIRouter(tags=["health"])
@@ -32,7 +35,14 @@ class RunRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     env: EnvChoice = Field(description=ENV_DESCRIPTION)
-    method: MethodName = Field("inclet", description="Task representation (an encoder method, `onehot`, `oracle`).")
+    method: MethodName | None = Field(
+        None, description="Task representation (an encoder method, `onehot`, `oracle`); unset: the preset's."
+    )
+    preset: PresetName = Field(
+        DEFAULT_PRESET,
+        description="Named defaults under the request's fields: `recommended` (its method read through 16 principal "
+        "components) or `paper` (the paper's method and PPO settings).",
+    )
     budget: int = Field(gt=0, description="Environment steps per run.")
     seeds: list[int] = Field([0], min_length=1, max_length=32, description="One run per seed.")
     overrides: dict[str, Any] = Field(
@@ -45,7 +55,8 @@ class RunRequest(BaseModel):
     @field_validator("overrides")
     @classmethod
     def _no_second_say(cls, value: dict[str, Any]) -> dict[str, Any]:
-        return refuse_owned_fields(value, {"env": "env", "method": "method", "total_steps": "budget", "seed": "seeds"})
+        owners = {"env": "env", "method": "method", "total_steps": "budget", "seed": "seeds", "preset": "preset"}
+        return refuse_owned_fields(value, owners)
 
 
 class LogsResponse(BaseModel):
@@ -54,12 +65,14 @@ class LogsResponse(BaseModel):
 
 
 def _config(request: RunRequest, seed: int, settings: TrainerSettings) -> RunConfig:
-    base = {"env": request.env, "method": request.method, "total_steps": request.budget, "seed": seed}
+    base = {"env": request.env, "total_steps": request.budget, "seed": seed, "preset": request.preset}
+    if request.method is not None:
+        base["method"] = request.method
     try:
         config = RunConfig.model_validate(merge_overrides(base, request.overrides))
     except ValidationError as exc:
         errors = [{**e, "loc": ["body", "overrides", *e["loc"]]} for e in exc.errors(include_url=False)]
-        raise HTTPException(422, [{k: v for k, v in e.items() if k != "ctx"} for e in errors]) from None
+        raise HTTPException(422, json_safe([{k: v for k, v in e.items() if k != "ctx"} for e in errors])) from None
     return settings.encoder().resolve(config)
 
 

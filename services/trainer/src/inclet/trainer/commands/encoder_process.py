@@ -5,9 +5,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from tqdm import tqdm
-
 from inclet.shared.process import start_service
+from inclet.trainer.outputs.terminal import progress
 
 
 @contextmanager
@@ -15,7 +14,7 @@ def encoder_process(log_path: Path, defaults: dict[str, str] | None = None, time
     """Start `inclet-encoder serve` and wait until ready; `defaults` are INCLET_ENCODER_* values the caller's
     environment does not set (the model is SmolLM2 unless INCLET_ENCODER_MODEL says otherwise)."""
     env = {**(defaults or {}), **os.environ}
-    with tqdm(desc="starting the encoder (loading the LLM)", bar_format="{desc}: {elapsed}") as spinner:
+    with progress(desc="starting the encoder (loading the LLM)", bar_format="{desc}: {elapsed}") as spinner:
         service = start_service(
             "inclet-encoder", env, log_path=log_path, timeout_s=timeout_s, on_wait=lambda: spinner.update(0)
         )

@@ -1,17 +1,17 @@
-"""`inclet-trainer evaluate-vectors`: the offline quality of an encoder's task vectors (`vector_quality`)."""
+"""`inclet-trainer evaluate-vectors`: the offline quality of an encoder's task vectors (`vectors.quality`)."""
 
 import argparse
 import sys
 from typing import Any
 
-from pydantic import ValidationError
-
 from inclet.envs.instructions import ENVS
 from inclet.shared.client import EncoderError
-from inclet.shared.schemas import EncodeRequest
+from inclet.shared.errors import plain_error
+from inclet.shared.schemas import EncodeOptions
+from inclet.trainer.commands.usage import EXIT_USAGE
 from inclet.trainer.settings import TrainerSettings
-from inclet.trainer.vector_quality.evaluate import DEFAULT_METHODS, evaluate
-from inclet.trainer.vector_quality.sets import instruction_sets
+from inclet.trainer.vectors.quality.evaluate import DEFAULT_METHODS, evaluate
+from inclet.trainer.vectors.quality.sets import instruction_sets
 
 
 def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace, options: dict[str, Any]) -> int:
@@ -19,7 +19,7 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
     methods = args.methods or DEFAULT_METHODS
     try:
         for method in methods:
-            EncodeRequest(instruction="check", method=method, **options)
+            EncodeOptions(method=method, **options)
         if args.components < 0:
             raise ValueError(f"--components must be 0 (not scored) or more, not {args.components}")
         bad_envs = [e for e in args.envs if e not in ENVS]
@@ -31,9 +31,9 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
             if args.components >= len(train):
                 raise ValueError(f"--components {args.components}: {env} has {len(train)} train instructions, "
                                  f"so at most {len(train) - 1} principal components")  # fmt: skip
-    except (ValidationError, ValueError, TypeError) as exc:
-        print(f"evaluate-vectors: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, TypeError) as exc:  # pydantic's ValidationError is a ValueError
+        print(f"evaluate-vectors: {plain_error(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         with settings.encoder(args.encoder_url).client() as client:
             results = evaluate(client, args.envs, methods, options, args.out, args.components or None)

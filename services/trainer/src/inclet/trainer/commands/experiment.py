@@ -5,11 +5,13 @@ import sys
 from typing import Any
 
 from inclet.shared.client import EncoderError
+from inclet.shared.errors import plain_error
 from inclet.trainer.commands.encoder_process import encoder_unless_given
 from inclet.trainer.commands.fetch_vectors import fetch_vectors
-from inclet.trainer.config import paper_steps
-from inclet.trainer.experiment import Experiment, ExperimentMismatch, ExperimentSpec
-from inclet.trainer.scheduler import RayRuns, check_reachable, cluster_address
+from inclet.trainer.commands.usage import EXIT_USAGE
+from inclet.trainer.run.config import paper_steps
+from inclet.trainer.runs.experiment import Experiment, ExperimentSpec
+from inclet.trainer.runs.ray_runs import RayRuns, check_reachable, cluster_address
 from inclet.trainer.settings import TrainerSettings
 
 
@@ -20,12 +22,13 @@ def experiment_command(settings: TrainerSettings, args: argparse.Namespace, over
     check_reachable(cluster_address(settings))  # before minutes of encoding
     try:
         experiment = _open(args, overrides)
-    except (ValueError, ExperimentMismatch) as exc:
-        print(f"experiment: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:  # a bad grid, or the folder holds another experiment (`ExperimentMismatch`)
+        print(f"experiment: {plain_error(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     spec = experiment.spec
     grid = f"{spec.methods} x seeds {spec.seeds}, {spec.total_steps:,} steps each"
-    print(f"experiment {args.out}: {spec.env_declaration.name}, {grid}")
+    preset = spec.run_config(*spec.grid()[0]).preset
+    print(f"experiment {args.out}: {spec.env_declaration.name}, {grid}, preset {preset}")
     # An env with open instructions meets new ones while its runs train: they ask the encoder then.
     missing = any(not experiment.vector_path(m).exists() for m in experiment.encoder_methods())
     needs_encoder = missing or (spec.env_declaration.open and bool(experiment.encoder_methods()))
@@ -62,7 +65,7 @@ def _write_results_only(args: argparse.Namespace, overrides: dict[str, Any]) -> 
         problem = None
     if problem:
         print(f"experiment: --results-only reads an experiment folder's runs; {problem}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     experiment = Experiment(args.out)
     paths = experiment.write_results()
     done = sum(experiment.status(m, s) == "SUCCEEDED" for m, s in experiment.spec.grid())

@@ -6,16 +6,17 @@ import time
 from typing import Any
 
 from inclet.shared.client import EncoderError
+from inclet.shared.errors import plain_error
 from inclet.trainer.commands.encoder_process import encoder_unless_given
 from inclet.trainer.commands.fetch_vectors import fetch_vectors
-from inclet.trainer.commands.main_references import main_references
 from inclet.trainer.commands.terminal_run import run_in_terminal
-from inclet.trainer.config import CHOSEN_METHOD, CHOSEN_READ, LOCAL_METHODS, RunConfig, merge_overrides
-from inclet.trainer.connection import EncoderConnection
-from inclet.trainer.report import write_report
-from inclet.trainer.run_folder import RunPaths, read_json
-from inclet.trainer.runs import RunStore
+from inclet.trainer.commands.usage import EXIT_USAGE
+from inclet.trainer.outputs.report import Reference, write_report
+from inclet.trainer.run.config import LOCAL_METHODS, RunConfig, merge_overrides, preset_line
+from inclet.trainer.runs.folder import RunPaths, read_json
+from inclet.trainer.runs.store import RunStore
 from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.vectors.connection import EncoderConnection
 
 # The main job's embedded encoder: imagining demos is most of the job's time on a CPU (bench/encoder_profile.md),
 # so its demos are shorter and a demo that does not parse or stays off topic is used as it is, not drawn again.
@@ -32,10 +33,16 @@ MAIN_ENCODER_DEFAULTS = {
 def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dict[str, Any]) -> int:
     """Encoder up -> vectors -> PPO on CLEVR-Robot -> evaluation on train and test instructions -> report."""
     started = time.perf_counter()
+    try:  # bad input is refused before anything is created
+        config = main_config(args, overrides)
+        references = Reference.from_file(args.references, config.method) if args.references else []
+    except ValueError as exc:
+        print(f"main: {plain_error(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     store = RunStore(settings.runs_dir)
-    config = main_config(args.method, args.steps, args.seed, args.eval_every, overrides)
-    print(f"[1/4] encoder: {args.encoder_url or 'starting an embedded one'}", flush=True)
+    print(preset_line(config), flush=True)
     needed = config.method not in LOCAL_METHODS
+    print(f"[1/4] encoder: {args.encoder_url or ('starting an embedded one' if needed else 'none needed')}", flush=True)
     with encoder_unless_given(args.encoder_url, store.root / "encoder.log", needed, MAIN_ENCODER_DEFAULTS) as url:
         connection = settings.encoder(url)
         config = connection.resolve(config)
@@ -60,17 +67,15 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
         "time rendering the clips": f"{clip_s:.1f} s",
         "total time": f"{time.perf_counter() - started:.0f} s",
     }
-    report = write_report(store.dir(run_id), extra=extra, references=main_references(config.method))
+    report = write_report(store.dir(run_id), extra=extra, references=references)
     print(f"report: {report.resolve()}")
     return 0
 
 
-def main_config(method: str, steps: int, seed: int, eval_every: int, overrides: dict[str, Any]) -> RunConfig:
-    """The main job's run on CLEVR-Robot; the chosen method is read as it was chosen (`CHOSEN_READ`), unless the
-    overrides say otherwise."""
-    base = {"env": "clevr_robot", "method": method, "total_steps": steps, "seed": seed, "eval_every": eval_every}
-    if method == CHOSEN_METHOD:
-        base |= CHOSEN_READ
+def main_config(args: argparse.Namespace, overrides: dict[str, Any]) -> RunConfig:
+    """The main job's run on CLEVR-Robot, under its preset (the recommended one unless `--preset` names another)."""
+    base = {"env": "clevr_robot", "total_steps": args.steps, "seed": args.seed, "eval_every": args.eval_every}
+    base |= {"preset": args.preset} | ({"method": args.method} if args.method else {})
     return RunConfig.model_validate(merge_overrides(base, overrides))
 
 

@@ -2,16 +2,15 @@
 
 from typing import Any
 
-from tqdm import tqdm
-
-from inclet.trainer.listener import RunListener
+from inclet.trainer.outputs.terminal import progress
+from inclet.trainer.run.listener import RunListener
 
 
 class ProgressBar(RunListener):
     """A tqdm bar over environment steps; stages and evaluations are printed above it."""
 
     def __init__(self, total: int, initial: int = 0) -> None:
-        self.bar = tqdm(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True)
+        self.bar = progress(total=total, initial=initial, unit="step", unit_scale=True, dynamic_ncols=True)
         super().__init__(stage=self._stage, progress=self._progress, evaluation=self._evaluation)
 
     def _stage(self, name: str) -> None:

@@ -4,12 +4,15 @@ import argparse
 import sys
 
 from inclet.shared.client import EncoderError
-from inclet.trainer.render import RenderUnavailable, render_episode
+from inclet.shared.errors import plain_error
+from inclet.trainer.commands.usage import EXIT_USAGE
+from inclet.trainer.outputs.episodes import RenderUnavailable, render_episode
 from inclet.trainer.settings import TrainerSettings
 
 
 def render_command(settings: TrainerSettings, args: argparse.Namespace) -> int:
-    """Render the episode and write the GIF; exit 1, with one line and no traceback, on bad input or no GL."""
+    """Render the episode and write the GIF; one line and no traceback when it cannot: exit 2 on bad input, 1
+    when rendering or the encoder fails."""
     try:
         episode = render_episode(
             args.run_dir,
@@ -19,7 +22,10 @@ def render_command(settings: TrainerSettings, args: argparse.Namespace) -> int:
             connection=settings.encoder(args.encoder_url) if args.encoder_url else None,  # None: the run's own
         )
         args.out.write_bytes(episode.gif())
-    except (ValueError, RenderUnavailable, EncoderError, OSError) as exc:
+    except ValueError as exc:
+        print(f"render: {plain_error(exc)}", file=sys.stderr)
+        return EXIT_USAGE
+    except (RenderUnavailable, EncoderError, OSError) as exc:
         print(f"render: {exc}", file=sys.stderr)
         return 1
     verdict = "success" if episode.success else "no success"

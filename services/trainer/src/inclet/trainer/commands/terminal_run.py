@@ -6,7 +6,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from inclet.trainer.commands.progress_bar import ProgressBar
-from inclet.trainer.runs import RunStore, Status, execute_run, request_stop
+from inclet.trainer.runs.execute import execute_run
+from inclet.trainer.runs.store import RunStore, Status, request_stop
 from inclet.trainer.settings import TrainerSettings
 
 

@@ -5,12 +5,14 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import Request
-from fastapi.exception_handlers import http_exception_handler, request_validation_exception_handler
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from inclet.shared.errors import plain_errors
+from inclet.shared.http import validation_error
 from inclet.trainer.web.auth import PREFIX, CrossSite, LoginRequired, signed_in, token_required
 
 HERE = Path(__file__).parent
@@ -40,7 +42,10 @@ def render(request: Request, name: str, context: dict[str, Any] | None = None, s
 
 
 def error_page(request: Request, status_code: int, message: str) -> Response:
-    return render(request, "error.html", {"status": status_code, "message": message}, status_code)
+    """The error as a page, or, for an htmx request, as a message in place of the fragment it asked for (app.js
+    swaps 4xx answers in, so the old result does not stay)."""
+    name = "_error.html" if is_htmx(request) else "error.html"
+    return render(request, name, {"status": status_code, "message": message}, status_code)
 
 
 def _ours(request: Request) -> bool:
@@ -66,9 +71,8 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> Response
 
 async def _invalid(request: Request, exc: RequestValidationError) -> Response:
     if not _ours(request):
-        return await request_validation_exception_handler(request, exc)
-    fields = "; ".join(f"{e['loc'][-1]}: {e['msg']}" for e in exc.errors())
-    return error_page(request, 422, f"The form is incomplete: {fields}")
+        return await validation_error(request, exc)
+    return error_page(request, 422, f"The form is not right: {plain_errors(exc.errors())}")
 
 
 EXCEPTION_HANDLERS = {

@@ -1,4 +1,4 @@
-"""The pages' routes: the HTTP layer over `encoding`, `runs_view` and the run manager the JSON API uses."""
+"""The pages' routes: the HTTP layer over `try_page`, `runs_view` and the run manager the JSON API uses."""
 
 import json
 from collections.abc import Callable
@@ -14,16 +14,17 @@ from pydantic import ValidationError
 
 from inclet.envs.instructions import ENVS
 from inclet.shared.client import EncoderError
+from inclet.shared.errors import plain_error
 from inclet.shared.methods import ENCODER_METHODS
 from inclet.trainer.api.deps import ManagerDep, SettingsDep
 from inclet.trainer.api.routes import RunRequest, create_runs
-from inclet.trainer.config import CHOSEN_METHOD, METHODS
-from inclet.trainer.render import RenderUnavailable
-from inclet.trainer.run_folder import RunPaths
-from inclet.trainer.runs import RunBusy, RunState
-from inclet.trainer.scheduler import RayRuns
+from inclet.trainer.outputs.episodes import RenderUnavailable
+from inclet.trainer.run.config import DEFAULT_PRESET, METHODS, PRESETS
+from inclet.trainer.runs.folder import RunPaths
+from inclet.trainer.runs.ray_runs import RayRuns
+from inclet.trainer.runs.store import RunBusy, RunState
 from inclet.trainer.settings import TrainerSettings
-from inclet.trainer.web import encoding, runs_view, watch
+from inclet.trainer.web import runs_view, try_page, watch
 from inclet.trainer.web.auth import (
     COOKIE,
     PREFIX,
@@ -76,9 +77,12 @@ def logout(request: Request) -> Response:
 # --- try an instruction -----------------------------------------------------------------------------------------
 
 
-def _encode_form(instruction: str = "", env: str = "clevr_robot", method: str = CHOSEN_METHOD) -> dict[str, Any]:
+def _encode_form(
+    instruction: str = "", env: str = "clevr_robot", method: str = PRESETS[DEFAULT_PRESET].method
+) -> dict[str, Any]:
     return {
         "form": {"instruction": instruction, "env": env, "method": method},
+        "expected_s": try_page.expected_seconds(),
         "envs": ENVS,
         "methods": ENCODER_METHODS,
     }
@@ -90,12 +94,6 @@ def encode_page(request: Request) -> Response:
     return render(request, "encode.html", _encode_form())
 
 
-def _problem(exc: Exception) -> str:
-    if isinstance(exc, ValidationError):
-        return "; ".join(e["msg"] for e in exc.errors())
-    return str(exc)
-
-
 @pages.post("/encode")
 def encode(request: Request, settings: SettingsDep, instruction: FormText, env: FormText, method: FormText) -> Response:
     context = _encode_form(instruction, env, method)
@@ -103,9 +101,9 @@ def encode(request: Request, settings: SettingsDep, instruction: FormText, env: 
         context["error"] = f"Choose an environment of {list(ENVS)} and a method of {list(ENCODER_METHODS)}."
     else:
         try:
-            response, round_trip_ms = encoding.encode_instruction(settings.encoder(), instruction, method)
+            response, round_trip_ms = try_page.encode_instruction(settings.encoder(), instruction, method)
         except (EncoderError, ValidationError) as exc:
-            context["error"] = f"Could not encode it: {_problem(exc)}"
+            context["error"] = f"Could not encode it: {plain_error(exc)}"
         else:
             result = response.results[0]
             query = urlencode({"instruction": result.instruction, "env": env, "method": method})
@@ -123,14 +121,16 @@ def encode_map(request: Request, settings: SettingsDep, instruction: str, env: s
     connection = settings.encoder()
     try:
         train = request.app.state.train_sets.get(connection, env, method)
-        response, _ = encoding.encode_instruction(connection, instruction, method)  # a cache hit by now
+        response, _ = try_page.encode_instruction(connection, instruction, method)  # a cache hit by now
     except (EncoderError, ValidationError) as exc:
-        return render(request, "_map.html", {"error": f"The train instructions could not be encoded: {_problem(exc)}"})
+        return render(
+            request, "_map.html", {"error": f"The train instructions could not be encoded: {plain_error(exc)}"}
+        )
     vector = np.asarray(response.results[0].vector, dtype=np.float64)
     context = {
         "env": env,
-        "map": encoding.map_view(train, vector, response.results[0].instruction, env),
-        "near": encoding.neighbours(train, vector),
+        "map": try_page.map_view(train, vector, response.results[0].instruction, env),
+        "near": try_page.neighbours(train, vector),
     }
     return render(request, "_map.html", context)
 
@@ -147,7 +147,8 @@ def _runs_context(manager: RayRuns, settings: TrainerSettings) -> dict[str, Any]
         "runs": manager.store.all(),
         "envs": ENVS,
         "methods": METHODS,
-        "chosen": CHOSEN_METHOD,
+        "chosen": PRESETS[DEFAULT_PRESET].method,
+        "preset": DEFAULT_PRESET,
         "experiments": runs_view.experiment_folders(_experiments_root(settings)),
     }
 
@@ -296,7 +297,7 @@ def play(
     try:
         context = watch.episode_view(manager.store.dir(run_id), text, task or None, seed, settings.encoder())
     except (ValueError, EncoderError, RenderUnavailable) as exc:
-        context = {"error": f"Could not play it: {exc}"}
+        context = {"error": f"Could not play it: {plain_error(exc)}"}
     if is_htmx(request):
         return render(request, "_episode.html", context)
     page = {"state": state, **watch.choices(config.declaration), **context}
@@ -329,7 +330,7 @@ def experiment_figure(settings: SettingsDep, name: str) -> Response:
 
 def mount(app: FastAPI) -> None:
     """The pages, their static files and their error handling, on `app`."""
-    app.state.train_sets = encoding.TrainSets()
+    app.state.train_sets = try_page.TrainSets()
     app.include_router(public)
     app.include_router(pages)
     app.mount(PREFIX + "/static", StaticFiles(directory=HERE / "static"), name="ui-static")

@@ -4,7 +4,7 @@ results tables."""
 from pathlib import Path
 from typing import Any
 
-from inclet.trainer.run_folder import RunPaths, read_json
+from inclet.trainer.runs.folder import RunPaths, read_json
 
 SPLITS = ("train", "test")
 ACTIVE = ("PENDING", "RUNNING")

@@ -1,4 +1,4 @@
-"""What the watch page shows: one rendered episode of a run's policy (`inclet.trainer.render`) as a GIF, with its
+"""What the watch page shows: one rendered episode of a run's policy (`outputs.episodes`) as a GIF, with its
 actions, rewards and verdict; and the instructions and tasks to pick from."""
 
 import base64
@@ -6,8 +6,8 @@ from pathlib import Path
 from typing import Any
 
 from inclet.envs.declaration import EnvDeclaration
-from inclet.trainer import render
-from inclet.trainer.connection import EncoderConnection
+from inclet.trainer.outputs import episodes
+from inclet.trainer.vectors.connection import EncoderConnection
 
 
 def choices(declaration: EnvDeclaration) -> dict[str, Any]:
@@ -24,7 +24,7 @@ def episode_view(
     run_dir: Path, instruction: str | None, task: str | None, seed: int, connection: EncoderConnection
 ) -> dict[str, Any]:
     """Render one episode (blocking: seconds) and what the page shows of it."""
-    episode = render.render_episode(run_dir, instruction, task, seed=seed, connection=connection)
+    episode = episodes.render_episode(run_dir, instruction, task, seed=seed, connection=connection)
     steps = [{"action": a, "reward": r} for a, r in zip(episode.action_labels, episode.rewards, strict=True)]
     return {
         "episode": episode,

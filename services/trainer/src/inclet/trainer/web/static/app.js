@@ -31,3 +31,40 @@
   document.addEventListener("DOMContentLoaded", draw);
   document.addEventListener("htmx:afterSettle", draw);
 })();
+
+// A form's 4xx answer (a refused field, a request too large) is a message for its target: htmx swaps only 2xx
+// answers by default, which left the old result in place and said nothing.
+document.addEventListener("htmx:beforeSwap", function (event) {
+  const status = event.detail.xhr.status;
+  if (status >= 400 && status < 500) {
+    event.detail.shouldSwap = true;
+    event.detail.isError = false;
+  }
+});
+
+// While a form waits (an encode of a new instruction takes seconds to a minute on a CPU), its indicator counts
+// the seconds, beside the time such requests took lately.
+(function () {
+  function counter(event) {
+    const form = event.detail.elt;
+    const selector = form && form.getAttribute && form.getAttribute("hx-indicator");
+    const indicator = selector ? document.querySelector(selector) : null;
+    return indicator ? indicator.querySelector(".elapsed") : null;
+  }
+
+  document.addEventListener("htmx:beforeRequest", function (event) {
+    const elapsed = counter(event);
+    if (!elapsed) return;
+    const started = Date.now();
+    elapsed.textContent = "0 s";
+    clearInterval(elapsed.timer);
+    elapsed.timer = setInterval(function () {
+      elapsed.textContent = Math.round((Date.now() - started) / 1000) + " s";
+    }, 500);
+  });
+
+  document.addEventListener("htmx:afterRequest", function (event) {
+    const elapsed = counter(event);
+    if (elapsed) clearInterval(elapsed.timer);
+  });
+})();

@@ -1,0 +1,1 @@
+"""What a run leaves for people: its report and learning curve, and rendered episodes of its policy."""

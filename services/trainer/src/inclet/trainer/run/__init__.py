@@ -1,0 +1,1 @@
+"""One training run: its configuration and presets, the training loop, PPO, evaluation, checkpoints."""

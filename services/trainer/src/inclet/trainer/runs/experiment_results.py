@@ -1,0 +1,141 @@
+"""An experiment's statistics and figures: success over seeds with 95% intervals, its results.md and the
+paper's Figure 3 layout."""
+
+import math
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from inclet.trainer.run.config import (
+    env_label,
+)
+
+# The paper's Figure 3 (the oracle, one-hot, BERT's stand-in, the LLM embedding with and without projection, the
+# paper's InCLET), this project's grounded InCLET through the paper's 16-d projection, and the chosen method.
+
+SPLITS = ("train", "test")
+# Two-sided 97.5% quantiles of Student's t by degrees of freedom (a 95% interval of a mean over seeds).
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+
+
+def mean_std_ci(values: list[float]) -> dict[str, float | int | None]:
+    """Mean, sample std and the 95% t-interval half-width over seeds (None with one seed)."""
+    n = len(values)
+    if n == 0:
+        return {"n": 0, "mean": None, "std": None, "ci95": None}
+    mean = float(np.mean(values))
+    if n == 1:
+        return {"n": 1, "mean": mean, "std": 0.0, "ci95": None}
+    std = float(np.std(values, ddof=1))
+    return {"n": n, "mean": mean, "std": std, "ci95": _T975.get(n - 1, 1.96) * std / math.sqrt(n)}
+
+
+def curve_and_final(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success per evaluation step (steps every run reached) and at each run's last evaluation."""
+    if not runs:
+        return {"curve": [], "final": {s: mean_std_ci([]) for s in SPLITS}}
+    by_steps = [{e["steps"]: e for e in r["evaluations"]} for r in runs]
+    common = sorted(set.intersection(*(set(b) for b in by_steps)))
+    curve = [
+        {"steps": steps, **{s: mean_std_ci([b[steps][s]["success_rate"] for b in by_steps]) for s in SPLITS}}
+        for steps in common
+    ]
+    last = [r["evaluations"][-1] for r in runs if r["evaluations"]]
+    final = {s: mean_std_ci([e[s]["success_rate"] for e in last]) for s in SPLITS}
+    final["steps"] = min(e["steps"] for e in last) if last else 0
+    return {"curve": curve, "final": final}
+
+
+def _cell(stat: dict[str, Any]) -> str:
+    if stat["mean"] is None:
+        return "-"
+    ci = f", 95% CI +-{stat['ci95']:.2f}" if stat["ci95"] is not None else ""
+    return f"{stat['mean']:.2f} +- {stat['std']:.2f}{ci}"
+
+
+def results_markdown(results: dict[str, Any]) -> str:
+    spec = results["experiment"]
+    lines = [
+        f"# Experiment: {env_label(spec['env'])}, {spec['total_steps']:,} steps per run",
+        "",
+        f"Methods {', '.join(spec['methods'])}; seeds {', '.join(map(str, spec['seeds']))}. Success rate at each "
+        "run's final evaluation: mean +- std over seeds, and the 95% t-interval of the mean.",
+        "",
+        "| method | seeds done | steps | train success | test success |",
+        "|---|---|---|---|---|",
+    ]
+    for method, entry in results["methods"].items():
+        final = entry["final"]
+        lines.append(
+            f"| {method} | {len(entry['seeds'])}/{len(spec['seeds'])} | {final.get('steps', 0):,} | "
+            f"{_cell(final['train'])} | {_cell(final['test'])} |"
+        )
+    lines += ["", "![Figure 3: success vs steps](figure3.png)", "", "## Curves (mean over seeds)", ""]
+    for method, entry in results["methods"].items():
+        if entry["curve"]:
+            points = ", ".join(
+                f"{p['steps']:,}: {p['train']['mean']:.2f}/{p['test']['mean']:.2f}" for p in entry["curve"]
+            )
+            lines.append(f"- {method} (train/test): {points}")
+    lines += ["", *wall_time_lines(results["runs"]), ""]
+    return "\n".join(lines)
+
+
+def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:
+    """When the finished runs trained, and how long each took (its last spell: a resumed run's earlier ones are not
+    counted)."""
+    timed = [r for r in runs if r["status"] == "SUCCEEDED" and r.get("started_at") and r.get("finished_at")]
+    if not timed:
+        return []
+    spans = {
+        r["id"]: (
+            datetime.fromisoformat(r["started_at"]),
+            datetime.fromisoformat(r["finished_at"]),
+        )
+        for r in timed
+    }
+    first, last = min(s for s, _ in spans.values()), max(f for _, f in spans.values())
+    each = ", ".join(f"{name} {(f - s).total_seconds() / 60:.1f}" for name, (s, f) in spans.items())
+    return [
+        "## Wall time",
+        "",
+        f"{len(timed)} finished runs trained from {first:%Y-%m-%d %H:%M} to {last:%Y-%m-%d %H:%M} UTC "
+        f"({(last - first).total_seconds() / 3600:.2f} h, pauses included). Minutes per run: {each}.",
+    ]
+
+
+def plot_figure3(results: dict[str, Any], path: Path) -> dict[str, list[str]]:
+    """The paper's Figure 3 layout: train and test panels, success vs steps, mean over seeds +- std shaded.
+
+    Returns each panel's title with the labels of its lines.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120, sharey=True)
+    for ax, split in zip(axes, SPLITS, strict=True):
+        for i, (method, entry) in enumerate(results["methods"].items()):
+            if not entry["curve"]:
+                continue
+            steps = np.array([p["steps"] for p in entry["curve"]])
+            mean = np.array([p[split]["mean"] for p in entry["curve"]])
+            std = np.array([p[split]["std"] for p in entry["curve"]])
+            colour = f"C{i}"
+            ax.plot(steps, mean, color=colour, label=f"{method} (n={len(entry['seeds'])})")
+            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), color=colour, alpha=0.2)
+        ax.set_title(f"{split} instructions" + (" (unseen)" if split == "test" else ""))
+        ax.set_xlabel("environment steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate")
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{env_label(results['experiment']['env'])}: success rate, mean +- std over seeds")
+    fig.tight_layout()
+    fig.savefig(path)
+    panels = {ax.get_title(): [line.get_label() for line in ax.get_lines()] for ax in axes}
+    plt.close(fig)
+    return panels
