@@ -18,9 +18,10 @@ import argparse
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from inclet.trainer.config import RunConfig, env_label
-from inclet.trainer.experiment import ExperimentSpec, plot_figure3
-from inclet.trainer.run_folder import read_json
+from inclet.trainer.run.config import RunConfig, env_label
+from inclet.trainer.runs.experiment import ExperimentSpec
+from inclet.trainer.runs.experiment_results import plot_figure3
+from inclet.trainer.runs.folder import read_json
 
 
 class Comparison(NamedTuple):

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from inclet.trainer.run_folder import read_json
+from inclet.trainer.runs.folder import read_json
 
 TALAR = ["n_envs=2", "ppo.learning_rate=3e-4", "ppo.batch_size=512", "ppo.n_minibatches=2", "ppo.ent_coef=0"]
 VARIANTS: dict[str, list[str]] = {

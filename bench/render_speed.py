@@ -1,7 +1,7 @@
 """Milliseconds per CLEVR-Robot frame rendered offscreen on the CPU (Mesa), per GL backend and image size.
 
 Each backend runs in a fresh process (mujoco binds its GL backend at import). A frame is the camera of
-`inclet.trainer.render` on a scene after a random push; the first frame (context warm-up) is timed apart:
+`inclet.trainer.outputs.episodes` on a scene after a random push; the first frame (context warm-up) is timed apart:
     python bench/render_speed.py [--frames 100] [--backends egl osmesa] [--sizes 320x240 240x180]
 """
 
@@ -18,7 +18,7 @@ def measure(frames: int, sizes: list[str]) -> dict[str, dict[str, float]]:
     import gymnasium as gym
     import numpy as np
 
-    from inclet.trainer.render import _renderer
+    from inclet.trainer.outputs.episodes import _renderer
 
     env = gym.make("inclet/ClevrRobot-v0")
     env.reset(seed=0)

@@ -3,7 +3,7 @@
 Generation levers (sampling, prompt, on-topic re-sampling, generator model) each imagine demonstrations through
 the encoder's own core (`EncodingPipeline.imagine`); extraction levers (layer, arrow token vs the terminal
 state's tokens, the paper's "four examples" wording, fusion, projection) are then read from the same demos, so
-they cost one forward pass each. Scores are `inclet.trainer.vector_quality.scores.scores` (the `evaluate-vectors`
+they cost one forward pass each. Scores are `inclet.trainer.vectors.quality.scores.scores` (the `evaluate-vectors`
 command's), whose two train columns (leave-one-out, held-out phrasings) are the figures to choose a configuration on.
 
     python bench/representation_levers.py --env franka_kitchen --generation paper focused --seeds 0 1
@@ -29,8 +29,8 @@ from inclet.encoder.core import prompts
 from inclet.encoder.core.methods import GROUNDED, GROUNDED_COPY, Imagination
 from inclet.encoder.core.pipeline import EncodingPipeline, GenerationConfig
 from inclet.encoder.core.projection import project
-from inclet.trainer.vector_quality.scores import scores
-from inclet.trainer.vector_quality.sets import SETS, instruction_sets
+from inclet.trainer.vectors.quality.scores import scores
+from inclet.trainer.vectors.quality.sets import SETS, instruction_sets
 
 OUT = Path(__file__).parent / "results" / "representation_levers"
 N = 5

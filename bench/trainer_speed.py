@@ -34,11 +34,12 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 import inclet.envs
 from inclet.envs import instructions as ins
 from inclet.envs.vector import InProcessVecEnv
-from inclet.trainer.config import RunConfig
-from inclet.trainer.env_factory import reserved_cpus
-from inclet.trainer.evaluator import Evaluator
-from inclet.trainer.ppo import RunPPO
-from inclet.trainer.runs import RunState, RunStore, execute_run
+from inclet.trainer.run.config import RunConfig
+from inclet.trainer.run.envs import reserved_cpus
+from inclet.trainer.run.evaluation import Evaluator
+from inclet.trainer.run.ppo import RunPPO
+from inclet.trainer.runs.execute import execute_run
+from inclet.trainer.runs.store import RunState, RunStore
 from inclet.trainer.settings import TrainerSettings
 
 
@@ -202,7 +203,7 @@ def clevr(args: argparse.Namespace, root: Path, settings: TrainerSettings, cores
 
 
 def ray_paths(args: argparse.Namespace, root: Path) -> None:
-    from inclet.trainer.scheduler import RayRuns
+    from inclet.trainer.runs.ray_runs import RayRuns
 
     settings = TrainerSettings(runs_dir=root / "ray")
     runs = RayRuns(RunStore(settings.runs_dir), settings.encoder(), settings)

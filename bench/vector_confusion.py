@@ -2,13 +2,16 @@
 instruction among the train ones, from an experiment's vector table, as a confusion table by goal, and the
 instructions placed wrong.
 
-    .venv/bin/python bench/vector_confusion.py bench/results/clevr_fig3_1m/vectors/inclet-grounded-norp.json
+    .venv/bin/python bench/vector_confusion.py bench/results/clevr_fig3_1m/vectors/inclet-grounded-norp.npz
     .venv/bin/python bench/vector_confusion.py ... --components 16   # as a `vector_components=16` policy reads them
     .venv/bin/python bench/vector_confusion.py ... --split novel     # the new phrasings (`evaluate-vectors` tables)
 
 For CLEVR-Robot each wrong neighbour is also named by what it gets wrong: a colour, or nothing but the order and
 relation of the same two colours. The first line also gives the two train-only scores a configuration is chosen
 on (leave-one-out and held-out phrasings), to compare with the test 1-NN they should predict.
+
+A table is the trainer's `{instruction: vector}` JSON, or the `.npz` (`texts`, float32 `vectors`) that
+bench/results keeps instead of the JSON for the tables its documents quote (`bench/README.md`).
 """
 
 import argparse
@@ -18,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from inclet.envs import instructions as ins
-from inclet.trainer.run_folder import read_json
-from inclet.trainer.standardization import Standardization
-from inclet.trainer.vector_quality.scores import held_out_phrasing_accuracy, loo_accuracy, one_nn_labels
+from inclet.trainer.runs.folder import read_json
+from inclet.trainer.vectors.quality.scores import held_out_phrasing_accuracy, loo_accuracy, one_nn_labels
+from inclet.trainer.vectors.standardization import Standardization
 
 
 def clevr_mistake(truth: ins.Task, guess: ins.Task) -> str:
@@ -28,6 +31,16 @@ def clevr_mistake(truth: ins.Task, guess: ins.Task) -> str:
     with the same two colours differs in their order and relation."""
     (a, _, b), (c, _, d) = truth.goal, guess.goal
     return "the same two colours" if {a, b} == {c, d} else "a colour"
+
+
+def read_table(path: Path) -> dict[str, np.ndarray] | None:
+    """The vector table at `path`, JSON or `.npz`; None where there is none."""
+    if path.suffix != ".npz":
+        return read_json(path)
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        return dict(zip(data["texts"].tolist(), data["vectors"], strict=True))
 
 
 def table_env(table: Path) -> str:
@@ -41,12 +54,12 @@ def table_env(table: Path) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("table", type=Path, help="A vector table {instruction: vector} (an experiment's vectors/).")
+    parser.add_argument("table", type=Path, help="A vector table {instruction: vector}, .json or .npz.")
     parser.add_argument("--env", choices=ins.ENVS, help="Default: the env of the experiment the table is in.")
     parser.add_argument("--components", type=int, help="Score on the train vectors' first k principal axes (0: none).")
     parser.add_argument("--split", choices=("test", "novel"), default="test", help="The instructions to place.")
     args = parser.parse_args()
-    table = read_json(args.table)
+    table = read_table(args.table)
     if table is None:
         raise SystemExit(f"{args.table}: no such vector table")
     env = args.env or table_env(args.table)
