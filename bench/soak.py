@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import json
 import os
+import pickle
 import random
 import signal
 import socket
@@ -27,6 +28,7 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 from contextlib import suppress
 from pathlib import Path
 from typing import Any
@@ -419,7 +421,7 @@ def latency(requests: list[dict[str, Any]], spans: list[tuple[float, float]]) ->
 
 
 def integrity(runs_dir: Path) -> dict[str, Any]:
-    """Every JSON file of every run folder parses; every checkpoint loads."""
+    """Every JSON file of every run folder parses; every checkpoint, and its training state, loads."""
     from stable_baselines3 import PPO
 
     bad: list[str] = []
@@ -434,6 +436,11 @@ def integrity(runs_dir: Path) -> dict[str, Any]:
         try:
             PPO.load(path, device="cpu")
         except Exception as exc:  # any reason a checkpoint cannot load is a finding
+            bad.append(f"{path.relative_to(runs_dir)}: {type(exc).__name__}: {exc}")
+    for path in runs_dir.rglob("checkpoints/ppo_*_state.pkl"):  # the envs mid-episode, as a resume reads them
+        try:
+            pickle.loads(zlib.decompress(path.read_bytes()))
+        except Exception as exc:
             bad.append(f"{path.relative_to(runs_dir)}: {type(exc).__name__}: {exc}")
     return {"json_files": len(list(runs_dir.rglob("*.json"))), "checkpoints": checkpoints, "corrupt": bad}
 
@@ -573,6 +580,9 @@ def soak(out: Path, minutes: float, model: str, clients: int, slow_s: float) -> 
     }
     summary["twins"] = compare_twins(stack, run_ids, twin_ids)
     summary["twins_finished"] = sum(s["status"] == "SUCCEEDED" for s in twins_final.values())
+    summary["twins_equal"] = sum(
+        not t["differ_at_steps"] and t["evaluations"] == t["twin_evaluations"] for t in summary["twins"].values()
+    )
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     (out / "memory.json").write_text(json.dumps(samples) + "\n")
     plot_memory(samples, timeline, out / "memory.png")
@@ -623,6 +633,7 @@ def main() -> None:
     print((args.out / "report.md").read_text())
     ok = summary["runs_finished"] == len(summary["runs"]) and not summary["requests"]["unanswered"]
     ok = ok and not summary["integrity"]["corrupt"] and not summary["requests"]["server_errors"]
+    ok = ok and summary["twins_equal"] == len(summary["twins"])
     sys.exit(0 if ok else 1)
 
 

@@ -176,6 +176,44 @@ def test_resume_makes_up_the_evaluation_a_kill_cut_short(tmp_path: Path, cut: in
     assert checkpoint_steps(tmp_path) == [512, 1024]
 
 
+def evaluations_of(run_dir: Path) -> list[dict]:
+    """The run's evaluations without their timings."""
+    records = json.loads((run_dir / "evaluations.json").read_text())
+    return [{k: v for k, v in r.items() if k not in ("time", "seconds")} for r in records]
+
+
+@pytest.mark.parametrize(
+    ("env", "vec_env", "cut"),
+    [("clevr_robot", "batched", 512), ("clevr_robot", "batched", 0), ("babyai_gotolocal", "dummy", 512)],
+    ids=["clevr-batched-from-checkpoint", "clevr-from-scratch", "babyai-from-checkpoint"],
+)
+def test_a_run_killed_and_resumed_evaluates_as_its_uninterrupted_twin(
+    tmp_path: Path, env: str, vec_env: str, cut: int
+) -> None:
+    """A kill right after the checkpoint at `cut` (none at 0: the run starts again, its step-0 evaluation kept):
+    the resumed run takes the same steps as a twin never stopped, so every evaluation after is the twin's. The
+    evaluations sample their actions, so that their draws are exercised too; a reward-normalised batched env on
+    two threads keeps its scenes mid-episode."""
+    overrides = {**SMALL, **DENSE, "vec_env": vec_env, "env_threads": 2, "eval_deterministic": False}
+    config = RunConfig.model_validate({"env": env, "method": "oracle", "total_steps": 1536, **overrides})
+    twin, run = tmp_path / "twin", tmp_path / "run"
+    assert train(twin, config) == "SUCCEEDED"
+    assert train(run, config) == "SUCCEEDED"
+    (run / "evaluations.json").write_text(
+        json.dumps([e for e in json.loads((run / "evaluations.json").read_text()) if e["steps"] <= cut])
+    )
+    for later in (p for p in (run / "checkpoints").iterdir() if int(p.name.split("_")[1].split(".")[0]) > cut):
+        later.unlink()
+    (run / "model.zip").unlink()
+    (run / "final_evaluation.json").unlink()
+
+    assert train(run, config) == "SUCCEEDED"
+    assert steps_of(run / "evaluations.json") == [0, 512, 1024, 1536]
+    assert evaluations_of(run) == evaluations_of(twin)
+    if cut:
+        assert (run / "checkpoints" / f"ppo_{cut}_state.pkl").exists()
+
+
 def test_restarted_service_leaves_alone_a_run_another_process_still_holds(tmp_path: Path, ray_cluster: str) -> None:
     store = RunStore(tmp_path)
     overrides = {**SMALL, **DENSE}

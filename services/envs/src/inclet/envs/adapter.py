@@ -108,9 +108,8 @@ class DeclaredEnv(gym.Env):
         self.tasks = declaration.select_tasks(tasks)
         self.render_mode = render_mode
         self.env = make_env(declaration, **({"render_mode": render_mode} if render_mode else {}))
-        inner = self.env.observation_space
-        self._fields = state_fields(declaration, inner)
-        encoders = [self._encoder(f, inner[f]) for f in self._fields] if self._fields else [self._encoder(None, inner)]
+        self._fields = state_fields(declaration, self.env.observation_space)
+        encoders = self._state_encoders()
         self._encoders = [encode for _, encode in encoders]
         dim = sum(size for size, _ in encoders)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
@@ -120,6 +119,22 @@ class DeclaredEnv(gym.Env):
         self._text = ""
         self._task: Task | None = None
         self._succeeded = False
+
+    # Pickled (a checkpoint's envs mid-episode), the env leaves out its state encoders, closures made from the
+    # declaration, and makes them again.
+    def __getstate__(self) -> dict[str, Any]:
+        return {key: value for key, value in self.__dict__.items() if key != "_encoders"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._encoders = [encode for _, encode in self._state_encoders()]
+
+    def _state_encoders(self) -> list[tuple[int, Callable[[Any], np.ndarray]]]:
+        """Per state part (the declared fields, else the whole observation): its size and what flattens it."""
+        inner = self.env.observation_space
+        if self._fields:
+            return [self._encoder(field, inner[field]) for field in self._fields]
+        return [self._encoder(None, inner)]
 
     def _encoder(self, field: str | None, space: spaces.Space) -> tuple[int, Callable[[Any], np.ndarray]]:
         """The size of a state part and what flattens it: one-hots per entry of the last axis (`state_onehot`),

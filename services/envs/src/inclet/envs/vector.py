@@ -46,14 +46,13 @@ class InProcessVecEnv(VecEnv):
     ) -> None:
         if num_envs < 1 or threads < 1:
             raise ValueError(f"num_envs ({num_envs}) and threads ({threads}) must be at least 1")
-        self.threads = min(threads, num_envs)
         self.autoreset = autoreset
         self.active = np.ones(num_envs, dtype=bool)
-        self._chunks = np.array_split(np.arange(num_envs), self.threads)
-        self._pool = ThreadPoolExecutor(self.threads - 1, "inclet-env") if self.threads > 1 else None
+        self._pool: ThreadPoolExecutor | None = None
         self._actions: np.ndarray | None = None
         self.render_mode = None
         super().__init__(num_envs, observation_space, action_space)
+        self.use_threads(threads)
         self._obs = np.zeros((num_envs, *observation_space.shape), dtype=observation_space.dtype)
 
     # --- what a subclass provides -------------------------------------------------------------------------
@@ -124,10 +123,23 @@ class InProcessVecEnv(VecEnv):
         for future in pending:
             future.result()  # re-raises a worker's exception here
 
+    def use_threads(self, threads: int) -> None:
+        """Step the envs on ``threads`` threads from now on (at most one per env)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+        self.threads = min(threads, self.num_envs)
+        self._chunks = np.array_split(np.arange(self.num_envs), self.threads)
+        self._pool = ThreadPoolExecutor(self.threads - 1, "inclet-env") if self.threads > 1 else None
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+
+    # Pickled, the env is its scenes' whole state (a run resumes their episodes mid-way from it); no thread pool.
+    # An unpickled env steps on one thread until `use_threads`.
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_pool": None, "threads": 1, "_chunks": [np.arange(self.num_envs)]}
 
     def _indices(self, indices: VecEnvIndices) -> Iterable[int]:
         if indices is None:

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from inclet.trainer.run.checkpoints import save_checkpoint
+from inclet.trainer.run.checkpoints import save_checkpoint, training_state
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.run.evaluation import Evaluator
 from inclet.trainer.run.listener import RunListener
@@ -23,8 +23,9 @@ log = logging.getLogger("inclet.trainer")
 class RunCallback(BaseCallback):
     """Progress, periodic evaluation and checkpoints at rollout boundaries (the policy is consistent there), stop.
 
-    `trained_steps` is the step count the policy has been trained on (the model's, at the start); `stopped` tells
-    whether `should_stop` ended training early.
+    `trained_steps` is the step count the policy has been trained on (the model's, at the start), and
+    `boundary_state` training's state then (`checkpoints.training_state`); `stopped` tells whether `should_stop`
+    ended training early.
     """
 
     def __init__(
@@ -43,6 +44,7 @@ class RunCallback(BaseCallback):
         self.listener = listener
         self.should_stop = should_stop
         self.trained_steps = trained_steps
+        self.boundary_state: bytes | None = None
         self.stopped = False
         self._last_report = 0.0
         self._last_traffic: dict[str, Any] | None = None
@@ -64,9 +66,10 @@ class RunCallback(BaseCallback):
     def _on_rollout_start(self) -> None:
         # Every step so far has been trained on: a checkpoint or evaluation here reflects a whole update.
         previous, self.trained_steps = self.trained_steps, self.num_timesteps
+        self.boundary_state = training_state(self.model)  # a stop before the next boundary checkpoints this
         every = self.config.checkpoint_every
         if self.trained_steps // every > previous // every:
-            save_checkpoint(self.model, self.paths, self.trained_steps)
+            save_checkpoint(self.model, self.paths, self.trained_steps, self.boundary_state)
         if self.evaluation_due(self.trained_steps) and not self.evaluator.done_at(self.trained_steps):
             self.evaluator(self.model, self.trained_steps)
         if self.trained_steps:

@@ -3,13 +3,16 @@ and overall, at a step; appended to `evaluations.json` and TensorBoard."""
 
 import logging
 import math
+import random
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -23,6 +26,25 @@ from inclet.trainer.vectors.providers import VectorProvider, split_texts
 log = logging.getLogger("inclet.trainer")
 
 EVAL_SEED_OFFSET = 1_000_000  # a run's evaluation episodes are seeded apart from its training episodes
+
+
+@contextmanager
+def own_generators(seed: int) -> Iterator[None]:
+    """Python's, NumPy's and torch's global generators, seeded with `seed` inside and as they were after.
+
+    An evaluation's sampled actions then depend on its step alone, and training's draws do not depend on whether
+    an evaluation ran: one kept from before a resume, or played again after it, leaves the run's numbers alone.
+    """
+    python, numpy = random.getstate(), np.random.get_state()
+    with torch.random.fork_rng(devices=[]):
+        random.seed(seed)
+        np.random.seed(seed % 2**32)
+        torch.manual_seed(seed)
+        try:
+            yield
+        finally:
+            random.setstate(python)
+            np.random.set_state(numpy)
 
 
 class Predictor(Protocol):
@@ -142,7 +164,7 @@ class Evaluator:
         self.listener.stage("evaluating")
         start = time.perf_counter()
         record: dict[str, Any] = {"steps": steps, "time": time.time()}
-        with self.provider.waiting_in("evaluations"):
+        with self.provider.waiting_in("evaluations"), own_generators(EVAL_SEED_OFFSET + self.config.seed + steps):
             for split in self.splits:
                 record[split] = self._evaluate(model, split)
         self._log_tensorboard(model, record)

@@ -19,9 +19,9 @@ from stable_baselines3 import PPO
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
 from inclet.trainer.run.callbacks import RunCallback
-from inclet.trainer.run.checkpoints import load_checkpoint, save_checkpoint
+from inclet.trainer.run.checkpoints import load_checkpoint, save_checkpoint, training_state
 from inclet.trainer.run.config import RunConfig
-from inclet.trainer.run.envs import make_train_env
+from inclet.trainer.run.envs import env_threads, make_train_env
 from inclet.trainer.run.evaluation import Evaluator
 from inclet.trainer.run.listener import RunListener
 from inclet.trainer.run.ppo import build_ppo, configure_torch, update_threads
@@ -73,7 +73,7 @@ def train(
         if checkpoint is None:
             model = build_ppo(config, env, int(env.observation_space.shape[0]) - provider.dim, paths.tensorboard)
         else:
-            model = load_checkpoint(*checkpoint, env, config.seed, update_threads(config))
+            model = load_checkpoint(*checkpoint, env, config.seed, update_threads(config), env_threads(config))
         evaluator.truncate(model.num_timesteps)
         callback = RunCallback(config, paths, evaluator, listener, should_stop, trained_steps=model.num_timesteps)
         remaining = config.total_steps - model.num_timesteps
@@ -85,11 +85,11 @@ def train(
             model.learn(max(remaining, 0), callback=callback, reset_num_timesteps=checkpoint is None, tb_log_name="ppo")
         if callback.stopped:
             model.num_timesteps = callback.trained_steps  # the unfinished rollout is dropped
-            save_checkpoint(model, paths, callback.trained_steps)
+            save_checkpoint(model, paths, callback.trained_steps, callback.boundary_state)
             return "STOPPED"
 
         steps = model.num_timesteps
-        save_checkpoint(model, paths, steps)
+        save_checkpoint(model, paths, steps, training_state(model))
         write_json(paths.final_evaluation, evaluator.record_at(model, steps))
         write_atomic(paths.model, model.save)
         listener.progress(steps, config.total_steps, callback.steps_per_s() if remaining > 0 else 0.0)

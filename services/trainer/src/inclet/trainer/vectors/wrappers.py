@@ -101,6 +101,19 @@ class VecInstructionConditioned(VecEnvWrapper):
         self._vectors = np.zeros((venv.num_envs, provider.dim), dtype=np.float32)
         self.instructions: list[str | None] = [None] * venv.num_envs  # what each env's episode follows
 
+    def episode_state(self) -> dict[str, Any]:
+        """What this wrapper holds of its envs' current episodes: their vectors, instructions and state histories."""
+        return {"vectors": self._vectors.copy(), "instructions": list(self.instructions), "history": self._history}
+
+    def restore_episodes(self, venv: VecEnv, state: dict[str, Any]) -> None:
+        """Go on with the episodes of `venv` (the wrapped envs as a checkpoint saved them) and `state`
+        (`episode_state()` then), in place of the envs wrapped now, which are closed."""
+        self.venv.close()
+        self.venv = venv
+        self._vectors = state["vectors"]
+        self.instructions = state["instructions"]
+        self._history = state["history"]
+
     def reset(self) -> np.ndarray:
         states = self._states(self.venv.reset())
         everyone = list(range(self.num_envs))
