@@ -1,5 +1,7 @@
 """FrankaKitchen wrapper: flat observation, shaped reward, per-task success, limits and seeding."""
 
+import pickle
+
 import numpy as np
 import pytest
 from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
@@ -120,3 +122,24 @@ def test_split_and_instruction_options():
     with pytest.raises(ValueError):
         env.reset(options={"task_id": "kettle"})
     env.close()
+
+
+def test_a_pickled_kitchen_goes_on_with_its_episode_as_the_original_would() -> None:
+    # A checkpoint saves the envs mid-episode: the copy must step exactly as the original, noise included, and
+    # leave the inner env's model and data (57 MB each) out of the pickle.
+    original = FrankaKitchenEnv(split="all")
+    original.reset(seed=5, options={"task_id": TASKS[1].id})
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        original.step(rng.uniform(-1, 1, 9).astype(np.float32))
+    saved = pickle.dumps(original)
+    copy = pickle.loads(saved)
+    assert len(saved) < 1_000_000 and copy.kitchen is not original.kitchen
+    for _ in range(10):
+        action = rng.uniform(-1, 1, 9).astype(np.float32)
+        ours, theirs = original.step(action), copy.step(action)
+        assert np.array_equal(ours[0], theirs[0]) and ours[1:4] == theirs[1:4]
+    ours, theirs = original.reset(), copy.reset()  # the episode after: drawn from the same generators
+    assert np.array_equal(ours[0], theirs[0]) and ours[1] == theirs[1]
+    original.close()
+    copy.close()

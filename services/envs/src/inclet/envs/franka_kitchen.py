@@ -24,6 +24,8 @@ N_ROBOT_JOINTS = 9
 _ROBOT_QPOS = slice(0, N_ROBOT_JOINTS)
 _OBJECT_QPOS = slice(2 * N_ROBOT_JOINTS, 2 * N_ROBOT_JOINTS + 21)
 SUCCESS_BONUS = 1.0
+_PHYSICS = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step reads: a restored scene steps on exactly
+_REBUILT = frozenset({"robot_env", "model", "data", "mujoco_renderer"})  # made again by the inner env's constructor
 # Where the gripper must go to act on each task's object (sites of the gymnasium-robotics model; the bottom
 # burner is knob 2). Without this term a random arm almost never touches the burner, switch or cabinet, so the
 # object-only reward is zero nearly everywhere and PPO has nothing to climb (bench/ppo_study.md).
@@ -129,6 +131,33 @@ class FrankaKitchenEnv(gym.Env):
     def _flatten(obs: dict[str, Any]) -> np.ndarray:
         inner = obs["observation"]
         return np.concatenate((inner[_ROBOT_QPOS], inner[_OBJECT_QPOS])).astype(np.float32)
+
+    # --- pickling -----------------------------------------------------------------------------------
+
+    # Pickled (a checkpoint's envs mid-episode), the env keeps the inner env's physics state and bookkeeping, not
+    # its model and data (57 MB each, with the meshes); unpickled, it builds the inner env again from its
+    # arguments and puts that state back, so that the episode goes on as it would have.
+    def __getstate__(self) -> dict[str, Any]:
+        kitchen, robot = self.kitchen, self.kitchen.robot_env
+        physics = np.empty(mujoco.mj_stateSize(robot.model, _PHYSICS))
+        mujoco.mj_getState(robot.model, robot.data, physics, _PHYSICS)
+        return {
+            **{key: value for key, value in vars(self).items() if key != "kitchen"},
+            "_kitchen": {key: value for key, value in vars(kitchen).items() if key not in _REBUILT},
+            "_robot": {key: value for key, value in vars(robot).items() if key not in _REBUILT},
+            "_physics": physics,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        kitchen_state, robot_state, physics = state.pop("_kitchen"), state.pop("_robot"), state.pop("_physics")
+        self.__dict__.update(state)
+        self.kitchen = KitchenEnv(*kitchen_state["_ezpickle_args"], **kitchen_state["_ezpickle_kwargs"])
+        self.kitchen.__dict__.update(kitchen_state)
+        robot = self.kitchen.robot_env
+        robot.__dict__.update(robot_state)
+        mujoco.mj_setState(robot.model, robot.data, physics, _PHYSICS)
+        mujoco.mj_forward(robot.model, robot.data)  # the derived quantities (site positions) for the state
+        mujoco.mj_setState(robot.model, robot.data, physics, _PHYSICS)  # and the warm start as it was
 
     # --- gym API -------------------------------------------------------------------------------------
 
