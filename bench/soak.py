@@ -19,7 +19,6 @@ import argparse
 import asyncio
 import json
 import os
-import pickle
 import random
 import signal
 import socket
@@ -28,7 +27,6 @@ import subprocess
 import sys
 import threading
 import time
-import zlib
 from contextlib import suppress
 from pathlib import Path
 from typing import Any
@@ -424,6 +422,8 @@ def integrity(runs_dir: Path) -> dict[str, Any]:
     """Every JSON file of every run folder parses; every checkpoint, and its training state, loads."""
     from stable_baselines3 import PPO
 
+    from inclet.trainer.run.checkpoints import read_training_state
+
     bad: list[str] = []
     checkpoints = 0
     for path in runs_dir.rglob("*.json"):
@@ -435,12 +435,8 @@ def integrity(runs_dir: Path) -> dict[str, Any]:
         checkpoints += 1
         try:
             PPO.load(path, device="cpu")
+            read_training_state(path)  # the envs mid-episode, as a resume reads them
         except Exception as exc:  # any reason a checkpoint cannot load is a finding
-            bad.append(f"{path.relative_to(runs_dir)}: {type(exc).__name__}: {exc}")
-    for path in runs_dir.rglob("checkpoints/ppo_*_state.pkl"):  # the envs mid-episode, as a resume reads them
-        try:
-            pickle.loads(zlib.decompress(path.read_bytes()))
-        except Exception as exc:
             bad.append(f"{path.relative_to(runs_dir)}: {type(exc).__name__}: {exc}")
     return {"json_files": len(list(runs_dir.rglob("*.json"))), "checkpoints": checkpoints, "corrupt": bad}
 

@@ -139,7 +139,11 @@ class InProcessVecEnv(VecEnv):
     # Pickled, the env is its scenes' whole state (a run resumes their episodes mid-way from it); no thread pool.
     # An unpickled env steps on one thread until `use_threads`.
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_pool": None, "threads": 1, "_chunks": [np.arange(self.num_envs)]}
+        return {**self.__dict__, "_pool": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.use_threads(1)
 
     def _indices(self, indices: VecEnvIndices) -> Iterable[int]:
         if indices is None:

@@ -25,7 +25,14 @@ import numpy as np
 import torch
 from gymnasium.utils.ezpickle import EzPickle
 from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import (
+    SubprocVecEnv,
+    VecEnv,
+    VecEnvWrapperT,
+    VecMonitor,
+    VecNormalize,
+    unwrap_vec_wrapper,
+)
 
 from inclet.envs.vector import InProcessVecEnv
 from inclet.trainer.run.ppo import RunPPO
@@ -66,9 +73,9 @@ def load_checkpoint(path: Path, steps: int, env: VecEnv, seed: int, update_threa
     env = restore_reward_stats(env, path)
     model = RunPPO.load(path, env=env, device="cpu", update_threads=update_threads)
     model.num_timesteps = steps
-    state = training_state_path(path)
-    if state.exists():
-        restore_training_state(model, zlib.decompress(state.read_bytes()), env_threads)
+    state = read_training_state(path)
+    if state is not None:
+        restore_training_state(model, state, env_threads)
     else:
         log.info("no training state in the checkpoint: the envs start fresh episodes")
         env.seed(seed + steps)
@@ -117,9 +124,16 @@ def training_state(model: PPO) -> bytes | None:
     return buffer.getvalue()
 
 
-def restore_training_state(model: PPO, state: bytes, env_threads: int) -> None:
-    """Put a freshly loaded `model` and its envs back where `training_state` found them."""
-    saved: dict[str, Any] = pickle.loads(state)  # the run's own folder, written by `training_state`
+def read_training_state(checkpoint: Path) -> dict[str, Any] | None:
+    """The training state saved beside `checkpoint` (`training_state`'s), None where it has none."""
+    path = training_state_path(checkpoint)
+    if not path.exists():
+        return None
+    return pickle.loads(zlib.decompress(path.read_bytes()))  # the run's own folder, written by `save_checkpoint`
+
+
+def restore_training_state(model: PPO, saved: dict[str, Any], env_threads: int) -> None:
+    """Put a freshly loaded `model` and its envs back where `training_state` found them (`saved`)."""
     env = model.get_env()
     if isinstance(saved["envs"], InProcessVecEnv):
         saved["envs"].use_threads(env_threads)
@@ -136,12 +150,11 @@ def restore_training_state(model: PPO, state: bytes, env_threads: int) -> None:
     torch.set_rng_state(torch_state)
 
 
-def _wrapper(env: VecEnv, kind: type) -> Any:
-    while not isinstance(env, kind):
-        if not isinstance(env, VecEnvWrapper):
-            raise TypeError(f"the run's envs have no {kind.__name__}")
-        env = env.venv
-    return env
+def _wrapper(env: VecEnv, kind: type[VecEnvWrapperT]) -> VecEnvWrapperT:
+    found = unwrap_vec_wrapper(env, kind)
+    if found is None:
+        raise TypeError(f"the run's envs have no {kind.__name__}")
+    return found
 
 
 def _set_attributes(obj: Any, state: dict[str, Any]) -> None:
