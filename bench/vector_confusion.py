@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from inclet.client.standardization import Standardization
 from inclet.envs import instructions as ins
 from inclet.trainer.runs.folder import read_json
 from inclet.trainer.vectors.quality.scores import held_out_phrasing_accuracy, loo_accuracy, one_nn_labels
-from inclet.trainer.vectors.standardization import Standardization
 
 
 def clevr_mistake(truth: ins.Task, guess: ins.Task) -> str:

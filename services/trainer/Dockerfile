@@ -1,6 +1,6 @@
 # The trainer service image: torch (CPU) + Stable-Baselines3 + MuJoCo/Gymnasium and the pages (/ui/); no
 # transformers (vectors come from the encoder over HTTP).
-# Build from the repository root (it needs shared/ and services/envs/):
+# Build from the repository root (it needs clients/python/, shared/ and services/envs/):
 #   docker build -f services/trainer/Dockerfile -t inclet-trainer .
 # With no container registry: docker/build-local-bases.sh, then --build-arg PYTHON_IMAGE=inclet-local/python:3.11-slim
 # --build-arg TORCH_INDEX_URL= (docker compose --env-file docker/local.env does both).
@@ -19,18 +19,20 @@ COPY docker/wheels /wheels
 RUN pip install --find-links /wheels ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
 # Third-party dependencies from the pyproject files alone: a code change reuses this layer.
 COPY docker/requirements.py /app/docker/requirements.py
+COPY clients/python/pyproject.toml /app/clients/python/pyproject.toml
 COPY shared/pyproject.toml /app/shared/pyproject.toml
 COPY services/envs/pyproject.toml /app/services/envs/pyproject.toml
 COPY services/trainer/pyproject.toml /app/services/trainer/pyproject.toml
-RUN python /app/docker/requirements.py /app/shared /app/services/envs /app/services/trainer > /tmp/requirements.txt \
+RUN python /app/docker/requirements.py /app/clients/python /app/shared /app/services/envs /app/services/trainer > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt
+COPY clients/python /app/clients/python
 COPY shared /app/shared
 COPY services/envs /app/services/envs
 COPY services/trainer /app/services/trainer
 # The pages' htmx and uPlot: already in the build context after `make install` (nothing is fetched then), else
 # from the npm registry, pinned and checked; the package then carries them.
 RUN python /app/services/trainer/src/inclet/trainer/web/vendor.py \
-    && pip install --no-deps /app/shared /app/services/envs /app/services/trainer
+    && pip install --no-deps /app/clients/python /app/shared /app/services/envs /app/services/trainer
 
 FROM ${PYTHON_IMAGE}
 ENV PYTHONDONTWRITEBYTECODE=1 \

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from inclet.client import EncodeOptions, EncoderClient, EncoderError, EncodeResponse
 from inclet.envs.instructions import instruction_texts, instructions
-from inclet.shared.client import EncoderClient, EncoderError
-from inclet.shared.schemas import EncodeOptions, EncodeResult
 from inclet.trainer.cli import build_parser
 from inclet.trainer.commands.render import render_command
 from inclet.trainer.outputs import episodes
@@ -111,13 +110,13 @@ def test_an_encoder_run_asks_for_each_instruction_once_clips_included(
 ) -> None:
     # The report's clips play with the vectors training fetched, not a second request to the encoder.
     asked: list[str] = []
-    real_encode = EncoderClient.encode_results  # every way of the client to the encoder goes through it
+    real_encode = EncoderClient.encode_batch  # every way of the client to the encoder goes through it
 
-    def counted(self: EncoderClient, texts: Sequence[str], options: EncodeOptions | None = None) -> list[EncodeResult]:
+    def counted(self: EncoderClient, texts: Sequence[str], options: EncodeOptions | None = None) -> EncodeResponse:
         asked.extend(texts)
         return real_encode(self, texts, options)
 
-    monkeypatch.setattr(EncoderClient, "encode_results", counted)
+    monkeypatch.setattr(EncoderClient, "encode_batch", counted)
     store = RunStore(tmp_path / "runs")
     config = TINY.model_copy(update={"method": "llm-rp"})
     run_id = store.create(config).id

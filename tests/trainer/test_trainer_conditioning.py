@@ -1,6 +1,5 @@
 """Encoder-backed vectors: real encoder (tiny model, real Redis), batched prefetch, one fetch per instruction."""
 
-import os
 import pickle
 import threading
 
@@ -9,14 +8,12 @@ import numpy as np
 import pytest
 
 import inclet.envs  # noqa: F401
+from inclet.client import EncodeOptions, EncoderClient, EncoderUnavailable, TaskVectorObservation
 from inclet.envs.instructions import instructions
-from inclet.shared.client import EncoderClient, EncoderUnavailable
-from inclet.shared.schemas import EncodeOptions
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.run.envs import make_vec_env
 from inclet.trainer.vectors.connection import EncoderConnection
 from inclet.trainer.vectors.providers import EncoderVectors
-from inclet.trainer.vectors.wrappers import InstructionConditioned
 from tests.conftest import free_port, wait_until
 from tests.envs.tiny_mission_env import MISSIONS
 from tests.envs.tiny_mission_env import declaration as mission_declaration
@@ -33,24 +30,24 @@ class CountingClient(EncoderClient):
         super().__init__(*args, **kwargs)
         self.calls: list[int] = []
 
-    def encode_results(self, instructions, options=None):  # type: ignore[no-untyped-def]
+    def encode_batch(self, instructions, options=None):  # type: ignore[no-untyped-def]
         self.calls.append(len(instructions))
-        return super().encode_results(instructions, options)
+        return super().encode_batch(instructions, options)
 
 
 def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_encoder_url: str) -> None:
     provider = EncoderVectors(link(tiny_encoder_url), OPTIONS)
     client = CountingClient(tiny_encoder_url)
-    provider._client, provider._client_pid = client, os.getpid()
+    provider.client = client
     train = [s.text for s in instructions("clevr_robot", "train")]
     provider.prefetch(train)
-    assert client.calls == [72] and provider.dim == 16
+    assert client.calls == [64, 8] and provider.dim == 16  # the service takes 64 a request
     provider.prefetch(train)  # nothing new: no request
-    env = InstructionConditioned(gym.make("inclet/ClevrRobot-v0", split="train"), provider)
+    env = TaskVectorObservation(gym.make("inclet/ClevrRobot-v0", split="train"), provider)
     for seed in range(20):
         obs, info = env.reset(seed=seed)
         np.testing.assert_array_equal(obs[10:], provider.vector(info["instruction"], info["task_index"]))
-    assert client.calls == [72]  # the rollout loop never went to the network
+    assert client.calls == [64, 8]  # the rollout loop never went to the network
     direct = EncoderClient(tiny_encoder_url).encode(train[:3], OPTIONS)
     for text, vector in zip(train[:3], direct, strict=True):
         np.testing.assert_allclose(provider.vector(text, 0), vector, rtol=1e-6)
@@ -59,7 +56,7 @@ def test_prefetch_is_one_batched_call_and_each_instruction_is_fetched_once(tiny_
     test_text = instructions("clevr_robot", "test")[0].text
     provider.vector(test_text, 0)  # outside the table: fetched once, then served from it
     provider.vector(test_text, 0)
-    assert client.calls == [72, 1]
+    assert client.calls == [64, 8, 1]
     traffic = provider.traffic  # what the run's status reports
     assert traffic["requests"] == 2 and traffic["instructions"] == traffic["distinct"] == 73
     assert traffic["computed"] + traffic["encoder_cache_hits"] == 73 and traffic["lookups"] == 20 + 20 + 3 + 2
@@ -84,8 +81,8 @@ def test_the_table_travels_to_workers_without_the_client(tiny_encoder_url: str) 
     provider.prefetch(texts)
     stats = provider.standardize(texts)
     copy = pickle.loads(pickle.dumps(provider))
-    assert copy._client is None
-    copy.connection = link(f"http://127.0.0.1:{free_port()}")  # nobody there: any fetch would fail
+    assert copy.client._http is None  # the client's settings travel, its connections do not
+    copy.client = EncoderClient(f"http://127.0.0.1:{free_port()}", deadline_s=0.1)  # nobody there: a fetch fails
     stacked = np.stack([copy.vector(t, 0) for t in texts])
     np.testing.assert_allclose(stacked.mean(axis=0), 0, atol=1e-5)
     np.testing.assert_allclose(stacked.std(axis=0), 1, atol=1e-4)
@@ -109,8 +106,8 @@ def test_encoder_down_raises_after_the_deadline_never_a_placeholder() -> None:
         provider.prefetch(["Push the red ball behind the blue ball"])
     with pytest.raises(EncoderUnavailable):
         provider.vector("Push the red ball behind the blue ball", 0)
-    with pytest.raises(ValueError, match="prefetch"):
-        InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), provider)
+    with pytest.raises(ValueError, match="fetch some instructions first"):
+        TaskVectorObservation(gym.make("inclet/ClevrRobot-v0"), provider)
 
 
 def test_hidden_size_embeddings_get_the_linear_layer_unless_the_run_says_otherwise() -> None:
@@ -133,10 +130,10 @@ class HeldClient(EncoderClient):
         self.release = threading.Event()
         self.calls: list[list[str]] = []
 
-    def encode_results(self, instructions, options=None):  # type: ignore[no-untyped-def]
+    def encode_batch(self, instructions, options=None):  # type: ignore[no-untyped-def]
         self.calls.append(list(instructions))
         assert self.release.wait(60), "the test never released the request"
-        return super().encode_results(instructions, options)
+        return super().encode_batch(instructions, options)
 
 
 @pytest.mark.parametrize("vec_env", ["batched", "dummy", "subproc"])

@@ -11,6 +11,7 @@ from pydantic import ValidationError
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import inclet.envs  # noqa: F401
+from inclet.client.standardization import Standardization
 from inclet.envs.instructions import instruction_texts, instructions, tasks
 from inclet.envs.instructions import task as ins_task
 from inclet.trainer.api.routes import RunRequest
@@ -23,8 +24,7 @@ from inclet.trainer.run.policy import InstructionFeatures
 from inclet.trainer.run.ppo import build_ppo
 from inclet.trainer.runs.experiment import Experiment, ExperimentSpec
 from inclet.trainer.vectors.providers import OneHotVectors, OracleVectors, split_texts
-from inclet.trainer.vectors.standardization import Standardization
-from inclet.trainer.vectors.wrappers import InstructionConditioned
+from inclet.trainer.vectors.wrappers import VecInstructionConditioned
 from tests.envs.tiny_mission_env import declaration
 
 
@@ -227,16 +227,19 @@ def test_split_texts_follow_the_task_subset() -> None:
 
 
 def test_wrapper_appends_the_episodes_instruction_vector() -> None:
-    env = InstructionConditioned(gym.make("inclet/ClevrRobot-v0", split="test"), OneHotVectors("clevr_robot"))
+    inner = DummyVecEnv([lambda: gym.make("inclet/ClevrRobot-v0", split="test")])
+    env = VecInstructionConditioned(inner, OneHotVectors("clevr_robot"))
     index = {t: i for i, t in enumerate(instruction_texts("clevr_robot"))}
     assert env.observation_space.shape == (10 + 144,)
     for seed in range(5):
-        obs, info = env.reset(seed=seed)
+        env.seed(seed)
+        (obs,) = env.reset()
+        info = inner.reset_infos[0]
         assert obs.shape == env.observation_space.shape and obs.dtype == np.float32
         assert info["split"] == "test"
         assert obs[10:].argmax() == index[info["instruction"]] and obs[10:].sum() == 1
-        np.testing.assert_allclose(obs[:10], env.unwrapped.ball_positions().ravel(), atol=1e-6)
-        obs, *_ = env.step(env.action_space.sample())
+        np.testing.assert_allclose(obs[:10], inner.envs[0].unwrapped.ball_positions().ravel(), atol=1e-6)
+        (obs,), *_ = env.step(np.array([env.action_space.sample()]))
         assert obs[10:].argmax() == index[info["instruction"]]  # constant through the episode
 
 
@@ -258,7 +261,7 @@ def test_the_built_policy_reads_a_one_hot_as_vector_input_says(
     tmp_path: Path, vector_input: str, linear_out: int | None
 ) -> None:
     config = RunConfig(env="clevr_robot", method="onehot", total_steps=64, n_envs=2, vector_input=vector_input)
-    env = DummyVecEnv([lambda: InstructionConditioned(gym.make(config.gym_id), OneHotVectors("clevr_robot"))] * 2)
+    env = VecInstructionConditioned(DummyVecEnv([lambda: gym.make(config.gym_id)] * 2), OneHotVectors("clevr_robot"))
     policy = build_ppo(config, env, state_dim=10, tb_dir=tmp_path).policy
     for extractor in (policy.pi_features_extractor, policy.vf_features_extractor):
         linear = extractor.linear
@@ -266,8 +269,13 @@ def test_the_built_policy_reads_a_one_hot_as_vector_input_says(
         assert extractor.features_dim == 10 + (linear_out or 144)  # what the nets' first layer receives
 
 
+def one_hot_clevr() -> VecInstructionConditioned:
+    envs = DummyVecEnv([lambda: gym.make("inclet/ClevrRobot-v0")])
+    return VecInstructionConditioned(envs, OneHotVectors("clevr_robot"))
+
+
 def test_zero_task_columns_start_every_instruction_from_the_same_policy(tmp_path: Path) -> None:
-    env = DummyVecEnv([lambda: InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), OneHotVectors("clevr_robot"))])
+    env = one_hot_clevr()
     nets = {}
     for init in ("orthogonal", "zero"):
         config = RunConfig(env="clevr_robot", method="onehot", total_steps=64, n_envs=1, task_columns_init=init)
@@ -286,7 +294,7 @@ def test_zero_task_columns_start_every_instruction_from_the_same_policy(tmp_path
 
 
 def test_task_input_gain_makes_the_task_columns_learn_gain_times_as_fast(tmp_path: Path) -> None:
-    env = DummyVecEnv([lambda: InstructionConditioned(gym.make("inclet/ClevrRobot-v0"), OneHotVectors("clevr_robot"))])
+    env = one_hot_clevr()
     obs = torch.cat([torch.randn(8, 10), torch.eye(144)[torch.arange(8) % 2]], dim=1)  # two instructions
     moved = {}
     for gain in (1.0, 10.0):

@@ -5,6 +5,8 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic.json_schema import SkipJsonSchema
 
+from inclet.client.http import MAX_BATCH as MAX_BATCH  # one limit for the service and its clients
+
 # From the registry (`inclet.shared.methods`). Clients import these from here too: `X as X` re-exports the two
 # this module does not use itself.
 from inclet.shared.methods import DEFAULT_N, DEFAULT_N_OF_METHOD, ENCODER_METHODS, default_n
@@ -15,7 +17,8 @@ from inclet.shared.text import MAX_INSTRUCTION_CHARS, normalise_instruction
 # The encoder's methods, as the registry (`inclet.shared.methods`) lists them.
 Method = Literal[ENCODER_METHODS]  # type: ignore[valid-type]
 
-MAX_BATCH = 64
+# The HTTP API's version in `/info`: the major changes when a change breaks clients (inclet.client checks it).
+API_VERSION = "1.0"
 MAX_DEMOS = 16
 DEFAULT_K = 16
 DEFAULT_SEED = 0
@@ -161,6 +164,7 @@ class EncodeResponse(BaseModel):
 
 
 class InfoResponse(BaseModel):
+    api_version: str = Field(API_VERSION, description="This HTTP API's version (major.minor); clients check the major.")
     model: str = Field(description="The model that produces the vectors (the extractor).")
     revision: str = Field(description="Revision (content hash) of that model; part of every cache key.")
     generator: str = Field(description="The model that imagines the demonstrations (by default the same).")

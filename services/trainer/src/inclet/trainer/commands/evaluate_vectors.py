@@ -4,10 +4,9 @@ import argparse
 import sys
 from typing import Any
 
+from inclet.client import EncodeOptions, EncoderError
 from inclet.envs.instructions import ENVS
-from inclet.shared.client import EncoderError
 from inclet.shared.errors import plain_error
-from inclet.shared.schemas import EncodeOptions
 from inclet.trainer.commands.usage import EXIT_USAGE
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.vectors.quality.evaluate import DEFAULT_METHODS, evaluate

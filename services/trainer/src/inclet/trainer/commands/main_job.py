@@ -5,7 +5,7 @@ import sys
 import time
 from typing import Any
 
-from inclet.shared.client import EncoderError
+from inclet.client import EncoderError
 from inclet.shared.errors import plain_error
 from inclet.trainer.commands.encoder_process import encoder_unless_given
 from inclet.trainer.commands.fetch_vectors import fetch_vectors

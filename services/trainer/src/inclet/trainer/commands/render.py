@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from inclet.shared.client import EncoderError
+from inclet.client import EncoderError
 from inclet.shared.errors import plain_error
 from inclet.trainer.commands.usage import EXIT_USAGE
 from inclet.trainer.outputs.episodes import RenderUnavailable, render_episode

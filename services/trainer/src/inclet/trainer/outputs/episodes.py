@@ -29,10 +29,10 @@ from pydantic import ValidationError
 from stable_baselines3 import PPO
 
 import inclet.envs  # noqa: F401  (registers the Gymnasium ids)
+from inclet.client import EncoderError
 from inclet.envs import instructions as ins
 from inclet.envs.adapter import DeclaredEnv
 from inclet.envs.declaration import EnvDeclaration
-from inclet.shared.client import EncoderError
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.runs.folder import RunPaths, read_json, write_json
 from inclet.trainer.settings import TrainerSettings

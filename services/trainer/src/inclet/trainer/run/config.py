@@ -10,11 +10,12 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, model_validator
 
+from inclet.client import EncodeOptions
 from inclet.envs import ENV_OF_ID
 from inclet.envs.declaration import EnvDeclaration, builtin, resolve
 from inclet.shared.methods import EMBEDDING_METHODS, METHOD_NAMES
 from inclet.shared.methods import LOCAL_METHODS as LOCAL_METHODS  # re-exported: the trainer's modules import it here
-from inclet.shared.schemas import EncodeOptions, EncodeRequest, default_n
+from inclet.shared.schemas import EncodeRequest, default_n
 
 # A built-in env's short name; its Gymnasium id (`inclet/ClevrRobot-v0`) is accepted wherever a name is.
 EnvName = Annotated[

@@ -3,7 +3,7 @@ the CLI and experiments alike."""
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr
 
-from inclet.shared.client import EncoderClient
+from inclet.client import EncoderClient
 from inclet.trainer.run.config import LOCAL_METHODS, RunConfig
 
 

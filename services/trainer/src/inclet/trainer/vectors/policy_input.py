@@ -12,12 +12,12 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
+from inclet.client.standardization import Standardization
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.run.envs import sample_instructions
 from inclet.trainer.runs.folder import RunPaths, read_json, write_json
 from inclet.trainer.vectors.connection import EncoderConnection
 from inclet.trainer.vectors.providers import EncoderVectors, VectorProvider, build_provider, split_texts
-from inclet.trainer.vectors.standardization import Standardization
 
 
 def reading(config: RunConfig) -> dict[str, Any] | None:

@@ -1,4 +1,5 @@
-"""The wrappers that append an episode's task vector to its state, for one env and for a VecEnv.
+"""The VecEnv wrapper that appends each episode's task vector to its state (for one Gymnasium env, and for any
+RL code outside this trainer: `inclet.client.with_task_vectors`).
 
 The VecEnv wrapper, in the process that steps the envs, meets the instructions outside the provider's table
 (an open env's missions) in one of two ways: it redraws those episodes while their vectors are fetched in the
@@ -8,7 +9,6 @@ background (`live="redraw"`), or waits for them, one batch per step (`"wait"`).
 from collections.abc import Sequence
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
@@ -16,31 +16,6 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from inclet.envs.vector import InProcessVecEnv
 from inclet.trainer.vectors.providers import VectorProvider
-
-
-class InstructionConditioned(gym.Wrapper):
-    """Observation `[state, vector(instruction)]`, the vector chosen at each reset from the sampled instruction."""
-
-    def __init__(self, env: gym.Env, provider: VectorProvider) -> None:
-        super().__init__(env)
-        if provider.dim <= 0:
-            raise ValueError("the provider's dimension is unknown: prefetch its instructions first")
-        self.provider = provider
-        self.state_dim = int(np.prod(env.observation_space.shape))
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(self.state_dim + provider.dim,), dtype=np.float32)
-        self._vector = np.zeros(provider.dim, dtype=np.float32)  # replaced at every reset, never observed as is
-
-    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self._vector = np.asarray(self.provider.vector(info["instruction"], info["task_index"]), dtype=np.float32)
-        return self._observe(obs), info
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._observe(obs), reward, terminated, truncated, info
-
-    def _observe(self, obs: np.ndarray) -> np.ndarray:
-        return np.concatenate((np.asarray(obs, dtype=np.float32).ravel(), self._vector))
 
 
 class StateHistory:

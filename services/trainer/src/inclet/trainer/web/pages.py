@@ -11,7 +11,7 @@ from fastapi.responses import RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from inclet.shared.errors import plain_errors
+from inclet.client.errors import plain_reason
 from inclet.shared.http import validation_error
 from inclet.trainer.web.auth import PREFIX, CrossSite, LoginRequired, signed_in, token_required
 
@@ -72,7 +72,7 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> Response
 async def _invalid(request: Request, exc: RequestValidationError) -> Response:
     if not _ours(request):
         return await validation_error(request, exc)
-    return error_page(request, 422, f"The form is not right: {plain_errors(exc.errors())}")
+    return error_page(request, 422, f"The form is not right: {plain_reason(exc.errors())}")
 
 
 EXCEPTION_HANDLERS = {

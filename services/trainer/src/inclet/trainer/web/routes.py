@@ -12,8 +12,8 @@ from fastapi.responses import FileResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import ValidationError
 
+from inclet.client import EncoderError
 from inclet.envs.instructions import ENVS
-from inclet.shared.client import EncoderError
 from inclet.shared.errors import plain_error
 from inclet.shared.methods import ENCODER_METHODS
 from inclet.trainer.api.deps import ManagerDep, SettingsDep

@@ -10,13 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from inclet.client import EncodeOptions, EncoderClient, EncodeResponse
+from inclet.client.standardization import Standardization
 from inclet.envs import instructions
-from inclet.shared.client import EncoderClient
-from inclet.shared.schemas import EncodeOptions, EncodeResponse
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.vectors.connection import EncoderConnection
 from inclet.trainer.vectors.policy_input import reading
-from inclet.trainer.vectors.standardization import Standardization
 
 # A page waits this long for a down encoder (retries included) before saying so; a run's deadline is minutes.
 PAGE_DEADLINE_S = 5.0

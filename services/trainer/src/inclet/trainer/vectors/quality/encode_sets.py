@@ -1,12 +1,13 @@
 """Every instruction set of an env encoded through a running encoder, in batches, with the demos behind them."""
 
 from collections.abc import Callable
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
-from inclet.shared.client import EncoderClient
-from inclet.shared.schemas import DEMO_METHODS, MAX_BATCH, EncodeOptions
+from inclet.client import MAX_BATCH, EncodeOptions, EncoderClient
+from inclet.shared.schemas import DEMO_METHODS
 from inclet.trainer.vectors.quality.sets import instruction_sets
 
 
@@ -34,7 +35,7 @@ def encode_sets(
                 if with_demos:
                     parsed += result.demos_parsed
                     total += result.demos_parsed + result.demos_fallback
-                    demos[text] = [d.model_dump() for d in result.demos or []]
+                    demos[text] = [asdict(d) for d in result.demos or []]
             on_batch(len(response.results))
         vectors[split] = np.asarray(rows, dtype=np.float64)
     extra = {"parse_rate": parsed / total if total else None, "demos": demos} if with_demos else {}

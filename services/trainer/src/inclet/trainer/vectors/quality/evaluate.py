@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
+from inclet.client import EncoderClient
 from inclet.envs.instructions import Instruction, tasks
-from inclet.shared.client import EncoderClient
 from inclet.trainer.outputs.terminal import progress
 from inclet.trainer.run.config import DEFAULT_PRESET, PRESETS
 from inclet.trainer.runs.folder import write_json

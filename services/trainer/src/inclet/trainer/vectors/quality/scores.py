@@ -3,8 +3,8 @@ silhouette."""
 
 import numpy as np
 
+from inclet.client.standardization import Standardization
 from inclet.trainer.vectors.quality.sets import EVAL_SETS, SETS
-from inclet.trainer.vectors.standardization import Standardization
 
 # CLEVR-Robot phrases each goal 9 ways: three folds hold out three templates each.
 SELECTION_FOLDS = 3

@@ -1,8 +1,8 @@
 """Per-dimension standardisation of task vectors, fitted on the train instructions' vectors and applied to any,
 optionally followed by a projection onto their principal components.
 
-One definition for the trainer (`EncoderVectors.standardize`, what the policy reads), the renderer and the offline
-vector quality scores (`vectors.quality.scores`, which score the vectors as the trainer feeds them).
+One definition for every reader: `TaskVectors` (what a policy reads, in the project's trainer and in anyone's
+loop), the renderer and the offline vector quality scores, which score the vectors as a policy is fed them.
 """
 
 from dataclasses import dataclass
