@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 PROJECTS := clients/python/pyproject.toml shared/pyproject.toml services/encoder/pyproject.toml services/envs/pyproject.toml \
             services/trainer/pyproject.toml requirements-dev.txt
 
-.PHONY: install run test lint audit bench
+.PHONY: install run test lint audit bench docs
 
 # llama-cpp-python compiles llama.cpp at install (~3 min on 2 cores): the library alone, portable x86-64 kernels
 # (AVX2) rather than -march=native, whose AMX path crashed on a host that has AMX.
@@ -47,6 +47,10 @@ run: install
 # tests and go down after them.
 test: install
 	tests/with_services.sh $(PY) -m pytest
+
+# The client package's API reference, from its docstrings, as HTML in build/client-docs/.
+docs: $(STAMP)
+	$(VENV)/bin/pdoc --docformat google -o build/client-docs inclet.client
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -6,8 +6,7 @@ import httpx
 import numpy as np
 import pytest
 
-from inclet.shared.client import EncoderClient, EncoderRequestError
-from inclet.shared.schemas import EncodeOptions
+from inclet.client import EncodeOptions, EncoderClient, RequestRejected
 from tests.conftest import TINY_ENCODER_ENV, running_service
 
 CLEVR = "Push the red ball behind the blue ball"
@@ -181,7 +180,7 @@ def test_typed_client(tiny_encoder_url):
         assert client.info().hidden_size == 64
         vectors = client.encode(["Turn the lights on, please"] * 2, EncodeOptions(n=1))
         assert len(vectors) == 2 and vectors[0].shape == (16,) and vectors[0].dtype == np.float32
-        with pytest.raises(EncoderRequestError) as error:
+        with pytest.raises(RequestRejected) as error:
             client.encode(["x"], EncodeOptions(k=1000))
         assert error.value.status_code == 422
 

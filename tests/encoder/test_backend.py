@@ -189,7 +189,7 @@ def test_the_copy_bias_raises_a_rows_own_words_only(tiny_lm):
 
     # Through generation: with a bias no other token can match, every sampled token starts one of the row's words.
     words = ["sliding", "cabinet"]
-    allowed = set(tiny_lm._word_start_ids(words))
+    allowed = set(tiny_lm.word_start_ids(words))
     assert len(allowed) >= 2
     rows = _generate(tiny_lm, PROMPTS[2:] * 2, [1, 2], sampling=Sampling(copy_bias=1e4), copy_words=[words, []])
     sampled = tiny_lm.tokenizer(rows[0].text, add_special_tokens=False).input_ids

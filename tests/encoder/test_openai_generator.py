@@ -113,10 +113,45 @@ def test_a_generator_that_is_down_gives_503_with_the_reason_and_hits_still_answe
         assert f"generator server http://127.0.0.1:{port}/v1 unreachable" in ready["detail"]
         # What needs no generator still works.
         assert httpx.post(encoder + "/encode", json={"instruction": INSTRUCTION, "method": "llm"}).status_code == 200
-        # A method this generator cannot sample is the request's error, with the reason, and not to retry.
+        # Whether it can take a copy bias is asked of the server itself: while it is down, that is a 503 too.
         copy = httpx.post(encoder + "/encode", json={"instruction": INSTRUCTION, "method": "inclet-grounded-copy"})
-        assert copy.status_code == 422 and "cannot apply a copy bias" in copy.json()["detail"]
-        assert "Retry-After" not in copy.headers
+        assert copy.status_code == 503 and copy.headers["Retry-After"]
+
+
+def test_the_copy_bias_goes_as_logit_bias_to_a_server_that_applies_it_and_is_refused_by_one_that_does_not(
+    openai_server, request
+):
+    url, model, extra_body = openai_server
+    server = request.node.callspec.params["openai_server"]
+    from inclet.encoder.backends.registry import load_language_model
+
+    extractor = load_language_model(EncoderSettings(model="smollm2"))
+    generator = OpenAIGenerator(
+        url, model, extractor.render_prompt, concurrency=1, extra_body=extra_body, vocabulary=extractor
+    )
+    refusal = generator.copy_bias_refusal()
+    shared = {"max_new_tokens": 24, "guide": prompts.DemoGuide(), "response_prefix": prompts.RESPONSE_PREFIX}
+    prompt = [prompts.generation_prompt("Put the cup on the shelf")] * 4
+    if server == "llama.cpp":  # the probe's tokens came back, and the bias shows in the demos
+        assert refusal is None
+        copy = {"sampling": Sampling(copy_bias=20.0), "copy_words": [["zebra"]] * 4}  # strong enough to show
+        biased = generator.generate(GenerationRequest(prompt, [1, 2, 3, 4], **copy, **shared))
+        plain = generator.generate(GenerationRequest(prompt, [1, 2, 3, 4], sampling=Sampling(), **shared))
+        assert all("zebra" in row.text for row in biased) and not any("zebra" in row.text for row in plain)
+    else:  # transformers serve reads `logit_bias` on /chat/completions only: refused, never sampled unbiased
+        assert refusal is not None and "ignores `logit_bias`" in refusal
+        copy = {"sampling": Sampling(copy_bias=2.0), "copy_words": [["cup"]]}
+        with pytest.raises(SamplingUnsupported, match="cannot apply a copy bias"):
+            generator.generate(GenerationRequest(prompt[:1], [1], **copy, **shared))
+    # Through the encoder: the chosen method on that server, answered or refused with the reason.
+    with running_service("inclet-encoder", _encoder_env(url, model, extra_body)) as encoder:
+        body = {"instruction": INSTRUCTION, "method": "inclet-grounded-copy", "n": 2, "return_demos": True}
+        response = httpx.post(encoder + "/encode", json=body, timeout=600)
+    if server == "llama.cpp":
+        assert response.status_code == 200, response.text
+        assert response.json()["results"][0]["demos_parsed"] >= 1
+    else:
+        assert response.status_code == 422 and "ignores `logit_bias`" in response.json()["detail"]
 
 
 class _StopAtLineEnd:

@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 import redis
 
+from inclet.client import EncodeOptions, EncoderClient
 from inclet.encoder.core.cache import CLAIM_PREFIX
-from inclet.shared.client import EncoderClient
 from inclet.shared.process import start_service
-from inclet.shared.schemas import EncodeOptions
 from tests.conftest import TINY_ENCODER_ENV, running_service, wait_until
 
 # Long demos: a few seconds of tiny-model decoding per request, enough to overlap requests on purpose.

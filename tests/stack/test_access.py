@@ -121,7 +121,7 @@ def test_token_is_checked_before_the_body(service: str) -> None:
 
 def test_trainer_client_sends_the_token(encoder_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """The trainer's setting reaches its workers' encoder client, which sends it; without it the encoder says 401."""
-    from inclet.shared.client import EncoderRequestError
+    from inclet.client import RequestRejected
     from inclet.shared.settings import load_settings
     from inclet.trainer.run.config import RunConfig
     from inclet.trainer.settings import TrainerSettings
@@ -136,7 +136,7 @@ def test_trainer_client_sends_the_token(encoder_url: str, monkeypatch: pytest.Mo
     assert provider.vector(text, 0).shape == (config.encoder.k,)
 
     anonymous = build_provider(config, connection.model_copy(update={"token": None}))
-    with pytest.raises(EncoderRequestError) as refused:
+    with pytest.raises(RequestRejected) as refused:
         anonymous.prefetch([text])
     assert refused.value.status_code == 401
 

@@ -56,10 +56,13 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    # The wrapper needs gymnasium (the `gymnasium` extra); the rest of the package does not.
-    if name in ("with_task_vectors", "TaskVectorObservation"):
-        from inclet.client import wrappers
+try:
+    from inclet.client.wrappers import TaskVectorObservation, with_task_vectors
+except ModuleNotFoundError as missing:  # the wrapper needs gymnasium, the `gymnasium` extra; the rest does not
+    if missing.name != "gymnasium":
+        raise
 
-        return getattr(wrappers, name)
-    raise AttributeError(f"module 'inclet.client' has no attribute {name!r}")
+    def __getattr__(name: str) -> Any:
+        if name in ("with_task_vectors", "TaskVectorObservation"):
+            raise ImportError(f"{name} needs gymnasium: pip install 'inclet-client[gymnasium]'")
+        raise AttributeError(f"module 'inclet.client' has no attribute {name!r}")

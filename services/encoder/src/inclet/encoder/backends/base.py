@@ -150,6 +150,16 @@ class GeneratorUnavailable(RuntimeError):
     """The generator (a server) cannot be reached or refused the work; the message says why."""
 
 
+class Vocabulary(Protocol):
+    """A model's token ids, for a copy bias sent to another process (a generator server's `logit_bias`)."""
+
+    def word_start_ids(self, words: Sequence[str]) -> list[int]:
+        """The tokens that start `words` as the model may write them."""
+
+    def token_text(self, token_id: int) -> str:
+        """The text of one token."""
+
+
 class SamplingUnsupported(ValueError):
     """The generator has no way to apply a sampling setting a method asks for; the message says which."""
 

@@ -121,7 +121,7 @@ class TransformersLM:
         )  # fmt: skip
         copy_words, prefixes = request.copy_words, request.prefixes
         # An instruction's n samples share its words: each distinct list is tokenised once.
-        ids_of = {tuple(words): self._word_start_ids(words) for words in copy_words} if sampling.copy_bias else {}
+        ids_of = {tuple(words): self.word_start_ids(words) for words in copy_words} if sampling.copy_bias else {}
         biased = [ids_of[tuple(words)] for words in copy_words] if ids_of else []
         biased += [[]] * (len(prompts) - len(biased))
         prompt_ids = [self._prompt_ids(p, prefix) for p, prefix in zip(prompts, prefixes, strict=True)]
@@ -158,11 +158,15 @@ class TransformersLM:
                 results[r] = Generation(prefixes[r] + g.text, g.n_tokens, g.complete)
         return results
 
-    def _word_start_ids(self, words: Sequence[str]) -> list[int]:
+    def word_start_ids(self, words: Sequence[str]) -> list[int]:
         """The tokens that start `words` as the model may write them: as given and in lower case, after a space
-        or not."""
+        or not (what a copy bias raises)."""
         forms = {form for w in words for form in (w, " " + w, w.lower(), " " + w.lower()) if w}
         return sorted({self.tokenizer(form, add_special_tokens=False).input_ids[0] for form in forms})
+
+    def token_text(self, token_id: int) -> str:
+        """The text of one token."""
+        return self.tokenizer.decode([token_id])
 
     def _groups(self, prompt_ids: list[list[int]]) -> list[list[int]]:
         """Rows decoded as one batch, at most `max_batch_rows` each: one prompt's rows (an instruction's samples),

@@ -4,6 +4,11 @@ The server imagines the demonstrations over `/v1/completions`; the hidden states
 The prompt is rendered here with a local chat template (the server's raw completion endpoint applies none), and the
 guided two-line format is kept by asking for one line at a time: `stop: ["\\n"]` and `max_tokens` at most the
 guide's line budget, the guide then deciding what comes next, exactly as it does token by token in process.
+
+A copy bias is sent as the completions API's `logit_bias`, in the local extractor's token ids. Before the first
+such request the server is probed: a one-token greedy completion with one token's bias at the maximum must come
+back as that token's text, for a few probe tokens. A server whose vocabulary is another, or that ignores
+`logit_bias` on completions, fails the probe, and the method is refused (422) rather than sampled without its bias.
 """
 
 import asyncio
@@ -19,10 +24,15 @@ from inclet.encoder.backends.base import (
     GeneratorUnavailable,
     Sampling,
     SamplingUnsupported,
+    Vocabulary,
 )
 
 # Status codes worth another try: the server is busy or restarting.
 _TRANSIENT = {408, 425, 429, 500, 502, 503, 504}
+# Words whose first tokens (each form a copy bias raises) probe a server's `logit_bias`: unlikely after the probe
+# prompt, so that only a bias that is applied, to the token the extractor means, brings each of them out.
+_PROBE_WORDS = ("zebra", "quartz", "violin")
+_PROBE_PROMPT = "The weather today is"
 
 
 class OpenAIGenerator:
@@ -47,6 +57,7 @@ class OpenAIGenerator:
         retries: int = 2,
         concurrency: int = 8,
         extra_body: dict | None = None,
+        vocabulary: Vocabulary | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
     ) -> None:
         self.url = url.rstrip("/")
@@ -59,6 +70,9 @@ class OpenAIGenerator:
         self._retries = retries
         self._concurrency = concurrency
         self._extra_body = extra_body or {}  # server-specific fields; the protocol's own fields win
+        self._vocabulary = vocabulary  # the extractor's token ids, for a copy bias (None: none can be sent)
+        self._bias_refusal: str | None = None  # why the server cannot take a copy bias, once probed
+        self._bias_probed = False
         self._transport = transport
 
     def status(self) -> str | None:
@@ -72,29 +86,67 @@ class OpenAIGenerator:
         return None
 
     def generate(self, request: GenerationRequest) -> list[Generation]:
+        biases: list[dict[str, float]] = [{}] * len(request.prompts)
         if request.sampling.copy_bias and request.copy_words:
-            # A logit bias names token ids, and the server's vocabulary is not known here.
-            raise SamplingUnsupported(
-                f"the generator server {self.url} cannot apply a copy bias ({request.sampling.id}): "
-                "methods that sample with one need an in-process generator"
-            )
+            refusal = self.copy_bias_refusal()
+            if refusal:
+                raise SamplingUnsupported(
+                    f"the generator server {self.url} cannot apply a copy bias ({request.sampling.id}): {refusal}"
+                )
+            assert self._vocabulary is not None
+            biases = [
+                {str(token): request.sampling.copy_bias for token in self._vocabulary.word_start_ids(words)}
+                for words in request.copy_words
+            ]
         # Every row runs to its end: rows finish on the server in an order that depends on its load, so stopping
         # some early would make the chosen demos depend on timing (the caller orders them by tokens instead).
-        return asyncio.run(self._generate(request))
+        return asyncio.run(self._generate(request, biases))
 
-    async def _generate(self, request: GenerationRequest) -> list[Generation]:
-        limit = asyncio.Semaphore(self._concurrency)
+    def copy_bias_refusal(self) -> str | None:
+        """Why the server cannot sample with the extractor's copy bias (None: it can), probed once; a server that
+        does not answer is not judged (`GeneratorUnavailable`), so that it is probed again when it is back."""
+        if self._vocabulary is None:
+            return "no local tokenizer to name the bias's tokens"
+        if not self._bias_probed:
+            self._bias_refusal = asyncio.run(self._probe_bias(self._vocabulary))
+            self._bias_probed = True
+        return self._bias_refusal
+
+    async def _probe_bias(self, vocabulary: Vocabulary) -> str | None:
+        async with self._client() as client:
+            for token in vocabulary.word_start_ids(_PROBE_WORDS):  # every form a copy bias would raise
+                body = {
+                    **self._extra_body,
+                    "model": self.name,
+                    "prompt": _PROBE_PROMPT,
+                    "max_tokens": 1,
+                    "temperature": 0.0,
+                    "seed": 0,
+                    "logit_bias": {str(token): 100.0},
+                }
+                choice, _ = await self._complete(client, body)
+                wanted, got = vocabulary.token_text(token), choice.get("text", "")
+                if got != wanted:
+                    return (
+                        f"token {token} biased to the maximum gave {got!r}, not {wanted!r}: the server's model has "
+                        "another vocabulary than the extractor's, or it ignores `logit_bias` on /completions"
+                    )
+        return None
+
+    def _client(self) -> httpx.AsyncClient:
         timeout = httpx.Timeout(self._timeout_s, connect=min(self._timeout_s, 5.0))
-        async with httpx.AsyncClient(
-            base_url=self.url, headers=self._headers, timeout=timeout, transport=self._transport
-        ) as client:
+        return httpx.AsyncClient(base_url=self.url, headers=self._headers, timeout=timeout, transport=self._transport)
 
-            async def row(prompt: str, seed: int, prefix: str) -> Generation:
+    async def _generate(self, request: GenerationRequest, biases: list[dict[str, float]]) -> list[Generation]:
+        limit = asyncio.Semaphore(self._concurrency)
+        async with self._client() as client:
+
+            async def row(prompt: str, seed: int, prefix: str, bias: dict[str, float]) -> Generation:
                 async with limit:
                     rendered = self._render(prompt, "")
-                    return await self._row(client, rendered, seed, prefix, request)
+                    return await self._row(client, rendered, seed, prefix, bias, request)
 
-            rows = zip(request.prompts, request.seeds, request.prefixes, strict=True)
+            rows = zip(request.prompts, request.seeds, request.prefixes, biases, strict=True)
             return list(await asyncio.gather(*(row(*r) for r in rows)))
 
     async def _row(
@@ -103,6 +155,7 @@ class OpenAIGenerator:
         prompt: str,
         seed: int,
         prefix: str,
+        bias: dict[str, float],
         request: GenerationRequest,
     ) -> Generation:
         """One sample, a line at a time: each request continues the text so far up to its next line break."""
@@ -120,6 +173,7 @@ class OpenAIGenerator:
                 "seed": _request_seed(seed, part),
                 "stop": ["\n"],
                 **_sampling_fields(sampling),
+                **({"logit_bias": bias} if bias else {}),
             }
             choice, tokens = await self._complete(client, body)
             piece, reason = choice.get("text", ""), choice.get("finish_reason")

@@ -83,6 +83,7 @@ def load_models(
             retries=settings.generator_retries,
             concurrency=settings.generator_concurrency,
             extra_body=settings.generator_extra_body,
+            vocabulary=extractor,  # a copy bias names the extractor's token ids: the server must share them
         )
     if settings.generator_model in (None, settings.model):
         return extractor, None
