@@ -114,6 +114,7 @@ def main() -> None:
     print(json.dumps({"method": args.method, "steps": args.steps, "seed": args.seed, "success": scores}))
     if args.out:
         args.out.write_text(json.dumps({**vars(args), "out": str(args.out), "success": scores}, indent=2) + "\n")
+        model.save(args.out.with_suffix(".zip"))
         vectors.save(args.out.with_suffix(".vectors.json"))  # what a player of this policy reads it with
 
 

@@ -57,3 +57,10 @@ def test_the_cleanrl_style_clevr_example(tiny_encoder_url: str, tmp_path: Path) 
     args = ["--steps", "4096", "--method", "llm-rp", "--eval-episodes", "3"]
     stdout = run([sys.executable, str(ROOT / "examples/cleanrl_clevr.py"), *args], tiny_encoder_url, tmp_path)
     assert "4096 steps" in stdout and last_json(stdout)["steps"] == 4096
+
+
+def test_the_torchrl_clevr_example(tiny_encoder_url: str, tmp_path: Path) -> None:
+    args = ["--steps", "2048", "--envs", "2", "--method", "llm-rp", "--eval-episodes", "2"]
+    stdout = run([sys.executable, str(ROOT / "examples/torchrl_clevr.py"), *args], tiny_encoder_url, tmp_path)
+    printed = last_json(stdout)
+    assert printed["steps"] == 2048 and set(printed["success"]) == {"train", "test"}

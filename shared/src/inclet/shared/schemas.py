@@ -41,7 +41,8 @@ class EncodeOptions(BaseModel):
             "paper's: the same with the instruction's own state mixed in at a quarter weight), `inclet-grounded-inner` "
             "(not the paper's: the same with the instruction's state from a third of the model's depth, both parts "
             "at unit length), `inclet-grounded-copy` (not the paper's: that read over demos sampled with the "
-            "instruction's own words made likelier; in-process generators only; the recommended one), `llm` "
+            "instruction's own words made likelier; on a generator server, where it applies `logit_bias`; "
+            "the recommended one), `llm` "
             "(final-layer state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence "
             "embedding), `sentence-rp` (not the paper's: `sentence` projected)."
         ),

@@ -184,15 +184,15 @@ class EncoderClient(_ClientBase):
 
 
 class AsyncEncoderClient(_ClientBase):
-    """Asynchronous client, for an event loop (`async with AsyncEncoderClient(...) as client:`)."""
+    """Asynchronous client, for one event loop (`async with AsyncEncoderClient(...) as client:`); the settings
+    of `EncoderClient`."""
 
-    def __init__(self, base_url: str | None = None, **settings: Any) -> None:
-        """The settings of `EncoderClient`."""
-        super().__init__(base_url, **settings)
-        self._http = httpx.AsyncClient(base_url=self.base_url, headers=self._headers(), timeout=self.timeout_s)
+    _http: httpx.AsyncClient | None = None
 
     async def aclose(self) -> None:
-        await self._http.aclose()
+        if self._http is not None:
+            await self._http.aclose()
+            self._http = None
 
     async def __aenter__(self) -> "AsyncEncoderClient":
         return self
@@ -230,6 +230,8 @@ class AsyncEncoderClient(_ClientBase):
         return np.stack([r.vector for r in await self.encode_results(instructions, options)])
 
     async def _request(self, method: str, path: str, **kwargs: Any) -> Any:
+        if self._http is None:
+            self._http = httpx.AsyncClient(base_url=self.base_url, headers=self._headers(), timeout=self.timeout_s)
         attempts = self._attempts()
         while True:
             try:
