@@ -87,7 +87,8 @@ def requirement_name(requirement: str) -> str:
 def local_projects() -> dict[str, Project]:
     """Every distribution in the repository, by name."""
     projects = {}
-    for pyproject in [ROOT / "shared" / "pyproject.toml", *sorted((ROOT / "services").glob("*/pyproject.toml"))]:
+    folders = [ROOT / "shared", *sorted((ROOT / "clients").glob("*")), *sorted((ROOT / "services").glob("*"))]
+    for pyproject in [folder / "pyproject.toml" for folder in folders if (folder / "pyproject.toml").exists()]:
         data = tomllib.loads(pyproject.read_text())["project"]
         path = str(pyproject.parent.relative_to(ROOT))
         projects[data["name"]] = Project(

@@ -86,8 +86,9 @@ def test_base_image_and_torch_pin(service: str) -> None:
 
 
 # Extras the images leave out: llama-cpp-python compiles llama.cpp, the slim bases have no compiler, and no default
-# uses it (the README's configuration table says so).
-IMAGE_LEAVES_OUT = {"llamacpp"}
+# uses it (the README's configuration table says so); the client's gymnasium wrapper is for users' RL code, and
+# the trainer depends on gymnasium itself.
+IMAGE_LEAVES_OUT = {"llamacpp", "gymnasium"}
 
 
 def without_left_out_extras(target: str) -> str:

@@ -4,8 +4,9 @@ import argparse
 import sys
 from typing import Any
 
-from inclet.client import EncodeOptions, EncoderError
+from inclet.client import EncoderError
 from inclet.envs.instructions import ENVS
+from inclet.shared import schemas
 from inclet.shared.errors import plain_error
 from inclet.trainer.commands.usage import EXIT_USAGE
 from inclet.trainer.settings import TrainerSettings
@@ -17,8 +18,8 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
     """`inclet-trainer evaluate-vectors`: encode every instruction set, score and draw; exit 1 on encoder errors."""
     methods = args.methods or DEFAULT_METHODS
     try:
-        for method in methods:
-            EncodeOptions(method=method, **options)
+        for method in methods:  # the service's own schema: its bounds, before any request
+            schemas.EncodeOptions(method=method, **options)
         if args.components < 0:
             raise ValueError(f"--components must be 0 (not scored) or more, not {args.components}")
         bad_envs = [e for e in args.envs if e not in ENVS]

@@ -92,16 +92,19 @@ def _execute_locked(
 
 @contextmanager
 def _logging_to(path: Path) -> Iterator[None]:
-    """The trainer's log records also go to `path` (the run's `train.log`) inside this block."""
+    """The trainer's log records, and the encoder client's (its vector fetches), also go to `path` (the run's
+    `train.log`) inside this block."""
     handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    trainer_log = logging.getLogger("inclet.trainer")
-    trainer_log.addHandler(handler)
-    trainer_log.setLevel(logging.INFO)
+    loggers = [logging.getLogger(name) for name in ("inclet.trainer", "inclet.client")]
+    for logger in loggers:
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
     try:
         yield
     finally:
-        trainer_log.removeHandler(handler)
+        for logger in loggers:
+            logger.removeHandler(handler)
         handler.close()
 
 
