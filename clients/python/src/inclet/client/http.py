@@ -63,21 +63,16 @@ class _ClientBase:
             raise ValueError(f"{len(instructions)} instructions in one request; the service takes at most {MAX_BATCH}")
         return {"instructions": list(instructions), **(options or EncodeOptions()).to_json()}
 
-    def _accept(self, info: EncoderInfo) -> EncoderInfo:
+    def _parse_info(self, data: dict[str, Any]) -> EncoderInfo:
+        if "api_version" not in data:
+            raise IncompatibleEncoder(f"the encoder at {self.base_url} predates API versions (no api_version in /info)")
+        info = EncoderInfo.from_json(data)
         if self.check_version and info.api_major != API_MAJOR:
             raise IncompatibleEncoder(
                 f"the encoder at {self.base_url} speaks API {info.api_version}; this client speaks {API_MAJOR}.x"
             )
         self._info = info
         return info
-
-    def _parse_info(self, data: dict[str, Any]) -> EncoderInfo:
-        if "api_version" not in data:
-            raise IncompatibleEncoder(f"the encoder at {self.base_url} predates API versions (no api_version in /info)")
-        return self._accept(EncoderInfo.from_json(data))
-
-    def _attempts(self) -> "_Attempts":
-        return _Attempts(self)
 
 
 class _Attempts:
@@ -156,12 +151,14 @@ class EncoderClient(_ClientBase):
             self.info()
         return EncodeResponse.from_json(self._request("POST", "/encode", json=self._encode_body(instructions, options)))
 
+    def encode_batches(self, instructions: Sequence[str], options: EncodeOptions | None = None) -> list[EncodeResponse]:
+        """The responses for any number of instructions, in order, in as few requests as the batch limit allows."""
+        chunks = range(0, len(instructions), MAX_BATCH)
+        return [self.encode_batch(instructions[start : start + MAX_BATCH], options) for start in chunks]
+
     def encode_results(self, instructions: Sequence[str], options: EncodeOptions | None = None) -> list[EncodeResult]:
         """Results for any number of instructions, in order, in as few requests as the batch limit allows."""
-        results: list[EncodeResult] = []
-        for start in range(0, len(instructions), MAX_BATCH):
-            results.extend(self.encode_batch(instructions[start : start + MAX_BATCH], options).results)
-        return results
+        return [result for response in self.encode_batches(instructions, options) for result in response.results]
 
     def encode(self, instructions: Sequence[str], options: EncodeOptions | None = None) -> np.ndarray:
         """The vectors of `instructions`, one row each, in order (float32)."""
@@ -171,7 +168,7 @@ class EncoderClient(_ClientBase):
         if self._http is None or self._pid != os.getpid():
             self._http = httpx.Client(base_url=self.base_url, headers=self._headers(), timeout=self.timeout_s)
             self._pid = os.getpid()
-        attempts = self._attempts()
+        attempts = _Attempts(self)
         while True:
             try:
                 response = self._http.request(method, path, **kwargs)
@@ -232,7 +229,7 @@ class AsyncEncoderClient(_ClientBase):
     async def _request(self, method: str, path: str, **kwargs: Any) -> Any:
         if self._http is None:
             self._http = httpx.AsyncClient(base_url=self.base_url, headers=self._headers(), timeout=self.timeout_s)
-        attempts = self._attempts()
+        attempts = _Attempts(self)
         while True:
             try:
                 response = await self._http.request(method, path, **kwargs)

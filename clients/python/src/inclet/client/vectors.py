@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from inclet.client.errors import IncompatibleEncoder
-from inclet.client.http import MAX_BATCH, EncoderClient
+from inclet.client.http import EncoderClient
 from inclet.client.standardization import Standardization
 from inclet.client.types import EncodeOptions
 
@@ -146,7 +146,7 @@ class TaskVectors:
         missing = [t for t in wanted if t not in self._table]
         if missing:
             self._fetch(missing, self._client())
-        self._traffic["seconds"] += time.perf_counter() - start
+        self._waited(time.perf_counter() - start)
 
     def ready(self, text: str) -> bool:
         """Whether `vector(text)` answers without waiting (raises what a background fetch raised)."""
@@ -228,6 +228,10 @@ class TaskVectors:
         self.__dict__.update(state)
         self._start_background()
 
+    def _waited(self, seconds: float) -> None:
+        """The caller waited `seconds` for vectors (`prefetch`)."""
+        self._traffic["seconds"] += seconds
+
     def _start_background(self) -> None:
         self._changed = threading.Condition()  # guards the four below and the table's writes
         self._queued: dict[str, None] = {}  # deferred, not yet sent
@@ -273,11 +277,10 @@ class TaskVectors:
 
     def _fetch(self, texts: list[str], client: EncoderClient, *, background: bool = False) -> None:
         start = time.perf_counter()
-        results, encoder = [], None
-        for first in range(0, len(texts), MAX_BATCH):
-            response = client.encode_batch(texts[first : first + MAX_BATCH], self.options)
-            results.extend(response.results)
-            encoder = {"model": response.model, "revision": response.revision, "method": response.method}
+        responses = client.encode_batches(texts, self.options)
+        results = [result for response in responses for result in response.results]
+        last = responses[-1]
+        encoder = {"model": last.model, "revision": last.revision, "method": last.method}
         if self.encoder is not None and encoder != self.encoder:
             raise IncompatibleEncoder(f"the table's vectors came from {self.encoder}; the encoder now gives {encoder}")
         for text, result in zip(texts, results, strict=True):

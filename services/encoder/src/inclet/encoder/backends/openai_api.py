@@ -94,10 +94,12 @@ class OpenAIGenerator:
                     f"the generator server {self.url} cannot apply a copy bias ({request.sampling.id}): {refusal}"
                 )
             assert self._vocabulary is not None
-            biases = [
-                {str(token): request.sampling.copy_bias for token in self._vocabulary.word_start_ids(words)}
+            # An instruction's n samples share its words: each distinct list is tokenised once.
+            bias_of = {
+                tuple(words): {str(t): request.sampling.copy_bias for t in self._vocabulary.word_start_ids(words)}
                 for words in request.copy_words
-            ]
+            }
+            biases = [bias_of[tuple(words)] for words in request.copy_words]
         # Every row runs to its end: rows finish on the server in an order that depends on its load, so stopping
         # some early would make the chosen demos depend on timing (the caller orders them by tokens instead).
         return asyncio.run(self._generate(request, biases))

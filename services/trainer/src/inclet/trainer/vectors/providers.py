@@ -5,7 +5,6 @@ Vector tables are filled in the run's process (one batched encoder call per spli
 waits on the network. Never a zero or stale vector: a provider returns the encoder's answer or raises.
 """
 
-import time
 from collections.abc import Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from typing import Any, Literal, Protocol
@@ -127,14 +126,12 @@ class EncoderVectors(TaskVectors):
 
     def __init__(self, connection: EncoderConnection, options: EncodeOptions) -> None:
         super().__init__(connection.client(), options)
-        self.connection = connection
-        self._waited = dict.fromkeys(("before_training", "rollouts", "evaluations"), 0.0)
+        self._waited_in = dict.fromkeys(("before_training", "rollouts", "evaluations"), 0.0)
         self._phase: WaitPhase = "before_training"
 
-    def prefetch(self, texts: Sequence[str]) -> None:
-        start = time.perf_counter()
-        super().prefetch(texts)
-        self._waited[self._phase] += time.perf_counter() - start
+    def _waited(self, seconds: float) -> None:
+        super()._waited(seconds)
+        self._waited_in[self._phase] += seconds
 
     @contextmanager
     def waiting_in(self, phase: WaitPhase) -> Iterator[None]:
@@ -152,7 +149,7 @@ class EncoderVectors(TaskVectors):
     def traffic(self) -> dict[str, Any]:
         """`TaskVectors.traffic`, and `waited_s`: the seconds waited before training, in rollouts and in
         evaluations."""
-        return {**super().traffic, "waited_s": {phase: round(s, 3) for phase, s in self._waited.items()}}
+        return {**super().traffic, "waited_s": {phase: round(s, 3) for phase, s in self._waited_in.items()}}
 
 
 def build_provider(config: RunConfig, connection: EncoderConnection) -> VectorProvider:
