@@ -40,7 +40,8 @@ class Task:
 
 @dataclass(frozen=True)
 class Instruction:
-    """One sentence that asks for one task; ``split`` is ``"train"`` or ``"test"``."""
+    """One sentence that asks for one task; ``split`` is ``"train"`` or ``"test"`` (``"novel"`` or ``"hard-<class>"``
+    for the evaluation sets of :func:`novel_phrasings` and :func:`hard_phrasings`)."""
 
     text: str
     task_id: str
@@ -141,6 +142,48 @@ def novel_phrasings(env: str) -> tuple[Instruction, ...]:
         else:
             texts = data[t.id]
         out.extend(Instruction(text, t.id, t.index, "novel") for text in texts)
+    return tuple(out)
+
+
+HARD_PARTS = ("selection", "evaluation")
+HARD_PREFIX = "hard-"
+
+
+@cache
+def _hard(env: str) -> dict:
+    if env not in ENVS:
+        raise ValueError(f"unknown env {env!r}; expected one of {ENVS}")
+    text = resources.files("inclet.envs").joinpath("data", "hard_phrasings.json").read_text(encoding="utf-8")
+    return json.loads(text)[env]
+
+
+def hard_classes(env: str) -> tuple[str, ...]:
+    """The classes of :func:`hard_phrasings` for ``env``, in the file's order (e.g. ``"inverse"``, ``"terse"``)."""
+    return tuple(_hard(env)["classes"])
+
+
+@cache
+def hard_phrasings(env: str, part: str | None = None, kind: str | None = None) -> tuple[Instruction, ...]:
+    """The frozen "words don't give it away" split of ``env`` (``data/hard_phrasings.json``, issue 52).
+
+    Each phrasing asks for one unchanged task of ``env`` without the words that name it: CLEVR-Robot's and
+    FrankaKitchen's classes are ``inverse``, ``indirect``, ``rare_words`` and ``terse``; BabyAI GoToLocal's are
+    paraphrases of the level's own mission (``new_verbs``, ``word_order``, ``rare_words``, ``terse``).
+    ``split`` is ``"hard-<class>"`` (:data:`HARD_PREFIX` + class), so callers group by ``split``.
+    ``part`` picks ``"selection"`` (a third of each class, stratified by task: levers are chosen on it) or
+    ``"evaluation"`` (the rest, read once per configuration); None gives both. ``kind`` picks one class of
+    :func:`hard_classes`. Order is the file's: by class, then task index. An evaluation set; nothing trains on it.
+    """
+    data = _hard(env)
+    if part is not None and part not in HARD_PARTS:
+        raise ValueError(f"unknown part {part!r}; expected one of {HARD_PARTS} or None")
+    if kind is not None and kind not in data["classes"]:
+        raise ValueError(f"{env} has no hard class {kind!r}; expected one of {tuple(data['classes'])} or None")
+    out: list[Instruction] = []
+    for p in data["phrasings"]:
+        if (part is None or p["part"] == part) and (kind is None or p["class"] == kind):
+            t = task(env, p["task"])
+            out.append(Instruction(p["text"], t.id, t.index, HARD_PREFIX + p["class"]))
     return tuple(out)
 
 
