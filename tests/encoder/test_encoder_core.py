@@ -1,6 +1,7 @@
 """The encoding pipeline on the tiny random Llama: determinism, batching, de-duplication, unparsable demos."""
 
 import asyncio
+import collections
 import dataclasses
 
 import numpy as np
@@ -13,7 +14,7 @@ from inclet.encoder.core import prompts
 from inclet.encoder.core.cache import MemoryCache, TieredCache
 from inclet.encoder.core.encoder import InstructionEncoder, UnparsableDemos
 from inclet.encoder.core.methods import METHODS, PAPER, layer_index, task_layer_index
-from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, GenerationConfig
+from inclet.encoder.core.pipeline import EncodeOptions, EncodingPipeline, GenerationConfig, Timings
 from inclet.encoder.core.projection import project
 from inclet.shared.methods import DEMO_METHODS, ENCODER_METHODS, LLM_METHODS, PROJECTED_METHODS
 
@@ -389,3 +390,76 @@ def test_warm_up_caches_the_prompt_head_of_every_method():
     EncodingPipeline(lm, embedder_factory=lambda: None).warm_up()
     styles = {spec.imagination.prompt for spec in METHODS.values() if spec.imagination}
     assert len(styles) == 2 and len(lm._prefixes) == len(styles)
+
+
+def _door_demo(text: str, sampled: int) -> bool | str:
+    """A guide that writes an on-topic demo after the model's first token (fed a token a step, as it is read)."""
+    if "Terminal state:" in text:
+        return text.endswith("\n")
+    return " the sliding door is shut\nTerminal state: the sliding door is open\n"
+
+
+def test_the_onepass_read_takes_the_terminal_states_from_the_forwards_that_sampled_them(tiny_lm, monkeypatch):
+    from inclet.encoder.backends import hf
+
+    monkeypatch.setattr(hf, "WIDE_WRITE_ROWS", 0)  # written text fed a token a step: each token's state is kept
+    recorded = []
+
+    class Recording(CountingLM):
+        def generate(self, request):
+            generations = super().generate(request)
+            recorded.append((request, generations))
+            return generations
+
+    encoder = make_encoder(Recording(tiny_lm, guide=_door_demo), max_new_tokens=120)
+    text = "Can you open the sliding door?"
+    ((onepass, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-onepass", 3, 16, 0, 0))[0]
+    ((copy, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-copy", 3, 16, 0, 0))[0]
+    assert len(recorded) >= 1 and all(request.keep_states for request, _ in recorded)  # copy reused the demos
+    assert onepass.demos == copy.demos and not np.allclose(onepass.vector, copy.vector, atol=1e-3)
+    assert onepass.demos_parsed == 3 and all(d.terminal == "the sliding door is open" for d in onepass.demos)
+    # The expected vector, from the recorded samples: the mean state over each counted demo's terminal-state tokens
+    # (those after its label, to the end of its line), their mean at unit length, plus the instruction's own.
+    sampled = {prompts.parse_demo(g.text): g for _, generations in recorded for g in generations if g.complete}
+    rows = []
+    for demo in prompts.counted_demos(onepass.demos):
+        g = sampled[dataclasses.replace(demo, parsed=True)]
+        start, stop = prompts.terminal_span(g.text)
+        picked = [k for k, end in enumerate(g.token_ends) if start < end <= stop]
+        assert picked and not np.isnan(g.states[picked]).any()
+        rows.append(g.states[picked].mean(axis=0))
+    spec = METHODS["inclet-grounded-onepass"]
+    prefix = prompts.extraction_text(text, [])
+    end = next(e for e in tiny_lm.token_ends(prefix.text) if e >= prefix.instruction_end)
+    own = tiny_lm.hidden_states_at(prefix.text, [end], task_layer_index(spec, tiny_lm.num_layers))[0]
+    unit = lambda x: x / np.linalg.norm(x)  # noqa: E731
+    expected = unit(np.mean(rows, axis=0)) + spec.task_weight * unit(own)
+    np.testing.assert_allclose(onepass.vector, expected, atol=1e-5)
+    # Its vector is its own to compute: demos cached by another method do not spare the sampling.
+    other = make_encoder(Recording(tiny_lm, guide=_door_demo), max_new_tokens=120)
+    encode(other, [text], EncodeOptions("inclet-grounded-copy", 3, 16, 0, 0))
+    recorded.clear()
+    ((again, _),) = encode(other, [text], EncodeOptions("inclet-grounded-onepass", 3, 16, 0, 0))[0]
+    assert recorded and np.array_equal(again.vector, onepass.vector)
+
+
+def test_the_onepass_read_needs_the_generator_to_be_the_extractor(tiny_lm, other_tiny_dir):
+    from inclet.encoder.backends.base import SamplingUnsupported
+
+    other = TransformersLM(load_model(other_tiny_dir), max_batch_rows=64)
+    pipeline = EncodingPipeline(tiny_lm, other, embedder_factory=lambda: None)
+    with pytest.raises(SamplingUnsupported, match="generator must be the extractor"):
+        pipeline.run(["Turn on the lights"], EncodeOptions("inclet-grounded-onepass", 2, 16, 0, 0), Timings(), {})
+
+
+def test_a_round_draws_the_missing_demos_by_the_share_that_counted():
+    from inclet.encoder.core.pipeline import _next_round
+
+    counted = [[], [(0, None)] * 9, [(0, None)] * 4, [(0, None)] * 10]
+    finished = [[], [(0, "")] * 11, [(0, "")] * 11, [(0, "")] * 10]
+    drawn = [0, 11, 11, 10]
+    rows = _next_round(10, 30, 0.1, counted, drawn, finished)
+    per_text = collections.Counter(i for i, _ in rows)
+    # none drawn yet: 10 x 1.1; 9 of 11 counted: 1.1 / (9 / 11) -> 2; 4 of 11: 6.6 / (4 / 11) -> 19, within 30
+    assert per_text == {0: 11, 1: 2, 2: 19} and drawn == [11, 13, 30, 10]
+    assert [j for i, j in rows if i == 1] == [11, 12]

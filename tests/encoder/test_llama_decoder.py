@@ -158,3 +158,59 @@ def test_sampling_runs_in_bfloat16_only_where_the_hardware_multiplies_in_it(monk
     assert registry.generation_dtype("bfloat16", "cpu") == torch.bfloat16
     monkeypatch.setattr(registry, "_cpu_has_bfloat16", lambda: True)
     assert registry.generation_dtype("auto", "cpu") == torch.bfloat16
+
+
+def test_states_kept_while_sampling_are_the_models_own_at_those_tokens(smollm2_lm):
+    """With `keep_states`, each token fed while sampling comes back with its final-layer state, as a forward of
+    the model over the prompt and the completion's tokens gives it; and, as the samples, whatever was decoded
+    beside it."""
+    import numpy as np
+
+    from inclet.encoder.backends.base import Sampling
+    from inclet.encoder.core import prompts
+
+    def generate(instructions: list[str]) -> list:
+        return smollm2_lm.generate(
+            GenerationRequest(
+                [prompts.generation_prompt(t) for t in instructions for _ in range(3)],
+                [zlib.crc32(f"{t}{j}".encode()) for t in instructions for j in range(3)],
+                max_new_tokens=40,
+                sampling=Sampling(temperature=0.7, top_p=0.9),
+                guide=prompts.DemoGuide(),
+                response_prefix=[prompts.response_prefix(t) for t in instructions for _ in range(3)],
+                prompt_head=prompts.generation_head(),
+                keep_states=True,
+            )
+        )
+
+    text = "Push the red ball behind the blue ball"
+    alone = generate([text])
+    prompt_ids = smollm2_lm._prompt_ids(prompts.generation_prompt(text), prompts.response_prefix(text))
+    for g in alone:
+        assert len(g.tokens) == len(g.token_ends) == len(g.states)
+        assert smollm2_lm.tokenizer.decode(list(g.tokens)) == g.text.removeprefix(prompts.response_prefix(text))
+        fed = ~np.isnan(g.states[:, 0])
+        # every sampled token but the last (written text goes in at once, its last token's state kept)
+        span = prompts.terminal_span(g.text)
+        assert span is not None
+        assert all(fed[k] for k, end in enumerate(g.token_ends[:-1]) if span[0] < end <= span[1])
+        with torch.inference_mode():
+            ids = torch.tensor([prompt_ids + list(g.tokens)])
+            forward = smollm2_lm.model.base_model(input_ids=ids).last_hidden_state[0, len(prompt_ids) :].numpy()
+        kept, model = g.states[fed], forward[fed]
+        cosine = (kept * model).sum(1) / np.linalg.norm(kept, axis=1) / np.linalg.norm(model, axis=1)
+        assert cosine.min() > (0.9999 if smollm2_lm.sampler.dtype == torch.float32 else 0.98), cosine.min()
+        assert g.text[: g.token_ends[-1]] == g.text
+    if smollm2_lm._merge_forwards:
+        together = generate(["Turn on the lights", text])[3:]
+        assert all(np.array_equal(a.states, b.states, equal_nan=True) for a, b in zip(alone, together, strict=True))
+
+
+def test_only_the_llama_decoder_keeps_the_sampling_states():
+    from inclet.encoder.backends.base import Sampling, SamplingUnsupported
+    from inclet.encoder.core import prompts
+
+    lm = TransformersLM(load_model("tiny-random"), decoder="transformers")
+    request = GenerationRequest(["Turn on the lights"], [0], 4, Sampling(), prompts.DemoGuide(), keep_states=True)
+    with pytest.raises(SamplingUnsupported, match="llama decoder"):
+        lm.generate(request)

@@ -46,6 +46,8 @@ TRAITS: dict[str, MethodTraits] = {
     "inclet-grounded-inner": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # Not the paper's: that, with demos sampled with the instruction's own words made likelier.
     "inclet-grounded-copy": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
+    # Not the paper's: that read from the states of the forwards that sampled the demos (one pass).
+    "inclet-grounded-onepass": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # The paper's baselines: the instruction alone, read by the LLM or a sentence encoder.
     "llm": MethodTraits("llm", embedding=True),
     "llm-rp": MethodTraits("llm", projected=True),

@@ -42,7 +42,8 @@ class EncodeOptions(BaseModel):
             "(not the paper's: the same with the instruction's state from a third of the model's depth, both parts "
             "at unit length), `inclet-grounded-copy` (not the paper's: that read over demos sampled with the "
             "instruction's own words made likelier; on a generator server, where it applies `logit_bias`; "
-            "the recommended one), `llm` "
+            "the recommended one), `inclet-grounded-onepass` (not the paper's: that read from the states of the "
+            "forwards that sampled the demos, without a second pass; in-process llama decoder only), `llm` "
             "(final-layer state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence "
             "embedding), `sentence-rp` (not the paper's: `sentence` projected)."
         ),

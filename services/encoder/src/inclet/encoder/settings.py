@@ -131,11 +131,12 @@ class EncoderSettings(ServiceSettings):
         3, ge=1, le=20, description="Bound on samples drawn per demonstration slot before falling back."
     )
     oversample: float = Field(
-        1.0,
+        0.1,
         ge=0,
         le=4,
-        description="Extra samples drawn up front per missing demo: the first n to finish are the demos, so more "
-        "samples favour shorter ones and end sooner (each costs a batch row).",
+        description="Extra samples drawn per missing demo: the first n to finish are the demos, so more samples "
+        "favour shorter ones and end sooner, but each is a batch row decoded until the n-th counts. A round after "
+        "the first also divides by the share of the instruction's samples that counted so far.",
     )
     share_batches: bool = Field(
         False,

@@ -35,6 +35,13 @@ class Generation:
     text: str
     n_tokens: int  # tokens decoded: sampled or written, and a final end of sequence (the order rows finish in)
     complete: bool = True  # False: cut short by `abandon`, not a finished sample
+    # With `GenerationRequest.keep_states`: the final layer's state (after the final norm) of each token of the
+    # completion as the forward that fed it computed it, [tokens, hidden size] float32 (NaN for a token never fed:
+    # the last one, or one fed together with others), the completion's tokens, and where each ends in `text`
+    # (character offsets).
+    states: np.ndarray | None = None
+    tokens: tuple[int, ...] = ()
+    token_ends: tuple[int, ...] = ()
 
 
 class Guide(Protocol):
@@ -66,6 +73,9 @@ class GenerationRequest:
     `copy_words` (one list per row, or none) are the words whose first tokens `sampling.copy_bias` raises in that
     row; a backend that cannot bias its logits raises `SamplingUnsupported` for a copy bias.
 
+    `keep_states`: return each row's final-layer states from the forwards that sampled it (`Generation.states`),
+    so that a read of the completion needs no second pass; a backend that cannot raises `SamplingUnsupported`.
+
     Row i's random draws come from seeds[i] alone. (Its logits may still vary in the last bits with the batch's
     shape, so callers that need exact reproducibility keep batch shapes fixed.)
     """
@@ -79,6 +89,7 @@ class GenerationRequest:
     prompt_head: str = ""
     abandon: Callable[[list[str | None]], Iterable[int]] | None = None
     copy_words: Sequence[Sequence[str]] = ()
+    keep_states: bool = False
 
     @property
     def prefixes(self) -> list[str]:

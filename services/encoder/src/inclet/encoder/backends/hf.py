@@ -18,7 +18,13 @@ from transformers import PreTrainedModel
 from transformers.cache_utils import DynamicCache
 
 from inclet.encoder.backends import llama_decoder
-from inclet.encoder.backends.base import Generation, GenerationRequest, Sampling, TokenBoundaryError
+from inclet.encoder.backends.base import (
+    Generation,
+    GenerationRequest,
+    Sampling,
+    SamplingUnsupported,
+    TokenBoundaryError,
+)
 from inclet.encoder.backends.sources import LoadedModel, ModelSourceError
 
 if TYPE_CHECKING:
@@ -120,6 +126,11 @@ class TransformersLM:
             request.prompts, request.seeds, request.sampling, request.guide, request.abandon
         )  # fmt: skip
         copy_words, prefixes = request.copy_words, request.prefixes
+        if request.keep_states and not isinstance(self.sampler, llama_decoder.LlamaDecoder):
+            raise SamplingUnsupported(
+                f"reading the states of the sampling forwards needs the llama decoder, and {self.sampler_id} samples "
+                "here (INCLET_ENCODER_DECODER=llama, for a Llama-architecture model)"
+            )
         # An instruction's n samples share its words: each distinct list is tokenised once.
         ids_of = {tuple(words): self.word_start_ids(words) for words in copy_words} if sampling.copy_bias else {}
         biased = [ids_of[tuple(words)] for words in copy_words] if ids_of else []
@@ -150,12 +161,14 @@ class TransformersLM:
                     guide_row,
                     on_finish,
                     [biased[r] for r in rows],
+                    request.keep_states,
                 )
             )
         results: list[Generation] = [Generation("", 0, False)] * len(prompts)
         for rows, generations in zip(groups, self._run(jobs, [len(rows) for rows in groups]), strict=True):
             for r, g in zip(rows, generations, strict=True):
-                results[r] = Generation(prefixes[r] + g.text, g.n_tokens, g.complete)
+                ends = tuple(len(prefixes[r]) + end for end in g.token_ends)
+                results[r] = Generation(prefixes[r] + g.text, g.n_tokens, g.complete, g.states, g.tokens, ends)
         return results
 
     def word_start_ids(self, words: Sequence[str]) -> list[int]:
@@ -226,10 +239,11 @@ class TransformersLM:
         guide: Callable[[int, str, int], bool | str],
         on_finish: Callable[[int, str], set[int]],
         biased: list[list[int]],
+        keep_states: bool = False,
     ) -> Decoding:
         """One batch's decoding loop: it yields each forward it needs (the arguments) and is sent the output."""
         batch = yield from self._prefill(prompt_ids, head_ids)
-        rows = _Rows(self.tokenizer, self._eos_ids, seeds, max_new_tokens, guide, on_finish, biased)
+        rows = _Rows(self.tokenizer, self._eos_ids, seeds, max_new_tokens, guide, on_finish, biased, keep_states)
         while rows.active:
             feed, keep = rows.step(batch.logits, sampling)
             if not keep:
@@ -237,7 +251,9 @@ class TransformersLM:
             if len(keep) < len(rows.active):
                 batch.select(self._tensor(keep))
                 rows.active = [rows.active[i] for i in keep]
-            yield from self._decode_step(batch, [feed[r] for r in rows.active])
+            states = yield from self._decode_step(batch, [feed[r] for r in rows.active])
+            if keep_states:
+                rows.keep_states(states)
         return rows.generations()
 
     def _prefill(self, prompt_ids: list[list[int]], head_ids: list[int]) -> Generator[ForwardRequest, object, "_Batch"]:
@@ -269,8 +285,11 @@ class TransformersLM:
         cache.batch_select_indices(index)
         return _Batch(cache, out.logits[index, -1], attention_mask[index], position_ids[index, -1])
 
-    def _decode_step(self, batch: "_Batch", feed_rows: list[list[int]]) -> Generator[ForwardRequest, object, None]:
-        """One decode step's forward: each row's tokens to feed (its next, and any written text with it)."""
+    def _decode_step(
+        self, batch: "_Batch", feed_rows: list[list[int]]
+    ) -> Generator[ForwardRequest, object, torch.Tensor | None]:
+        """One decode step's forward: each row's tokens to feed (its next, and any written text with it). Returns
+        the final-layer state at each row's last fed token, where the decoder gives it."""
         # Left-padded, so that every row's last position is its real last token.
         width = max(len(f) for f in feed_rows)
         step_mask = self._tensor([[0] * (width - len(f)) + [1] * len(f) for f in feed_rows])
@@ -281,6 +300,7 @@ class TransformersLM:
         batch.positions = step_positions[:, -1]
         batch.cache = out.cache
         batch.logits = out.logits[:, -1]
+        return getattr(out, "states", None)
 
     # --- extraction -----------------------------------------------------------------------------------------
 
@@ -321,9 +341,9 @@ class _Batch:
 
 
 class _Rows:
-    """One batch's rows as they decode, each by its row id in the batch: its tokens and text, its own seeded random
-    stream, the text the guide wrote that is still to feed, the tokens its copy bias raises, and whether it ended or
-    was abandoned."""
+    """One batch's rows as they decode, each by its row id in the batch: its tokens and text (and where each token
+    ends in it), its own seeded random stream, the text the guide wrote that is still to feed, the tokens its copy
+    bias raises, the final-layer states kept of its fed tokens, and whether it ended or was abandoned."""
 
     def __init__(
         self,
@@ -334,8 +354,10 @@ class _Rows:
         guide: Callable[[int, str, int], bool | str],
         on_finish: Callable[[int, str], set[int]],
         biased: list[list[int]],
+        keep_states: bool = False,
     ) -> None:
         self._tokenizer, self._eos_ids, self._max_new_tokens = tokenizer, eos_ids, max_new_tokens
+        self._keep_states = keep_states
         self._biased = biased
         self._guide, self._on_finish = guide, on_finish
         rows = len(seeds)
@@ -344,6 +366,8 @@ class _Rows:
         self.forced: list[deque[int]] = [deque() for _ in range(rows)]  # written tokens still to feed, one a step
         self.sampled = [0] * rows  # tokens sampled since the guide last wrote text (the current state's length)
         self.texts = [""] * rows
+        self.ends: list[list[int]] = [[] for _ in range(rows)]  # where each token ends in its row's text
+        self.states: list[dict[int, torch.Tensor]] = [{} for _ in range(rows)]  # token index -> final-layer state
         self.abandoned: set[int] = set()
         self.ended: set[int] = set()  # rows that sampled an end of sequence (a decoded token, not in the text)
         self.active = list(range(rows))  # row ids still generating, in batch order
@@ -379,6 +403,7 @@ class _Rows:
         feed[r] = [tok]
         self.sampled[r] += not was_written
         self.texts[r] = self._decoded(r)
+        self.ends[r].append(len(self.texts[r]))
         decision = False if self.forced[r] else self._ask_guide(r, feed, write_at_once)
         return decision is not True and len(self.tokens[r]) < self._max_new_tokens
 
@@ -395,17 +420,33 @@ class _Rows:
             self.tokens[r] += ids
             feed[r] += ids
             self.texts[r] = self._decoded(r)
+            self.ends[r] += [len(self.texts[r])] * len(ids)  # written text: only its last token's state is kept
             decision = self._guide(r, self.texts[r], 0)  # then the guide asks again, as after any write
         return decision
 
     def _decoded(self, r: int) -> str:
         return self._tokenizer.decode(self.tokens[r], skip_special_tokens=True)
 
+    def keep_states(self, states: torch.Tensor) -> None:
+        """A decode step's final-layer states, one per active row: the state of the row's last fed token."""
+        for r, state in zip(self.active, states.float().cpu(), strict=True):
+            self.states[r][len(self.tokens[r]) - 1] = state
+
     def generations(self) -> list[Generation]:
         return [
-            Generation(text, len(self.tokens[r]) + (r in self.ended), r not in self.abandoned)
+            Generation(text, len(self.tokens[r]) + (r in self.ended), r not in self.abandoned, *self._kept_states(r))
             for r, text in enumerate(self.texts)
         ]
+
+    def _kept_states(self, r: int) -> tuple[np.ndarray | None, tuple[int, ...], tuple[int, ...]]:
+        if not self._keep_states:
+            return None, (), ()
+        kept = self.states[r]
+        width = next(iter(kept.values())).shape[0] if kept else 0
+        states = np.full((len(self.tokens[r]), width), np.nan, dtype=np.float32)
+        for index, state in kept.items():
+            states[index] = state.numpy()
+        return states, tuple(self.tokens[r]), tuple(self.ends[r])
 
 
 def next_token_probs(

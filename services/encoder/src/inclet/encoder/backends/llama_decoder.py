@@ -7,7 +7,8 @@ fuses the q/k/v and gate/up projections into one matrix each, and calls the atte
 the model computes (the equivalence is tested against transformers), with different rounding: a decoder is part of the
 demos' cache key.
 
-Hidden states for the vectors never come from here; the extractor is always the transformers model.
+The extractor (the transformers model) gives the vectors' hidden states, except for the methods that read the
+states of the forwards that sampled the demos (`read="generation"`): those are this decoder's final-layer states.
 """
 
 import functools
@@ -87,6 +88,7 @@ class _Layer:
 class DecoderOutput:
     logits: torch.Tensor  # [rows, 1, vocab]: at each row's last position
     cache: KVCache
+    states: torch.Tensor  # [rows, hidden]: the final layer's state (after the final norm) at each row's last position
 
 
 class LlamaDecoder:
@@ -168,11 +170,13 @@ class LlamaDecoder:
             hidden = hidden + self._linear(F.silu(gate) * up, layer.down)
         offsets = torch.tensor([0, *sizes[:-1]]).cumsum(0)
         lasts = torch.cat([s.last + offset for s, offset in zip(steps, offsets.tolist(), strict=True)])
-        logits = self._linear(self._rms_norm(hidden[lasts], self.norm), self.lm_head)
+        states = self._rms_norm(hidden[lasts], self.norm)
+        logits = self._linear(states, self.lm_head)
         outputs = []
-        for s, rows in zip(steps, logits.split([s.rows for s in steps]), strict=True):
+        sizes = [s.rows for s in steps]
+        for s, rows, state in zip(steps, logits.split(sizes), states.split(sizes), strict=True):
             s.cache.length += s.width
-            outputs.append(DecoderOutput(rows.unsqueeze(1), s.cache))
+            outputs.append(DecoderOutput(rows.unsqueeze(1), s.cache, state))
         return outputs
 
     def _begin(

@@ -36,8 +36,10 @@ class Imagination:
 class MethodSpec:
     # None: no demonstrations; the instruction alone is read (`llm`, `llm-rp`).
     imagination: Imagination | None
-    # Which tokens' states: the demos' arrows (the paper), or the mean over each demo's terminal-state tokens.
-    read: Literal["arrow", "terminal"] = "arrow"
+    # Which tokens' states: the demos' arrows (the paper), the mean over each demo's terminal-state tokens, or that
+    # mean as the generator's own forwards computed it while sampling the demo (its prompt as the context; final
+    # layer only): no second pass over the extraction prompt.
+    read: Literal["arrow", "terminal", "generation"] = "arrow"
     depth: float = 1.0  # layer as a share of the model's depth: 1.0 the final layer (after the final norm)
     fusion: Literal["mean", "last"] = "mean"
     projection: Literal["gaussian", "uniform"] | None = "gaussian"
@@ -86,6 +88,17 @@ METHODS: dict[str, MethodSpec] = {
     # Not the paper's: that read of demos sampled with the copy bias.
     "inclet-grounded-copy": MethodSpec(
         GROUNDED_COPY, **GROUNDED_READ, projection=None, task_weight=0.25, task_depth=1 / 3, task_mix="unit"
+    ),
+    # Not the paper's: that read with each terminal state's states taken from the forwards that sampled it, not from
+    # a second pass over the extraction prompt (the instruction's own state as before, from the task prefix).
+    "inclet-grounded-onepass": MethodSpec(
+        GROUNDED_COPY,
+        read="generation",
+        read_fallbacks=False,
+        projection=None,
+        task_weight=0.25,
+        task_depth=1 / 3,
+        task_mix="unit",
     ),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),

@@ -66,10 +66,12 @@ class GenerationConfig:
     # Sampling fields set for every method (e.g. ("temperature", 0.5)); unset fields keep each method's own.
     sampling_overrides: tuple[tuple[str, float], ...] = ()
     samples_per_demo: int = 3  # bound: at most samples_per_demo * n samples are drawn per instruction
-    # Extra samples drawn up front per missing demo. A text's demos are the first n samples that count in the
-    # order they finish (fewest decoded tokens, then sample index), so extra samples let the n shortest win
-    # instead of waiting for the longest of n: part of the demos' definition (and of their cache key).
-    oversample: float = 1.0
+    # Extra samples drawn per missing demo, beyond those expected to fail. A text's demos are the first n samples
+    # that count in the order they finish (fewest decoded tokens, then sample index): extra samples let the
+    # shortest win sooner, but each is a row decoded until the n-th counts (`bench/encoder_profile.md`: at 1.0,
+    # half the decoded rows were abandoned). A later round sizes itself by the share of the text's own samples
+    # that counted so far. Part of the demos' definition (and of their cache key).
+    oversample: float = 0.1
 
 
 @dataclass
@@ -222,27 +224,49 @@ class EncodingPipeline:
         spec = METHODS[options.method]
         layer = layer_index(spec, self.extractor.num_layers)
         imagined: list[Imagined] = [([], (0, 0, 0))] * len(texts)
-        if spec.imagination is not None:
+        sampled_states: list[np.ndarray | None] = [None] * len(texts)
+        if spec.read == "generation":  # the states come from sampling alone: every text's demos are drawn again
+            if self.generator is not self.extractor:
+                raise SamplingUnsupported(
+                    f"{options.method} reads its vectors from the generator's own forwards, so the generator must be "
+                    f"the extractor ({self.extractor.name} in process), not {self.generator.name}"
+                )
+            with _timed(timings, "generate_s"):
+                imagined, sampled_states = self._imagine(texts, options.n, options.seed, spec.imagination, spec)
+        elif spec.imagination is not None:
             with _timed(timings, "generate_s"):
                 new = [t for t in texts if t not in known]
-                fresh = self.imagine(new, options.n, options.seed, spec.imagination)
+                fresh, _ = self._imagine(new, options.n, options.seed, spec.imagination)
                 known = {**known, **dict(zip(new, fresh, strict=True))}
                 imagined = [known[t] for t in texts]
         with _timed(timings, "extract_s"):
-            states = [self.extract(t, demos, spec, layer) for t, (demos, _) in zip(texts, imagined, strict=True)]
+            states = [
+                self.extract(t, demos, spec, layer, read)
+                for t, (demos, _), read in zip(texts, imagined, sampled_states, strict=True)
+            ]
         with _timed(timings, "project_s"):
             theta = np.stack([fuse(per_demo, spec) for per_demo in states])
             if spec.projection is not None:
                 theta = project(theta, options.k, options.projection_seed, spec.projection)
         return [Encoded(v.astype(np.float32), demos, *stats) for v, (demos, stats) in zip(theta, imagined, strict=True)]
 
-    def extract(self, text: str, demos: list[prompts.DemoText], spec: MethodSpec, layer: int) -> np.ndarray:
+    def extract(
+        self,
+        text: str,
+        demos: list[prompts.DemoText],
+        spec: MethodSpec,
+        layer: int,
+        sampled: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The extractor's states of one instruction, one row per demo read (without demos, the instruction's last
-        token: `llm`, `llm-rp`). With a `task_weight` the instruction's state in the task prefix is mixed in: into
-        every row (`raw`, so a mean over the rows mixes it into the demos' mean by the same weight), or into the
-        fused rows, both at unit length (`unit`: one row)."""
+        token: `llm`, `llm-rp`; with `read="generation"`, the demos' rows are `sampled`, the sampling forwards'
+        own). With a `task_weight` the instruction's state in the task prefix is mixed in: into every row (`raw`,
+        so a mean over the rows mixes it into the demos' mean by the same weight), or into the fused rows, both at
+        unit length (`unit`: one row)."""
         if spec.imagination is None:
             return self.extractor.hidden_states_at(text, [len(text)], layer)
+        if sampled is not None:
+            return self._mixed(sampled, self._task_state(text, spec) if spec.task_weight else None, spec)
         if not spec.read_fallbacks:
             demos = prompts.counted_demos(demos)
         extraction = prompts.extraction_text(text, demos)
@@ -265,10 +289,23 @@ class EncodingPipeline:
         per_demo = np.stack([np.mean([states[e] for e in span], axis=0) for span in spans])
         if not spec.task_weight:
             return per_demo
-        if task_layer == layer:
-            own = states[task_end]
-        else:  # the task prefix comes before the demos, so a forward over it alone gives its states
-            own = self.extractor.hidden_states_at(extraction.text[:task_end], [task_end], task_layer)[0]
+        # the task prefix comes before the demos, so a forward over it alone gives its states at another layer
+        own = states[task_end] if task_layer == layer else self._task_state(text, spec)
+        return self._mixed(per_demo, own, spec)
+
+    def _task_state(self, text: str, spec: MethodSpec) -> np.ndarray:
+        """The instruction's state at its last token in the task prefix, at the spec's task layer: a forward over
+        the prefix up to there alone."""
+        prefix = prompts.extraction_text(text, [])
+        task_end = next(e for e in self.extractor.token_ends(prefix.text) if e >= prefix.instruction_end)
+        layer = task_layer_index(spec, self.extractor.num_layers)
+        return self.extractor.hidden_states_at(prefix.text[:task_end], [task_end], layer)[0]
+
+    @staticmethod
+    def _mixed(per_demo: np.ndarray, own: np.ndarray | None, spec: MethodSpec) -> np.ndarray:
+        """The demos' rows with the instruction's own state mixed in as the spec says (none: the rows alone)."""
+        if own is None:
+            return per_demo
         if spec.task_mix == "unit":
             return (_unit(fuse(per_demo, spec)) + spec.task_weight * _unit(own))[None]
         return (per_demo + spec.task_weight * own) / (1 + spec.task_weight)
@@ -276,18 +313,38 @@ class EncodingPipeline:
     def imagine(self, texts: list[str], n: int, seed: int, imagination: Imagination = PAPER) -> list["Imagined"]:
         """Per text: its n demos (the first n samples that count, in the order they finish) and (parsed, resampled,
         fallback) counts. Sample j of a text is seeded from (seed, text, j) alone. Runs on the model thread."""
+        return self._imagine(texts, n, seed, imagination)[0]
+
+    def _imagine(
+        self, texts: list[str], n: int, seed: int, imagination: Imagination, reading: MethodSpec | None = None
+    ) -> tuple[list["Imagined"], list[np.ndarray | None]]:
+        """`imagine`, and with `reading` (a `read="generation"` spec) each text's demo rows as that spec reads them
+        from the sampling forwards' states (else None per text)."""
         unique = list(dict.fromkeys(texts))
         if len(unique) < len(texts):  # a text's samples are decoded as one batch, once
-            imagined = dict(zip(unique, self.imagine(unique, n, seed, imagination), strict=True))
-            return [imagined[t] for t in texts]
+            imagined, read = self._imagine(unique, n, seed, imagination, reading)
+            index = {t: i for i, t in enumerate(unique)}
+            return [imagined[index[t]] for t in texts], [read[index[t]] for t in texts]
         limit = self.generation.samples_per_demo * n
         finished: list[list[tuple[int, str]]] = [[] for _ in texts]  # per text: (sample index, completion)
         counted: list[list[tuple[int, prompts.DemoText]]] = [[] for _ in texts]  # per text: the demos that count
+        sampled: list[dict[int, Generation]] = [{} for _ in texts]  # per text: sample index -> its generation
         drawn = [0] * len(texts)
-        while rows := _next_round(n, limit, self.generation.oversample, counted, drawn):
-            generations = self._sample_round(texts, rows, seed, imagination, n, counted)
+        while rows := _next_round(n, limit, self.generation.oversample, counted, drawn, finished):
+            generations = self._sample_round(texts, rows, seed, imagination, n, counted, reading is not None)
             _take_finished(texts, n, imagination, rows, generations, finished, counted)
-        return [self._chosen(n, limit, counted[i], finished[i]) for i in range(len(texts))]
+            if reading is not None:
+                for (i, j), generation in zip(rows, generations, strict=True):
+                    sampled[i][j] = generation
+        chosen = [self._chosen(n, limit, counted[i], finished[i]) for i in range(len(texts))]
+        imagined = [(demos, stats) for _, demos, stats in chosen]
+        if reading is None:
+            return imagined, [None] * len(texts)
+        read = [
+            _sampled_rows([sampled[i][j] for j in samples], demos, reading)
+            for i, (samples, demos, _) in enumerate(chosen)
+        ]
+        return imagined, read
 
     def _sample_round(
         self,
@@ -297,6 +354,7 @@ class EncodingPipeline:
         imagination: Imagination,
         n: int,
         counted: list[list[tuple[int, prompts.DemoText]]],
+        keep_states: bool = False,
     ) -> list[Generation]:
         """One round's samples, (text index, sample index) each: all instructions' in one call (the generator
         decides what to decode together), a text's running rows abandoned once its demos are settled."""
@@ -310,6 +368,7 @@ class EncodingPipeline:
             imagination,
             max_new_tokens=self.generation.max_new_tokens,
             abandon=_RowsToAbandon(rows, counted, n, counts),
+            keep_states=keep_states,
         )
         self.metrics.demo_samples.inc(len(rows))
         self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
@@ -317,9 +376,10 @@ class EncodingPipeline:
 
     def _chosen(
         self, n: int, limit: int, counted: list[tuple[int, prompts.DemoText]], finished: list[tuple[int, str]]
-    ) -> "Imagined":
-        """A text's n demos and (parsed, resampled, fallback) counts: the first n that counted; when fewer did
-        within the bound of `limit` samples, the rest are the raw text of its other finished samples, in order."""
+    ) -> tuple[list[int], list[prompts.DemoText], tuple[int, int, int]]:
+        """A text's n demos (the sample index of each, the demos) and (parsed, resampled, fallback) counts: the
+        first n that counted; when fewer did within the bound of `limit` samples, the rest are the raw text of its
+        other finished samples, in order."""
         chosen = counted
         if len(chosen) == n:
             considered = len(finished)  # the samples that finished, up to the n-th that counted
@@ -331,7 +391,7 @@ class EncodingPipeline:
         n_parsed = sum(d.parsed for _, d in chosen)
         self.metrics.parse_failures.inc(considered - n_parsed)
         self.metrics.demo_fallbacks.inc(n - n_parsed)
-        return [d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)
+        return [j for j, _ in chosen], [d for _, d in chosen], (n_parsed, considered - n, n - n_parsed)
 
     def _sample(
         self,
@@ -341,6 +401,7 @@ class EncodingPipeline:
         *,
         max_new_tokens: int,
         abandon: Callable | None = None,
+        keep_states: bool = False,
     ) -> list[Generation]:
         """One demonstration sample per (instruction, seed), kept to the format by the guide."""
         style = imagination.prompt
@@ -355,6 +416,7 @@ class EncodingPipeline:
             prompt_head=prompts.generation_head(style),
             abandon=abandon,
             copy_words=[prompts.content_words(t) for t in texts] if sampling.copy_bias else (),
+            keep_states=keep_states,
         )
         return self.generator.generate(request)
 
@@ -365,6 +427,20 @@ class EncodingPipeline:
 
 
 Imagined = tuple[list[prompts.DemoText], tuple[int, int, int]]  # demos, (parsed, resampled, fallback)
+
+
+def _sampled_rows(generations: list[Generation], demos: list[prompts.DemoText], spec: MethodSpec) -> np.ndarray:
+    """A text's demo rows from the states its sampling forwards computed: per demo read, the mean state over the
+    tokens of its terminal state (for a fallback that did not parse, over all its sampled tokens)."""
+    if not spec.read_fallbacks:
+        kept = [g for g, d in zip(generations, demos, strict=True) if d.parsed]
+        generations = kept or generations
+    rows = []
+    for g in generations:
+        start, stop = prompts.terminal_span(g.text) or (0, len(g.text))
+        picked = [k for k, end in enumerate(g.token_ends) if start < end <= stop and not np.isnan(g.states[k, 0])]
+        rows.append(g.states[picked].mean(axis=0) if picked else np.nanmean(g.states, axis=0))
+    return np.stack(rows)
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -386,15 +462,24 @@ def _timed(timings: Timings, stage: str) -> Iterator[None]:
 
 
 def _next_round(
-    n: int, limit: int, oversample: float, counted: list[list[tuple[int, prompts.DemoText]]], drawn: list[int]
+    n: int,
+    limit: int,
+    oversample: float,
+    counted: list[list[tuple[int, prompts.DemoText]]],
+    drawn: list[int],
+    finished: list[list[tuple[int, str]]],
 ) -> list[tuple[int, int]]:
     """The next round's samples, (text index, sample index): for each text short of n demos that count, the
-    missing ones and `oversample` times as many again, within `limit` samples per text (`drawn` counts them)."""
+    missing ones and `oversample` times as many again, divided by the share of the text's samples that counted so
+    far (none drawn yet: all expected to), within `limit` samples per text (`drawn` counts them). A text short of
+    n never abandoned a row, so that share is its own, whatever was decoded beside it."""
     rows: list[tuple[int, int]] = []
     for i in range(len(counted)):
         missing = n - len(counted[i])
         if missing > 0 and drawn[i] < limit:
-            count = min(missing + math.ceil(missing * oversample), limit - drawn[i])
+            kept = len(counted[i]) / len(finished[i]) if finished[i] else 1.0
+            wanted = (missing + missing * oversample) / max(kept, 1 / limit)
+            count = min(math.ceil(wanted - 1e-9), limit - drawn[i])
             rows += [(i, j) for j in range(drawn[i], drawn[i] + count)]
             drawn[i] += count
     return rows

@@ -217,6 +217,17 @@ def parse_demo(completion: str) -> DemoText | None:
     return DemoText(init_text, terminal_text, parsed=True)
 
 
+def terminal_span(completion: str) -> tuple[int, int] | None:
+    """Where a completion's terminal state lies, as a (start, end) character span whose tokens are those ending in
+    start+1..end: from its label to the end of that line (None: the completion does not parse)."""
+    if parse_demo(completion) is None:
+        return None
+    initial = _INITIAL.search(completion)
+    terminal = _TERMINAL.search(completion, initial.end())
+    line_end = completion.find("\n", terminal.end())
+    return terminal.end(), len(completion) if line_end < 0 else line_end
+
+
 def counted_demos(demos: list[DemoText]) -> list[DemoText]:
     """The demos that counted (parsed, and on topic where asked); the fallbacks only when none did."""
     return [d for d in demos if d.parsed] or demos
