@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from transformers import PreTrainedModel
 from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
 
-VERSION = "llama-decoder-v2"  # names its rounding in the demos' cache key; bump when that changes
+VERSION = "llama-decoder-v3"  # names its rounding in the demos' cache key; bump when that changes
 
 # Rows per matrix product: up to 32, oneDNN's bfloat16 kernels give each row the bits it gets alone (above,
 # another kernel rounds differently), so batches can share products without changing each other's results.
@@ -221,11 +221,25 @@ class LlamaDecoder:
         keys, values = step.cache.keys[layer], step.cache.values[layer]
         keys[:, :, start:end] = k
         values[:, :, start:end] = v
-        attended = F.scaled_dot_product_attention(
-            q, keys[:, :, :end], values[:, :, :end], attn_mask=step.mask, enable_gqa=True
-        )
+        if width == 1:
+            attended = self._attend_one(q, keys[:, :, :end], values[:, :, :end], step.mask)
+        else:
+            attended = F.scaled_dot_product_attention(
+                q, keys[:, :, :end], values[:, :, :end], attn_mask=step.mask, enable_gqa=True
+            )
         attended = attended.transpose(1, 2).reshape(rows * width, -1)
         return attended if step.real is None else attended[step.real]
+
+    def _attend_one(self, q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Attention of one new token per row ([rows, heads, 1, head dim]) over the cache, as two batched products:
+        a decode step's shape, where the fused CPU kernel costs several times as much (`bench/encoder_profile.md`).
+        The scores and their softmax in float32, as that kernel accumulates them."""
+        rows, heads, _, dim = q.shape
+        group = heads // self.kv_heads  # query heads per key/value head
+        scores = torch.matmul(q.reshape(rows, self.kv_heads, group, dim), keys.transpose(-1, -2)).float()
+        scores = (scores * dim**-0.5).masked_fill(~mask, float("-inf"))
+        weights = torch.softmax(scores, -1).to(values.dtype)
+        return torch.matmul(weights, values).view(rows, heads, 1, dim)
 
     def _linear(self, rows: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """`rows @ weight.T` in blocks of `MIN_ROWS` to `ROW_BLOCK` rows (a short one padded with zero rows)."""
