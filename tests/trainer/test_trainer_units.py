@@ -31,7 +31,7 @@ from tests.envs.tiny_mission_env import declaration
 def test_config_defaults_are_the_measured_ones() -> None:
     config = RunConfig(env="inclet/ClevrRobot-v0", total_steps=1000)
     assert config.env == "clevr_robot" and config.preset == "recommended"
-    assert config.method == "inclet-grounded-copy" and config.vector_components == 16  # the preset's method and read
+    assert config.method == "inclet-grounded-onepass" and config.vector_components == 16  # the preset's method and read
     assert config.ppo.learning_rate == 1e-3
     assert config.ppo.batch_size == 256 and config.ppo.n_minibatches == 8
     assert config.ppo.rollout_size == 2_048 and config.n_steps * config.n_envs == 2_048
@@ -43,14 +43,14 @@ def test_config_defaults_are_the_measured_ones() -> None:
 
 
 def test_the_recommended_preset_reads_its_own_method_through_components_and_others_as_before() -> None:
-    assert RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded-copy").vector_components == 16
+    assert RunConfig(env="clevr_robot", total_steps=1, method="inclet-grounded-onepass").vector_components == 16
     other = RunConfig(env="clevr_robot", total_steps=1, method="sentence")
     assert other.preset == "recommended" and other.vector_components is None and other.vector_linear_dim == 16
     explicit = RunConfig(env="clevr_robot", total_steps=1, vector_components=None)  # explicit values win
     assert explicit.method == PRESETS[DEFAULT_PRESET].method and explicit.vector_components is None
     # a config.json of an earlier version names its preset by an earlier name and every field: nothing changes
     saved = RunConfig(env="clevr_robot", total_steps=1, method="inclet").model_dump(mode="json")
-    old = RunConfig.model_validate({**saved, "preset": "default", "method": "inclet-grounded-copy"})
+    old = RunConfig.model_validate({**saved, "preset": "default", "method": "inclet-grounded-onepass"})
     assert old.preset == "recommended" and old.vector_components is None and old.encoder.n == 5
 
 
@@ -162,6 +162,7 @@ def test_every_encoder_method_plus_onehot_and_oracle() -> None:
         "inclet-grounded-task",
         "inclet-grounded-inner",
         "inclet-grounded-copy",
+        "inclet-grounded-onepass",
         "sentence-rp",
     }
     assert set(METHODS) == paper | ours

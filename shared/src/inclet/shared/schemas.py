@@ -41,9 +41,9 @@ class EncodeOptions(BaseModel):
             "paper's: the same with the instruction's own state mixed in at a quarter weight), `inclet-grounded-inner` "
             "(not the paper's: the same with the instruction's state from a third of the model's depth, both parts "
             "at unit length), `inclet-grounded-copy` (not the paper's: that read over demos sampled with the "
-            "instruction's own words made likelier; on a generator server, where it applies `logit_bias`; "
-            "the recommended one), `inclet-grounded-onepass` (not the paper's: that read from the states of the "
-            "forwards that sampled the demos, without a second pass; in-process llama decoder only), `llm` "
+            "instruction's own words made likelier; on a generator server, where it applies `logit_bias`), "
+            "`inclet-grounded-onepass` (not the paper's: that read from the states of the forwards that sampled "
+            "the demos, without a second pass; in-process llama decoder only; the recommended one), `llm` "
             "(final-layer state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence "
             "embedding), `sentence-rp` (not the paper's: `sentence` projected)."
         ),

@@ -15,7 +15,7 @@ class EncodeOptions:
     """How to encode: every field of `POST /encode` but the instructions. A field left None takes the service's
     default (`EncoderClient.info()` lists them).
 
-    method: `inclet-grounded-copy` (recommended), `sentence`, `inclet`, `llm`, ... (`info().methods`).
+    method: `inclet-grounded-onepass` (recommended), `sentence`, `inclet`, `llm`, ... (`info().methods`).
     n: imagined demonstrations per instruction. k: projected dimension. seed: generation seed (the same
     instruction and seed give the same vector). projection_seed: seed of the shared projection matrix.
     return_demos: have each result carry its demonstrations. require_parsed: refuse (422) rather than fall back

@@ -230,7 +230,9 @@ class LlamaDecoder:
         attended = attended.transpose(1, 2).reshape(rows * width, -1)
         return attended if step.real is None else attended[step.real]
 
-    def _attend_one(self, q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def _attend_one(
+        self, q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         """Attention of one new token per row ([rows, heads, 1, head dim]) over the cache, as two batched products:
         a decode step's shape, where the fused CPU kernel costs several times as much (`bench/encoder_profile.md`).
         The scores and their softmax in float32, as that kernel accumulates them."""

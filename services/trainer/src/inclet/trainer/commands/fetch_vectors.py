@@ -11,20 +11,18 @@ from inclet.trainer.vectors.providers import split_texts
 CHUNK = 12
 
 
-def fetch_vectors(
-    config: RunConfig, connection: EncoderConnection, splits: tuple[str, ...] = ("train", "test")
-) -> dict[str, list[float]]:
-    """The instructions of the run's `splits` (train, then test) through the encoder, in chunks under a progress
-    bar; for an env with open instructions, those of the episodes that fit its scaling (`sample_instructions`)."""
+def fetch_vectors(config: RunConfig, connection: EncoderConnection) -> dict[str, list[float]]:
+    """Every instruction of the run (train, then test) through the encoder, in chunks under a progress bar; for an
+    env with open instructions, those of the episodes that fit its scaling (`sample_instructions`)."""
     if config.declaration.open:
         texts = sample_instructions(config)
     else:
-        texts = [text for split in splits for text in split_texts(config, split)]
+        texts = split_texts(config, "train") + split_texts(config, "test")
     table: dict[str, list[float]] = {}
     with (
         connection.for_run(config).client() as client,
         progress(
-            total=len(texts), desc=f"encoding instructions ({config.method}, {' then '.join(splits)})", unit="instr"
+            total=len(texts), desc=f"encoding instructions ({config.method}, train then test)", unit="instr"
         ) as bar,
     ):
         for i in range(0, len(texts), CHUNK):

@@ -62,7 +62,7 @@ def main_job(settings: TrainerSettings, args: argparse.Namespace, overrides: dic
     clip_s = read_json(RunPaths(store.dir(run_id)).clips, {}).get("seconds", 0.0)  # rendered after training
     extra = {
         "encoder": config.encoder_url or "none (method needs no LLM)",
-        "time encoding the train instructions (the test ones behind training)": f"{encode_s:.0f} s",
+        "time encoding instructions": f"{encode_s:.0f} s",
         "time training and evaluating": f"{train_s - clip_s:.0f} s",
         "time rendering the clips": f"{clip_s:.1f} s",
         "total time": f"{time.perf_counter() - started:.0f} s",
@@ -80,12 +80,11 @@ def main_config(args: argparse.Namespace, overrides: dict[str, Any]) -> RunConfi
 
 
 def _encode_instructions(config: RunConfig, connection: EncoderConnection) -> float:
-    """Seconds spent encoding the train instructions (none for a method that needs no encoder). It warms the
-    encoder's cache: the run's own fetch then hits it. The test instructions are encoded behind training (the run
-    defers them), needed only at its first evaluation."""
+    """Seconds spent encoding every instruction of the run (none for a method that needs no encoder). It warms
+    the encoder's cache: the run's own fetch then hits it."""
     if config.method in LOCAL_METHODS:
         return 0.0
-    print("[2/4] task vectors for the train instructions (the test ones follow behind training)", flush=True)
+    print("[2/4] task vectors for every instruction", flush=True)
     start = time.perf_counter()
-    fetch_vectors(config, connection, ("train",))
+    fetch_vectors(config, connection)
     return time.perf_counter() - start

@@ -121,8 +121,8 @@ PRESETS: dict[str, Preset] = {
     # This project's choice, on the train instructions' held-out phrasings of both envs and four generation seeds
     # (CHANGELOG; bench/representation_levers.md); its policy reads 16 principal components (bench/figure3.md).
     "recommended": Preset(
-        "inclet-grounded-copy read through 16 principal components, this project's PPO settings",
-        "inclet-grounded-copy",
+        "inclet-grounded-onepass read through 16 principal components, this project's PPO settings",
+        "inclet-grounded-onepass",
         read={"vector_components": 16},
     ),
     # The paper as printed: InCLET's own definition and Table 2's PPO (a 20,480-transition rollout of 128 x 160,

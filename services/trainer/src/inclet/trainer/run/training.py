@@ -30,7 +30,7 @@ from inclet.trainer.runs.folder import RunPaths, write_atomic, write_json
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.vectors.connection import EncoderConnection
 from inclet.trainer.vectors.policy_input import policy_vectors
-from inclet.trainer.vectors.providers import EncoderVectors, split_texts
+from inclet.trainer.vectors.providers import EncoderVectors
 
 log = logging.getLogger("inclet.trainer")
 
@@ -67,10 +67,6 @@ def train(
     listener.stage("starting envs")
     env = make_train_env(config, provider)
     evaluator = Evaluator(config, provider, paths, listener)
-    if isinstance(provider, EncoderVectors):
-        # Training needs only its own vectors first: the evaluation splits' are fetched behind it (the encoder works
-        # while the envs step), and the first evaluation waits for any still missing. The same vectors either way.
-        provider.defer([text for split in evaluator.splits for text in split_texts(config, split)])
     model: PPO | None = None
     try:
         checkpoint = paths.latest_checkpoint()
