@@ -14,6 +14,8 @@ import time
 import torch
 import torch.nn.functional as F
 
+from inclet.encoder.backends.registry import cpu_flags
+
 SHAPES = [(960, 576), (576, 576), (3072, 576), (576, 1536)]  # per block: q/k/v, o, gate/up, down (out, in)
 BLOCKS = 30
 HEAD = (49152, 576)
@@ -36,11 +38,10 @@ def products(dtype: str) -> tuple[list, callable]:
 
 def step_ms(weights: list, product, rows: int, repeats: int) -> float:
     inputs = {shape[1]: torch.randn(rows, shape[1]) for shape in [*SHAPES, HEAD]}
-    ins = [SHAPES[i][1] for i in range(len(SHAPES))] + [HEAD[1]]
 
     def one_step() -> None:
         for _ in range(BLOCKS):
-            for w, width in zip(weights[:-1], ins[:-1], strict=True):
+            for w, (_, width) in zip(weights[:-1], SHAPES, strict=True):
                 product(inputs[width], w)
         product(inputs[HEAD[1]], weights[-1])
 
@@ -69,9 +70,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     args = parser.parse_args()
     widths = [int(r) for r in args.rows.split(",")]
-    with open("/proc/cpuinfo") as cpuinfo:
-        flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
-    flags = sorted(f for f in flags if f.startswith(("avx512_bf16", "amx", "avx512_vnni", "avx_vnni")))
+    flags = sorted(f for f in cpu_flags() if f.startswith(("avx512_bf16", "amx", "avx512_vnni", "avx_vnni")))
     print(f"{torch.get_num_threads()} threads; CPU flags: {' '.join(flags) or 'none of avx512_bf16/amx/vnni'}")
     print("| products | " + " | ".join(f"{w} rows (ms a step)" for w in widths) + " | a row's bits as alone |")
     print("|---|" + "---|" * (len(widths) + 1))

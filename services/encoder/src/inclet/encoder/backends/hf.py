@@ -253,7 +253,7 @@ class TransformersLM:
                 rows.active = [rows.active[i] for i in keep]
             states = yield from self._decode_step(batch, [feed[r] for r in rows.active])
             if keep_states:
-                rows.keep_states(states)
+                rows.record_states(states)
         return rows.generations()
 
     def _prefill(self, prompt_ids: list[list[int]], head_ids: list[int]) -> Generator[ForwardRequest, object, "_Batch"]:
@@ -427,7 +427,7 @@ class _Rows:
     def _decoded(self, r: int) -> str:
         return self._tokenizer.decode(self.tokens[r], skip_special_tokens=True)
 
-    def keep_states(self, states: torch.Tensor) -> None:
+    def record_states(self, states: torch.Tensor) -> None:
         """A decode step's final-layer states, one per active row: the state of the row's last fed token."""
         for r, state in zip(self.active, states.float().cpu(), strict=True):
             self.states[r][len(self.tokens[r]) - 1] = state

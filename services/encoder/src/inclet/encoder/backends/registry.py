@@ -44,14 +44,18 @@ def generation_dtype(setting: str, device: str) -> torch.dtype:
     return torch.bfloat16 if device != "cpu" or _cpu_has_bfloat16() else torch.float32
 
 
-def _cpu_has_bfloat16() -> bool:
-    """Whether this CPU has bfloat16 matrix instructions (Linux's /proc/cpuinfo flags; elsewhere assumed not)."""
+def cpu_flags() -> frozenset[str]:
+    """This CPU's instruction-set flags (Linux's /proc/cpuinfo; elsewhere none known)."""
     try:
         with open("/proc/cpuinfo") as cpuinfo:
-            flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
+            return frozenset(next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), []))
     except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+        return frozenset()
+
+
+def _cpu_has_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 matrix instructions."""
+    return not cpu_flags().isdisjoint({"avx512_bf16", "amx_bf16"})
 
 
 def thread_count_setter(threads: Callable[[], int]) -> Callable[[], None]:

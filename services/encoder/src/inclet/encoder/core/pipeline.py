@@ -432,9 +432,9 @@ Imagined = tuple[list[prompts.DemoText], tuple[int, int, int]]  # demos, (parsed
 def _sampled_rows(generations: list[Generation], demos: list[prompts.DemoText], spec: MethodSpec) -> np.ndarray:
     """A text's demo rows from the states its sampling forwards computed: per demo read, the mean state over the
     tokens of its terminal state (for a fallback that did not parse, over all its sampled tokens)."""
-    if not spec.read_fallbacks:
-        kept = [g for g, d in zip(generations, demos, strict=True) if d.parsed]
-        generations = kept or generations
+    if not spec.read_fallbacks:  # the demos `extract` would read, by the same rule
+        counted = prompts.counted_demos(demos)
+        generations = [g for g, d in zip(generations, demos, strict=True) if d in counted]
     rows = []
     for g in generations:
         start, stop = prompts.terminal_span(g.text) or (0, len(g.text))
@@ -479,7 +479,7 @@ def _next_round(
         if missing > 0 and drawn[i] < limit:
             kept = len(counted[i]) / len(finished[i]) if finished[i] else 1.0
             wanted = (missing + missing * oversample) / max(kept, 1 / limit)
-            count = min(math.ceil(wanted - 1e-9), limit - drawn[i])
+            count = min(math.ceil(wanted - 1e-9), limit - drawn[i])  # 10 x 1.1 is 11.000000000000002
             rows += [(i, j) for j in range(drawn[i], drawn[i] + count)]
             drawn[i] += count
     return rows
