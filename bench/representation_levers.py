@@ -117,7 +117,7 @@ def imagine(models: Models, env: str, generation: str, seed: int, n: int = N) ->
         return json.loads(path.read_text())
     model, dtype, imagination, config = GENERATIONS[generation]
     pipeline = EncodingPipeline(models.lm(model, dtype), embedder_factory=load_sentence_embedder, generation=config)
-    texts = [s.text for sentences in instruction_sets(env).values() for s in sentences]
+    texts = [s.text for sentences in instruction_sets(env, "none").values() for s in sentences]
     start = time.perf_counter()
     out = {}
     for begin in range(0, len(texts), 32):
@@ -189,7 +189,7 @@ def _pair(row: dict, key: str) -> str:
 
 
 def run_baselines(models: Models, env: str, layers: list[int]) -> None:
-    sets = instruction_sets(env)
+    sets = instruction_sets(env, "none")
     labels = {s: np.array([i.task_index for i in v]) for s, v in sets.items()}
     lm = models.lm("smollm2")
     for layer in layers:
@@ -208,7 +208,7 @@ def run_baselines(models: Models, env: str, layers: list[int]) -> None:
 def run_generation(
     models: Models, env: str, generation: str, seed: int, layers: list[int], extractor: str, n: int = N
 ) -> None:
-    sets = instruction_sets(env)
+    sets = instruction_sets(env, "none")
     labels = {s: np.array([i.task_index for i in v]) for s, v in sets.items()}
     imagined = imagine(models, env, generation, seed, n)
     lm = models.lm(extractor)

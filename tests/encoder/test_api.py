@@ -31,6 +31,7 @@ def test_health_ready_info(tiny_encoder_url):
         "inclet-grounded-inner": 10,
         "inclet-grounded-copy": 10,
         "inclet-grounded-onepass": 10,
+        "inclet-sentence": 10,
     }
 
 

@@ -443,6 +443,32 @@ def test_the_onepass_read_takes_the_terminal_states_from_the_forwards_that_sampl
     assert recorded and np.array_equal(again.vector, onepass.vector)
 
 
+def test_the_sentence_read_embeds_the_demos_terminal_states_and_the_instruction(tiny_lm):
+    """`inclet-sentence`: the LLM imagines (the copy method's demos, shared through the demos cache), MiniLM reads:
+    unit mean of the counted demos' terminal-state embeddings plus the instruction's own at unit length."""
+    from inclet.encoder.backends.registry import load_sentence_embedder
+
+    minilm = load_sentence_embedder()
+    config = GenerationConfig(max_new_tokens=120)
+    pipeline = EncodingPipeline(CountingLM(tiny_lm, guide=_door_demo), embedder_factory=lambda: minilm,
+                                generation=config)  # fmt: skip
+    encoder = InstructionEncoder(pipeline, TieredCache(MemoryCache()))
+    text = "Can you open the sliding door?"
+    ((read, _),) = encode(encoder, [text], EncodeOptions("inclet-sentence", 3, 16, 0, 0))[0]
+    ((copy, _),) = encode(encoder, [text], EncodeOptions("inclet-grounded-copy", 3, 16, 0, 0))[0]
+    assert read.demos == copy.demos and read.demos_parsed == 3 and read.vector.shape == (minilm.dim,)
+    unit = lambda x: x / np.linalg.norm(x)  # noqa: E731
+    terminals = minilm.embed([d.terminal for d in prompts.counted_demos(read.demos)]).astype(np.float64)
+    expected = unit(terminals.mean(axis=0)) + unit(minilm.embed([text])[0].astype(np.float64))
+    np.testing.assert_allclose(read.vector, expected, atol=1e-5)
+    # The instruction's own embedding is half of it: the demos change the vector away from `sentence`'s direction.
+    sentence = minilm.embed([text])[0]
+    assert 0.5 < float(unit(read.vector) @ unit(sentence)) < 0.99
+    assert pipeline.key(text, EncodeOptions("inclet-sentence", 3, 16, 0, 0)) != pipeline.key(
+        text, EncodeOptions("inclet-grounded-copy", 3, 16, 0, 0)
+    )
+
+
 def test_the_onepass_read_needs_the_generator_to_be_the_extractor(tiny_lm, other_tiny_dir):
     from inclet.encoder.backends.base import SamplingUnsupported
 

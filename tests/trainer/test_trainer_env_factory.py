@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from inclet.envs.instructions import tasks
+from inclet.envs.instructions import hard_phrasings, tasks
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.run.envs import env_threads, make_vec_env, reserved_cpus
 from inclet.trainer.run.evaluation import evaluate_split
@@ -116,3 +116,32 @@ def test_a_state_history_shows_each_env_its_own_last_states(vec_env: str) -> Non
     assert finished >= 4
     plain.close()
     env.close()
+
+
+class RecordingOracle(OracleVectors):
+    """The oracle's vectors (by task), with every instruction the wrapper asked a vector for recorded."""
+
+    def __init__(self) -> None:
+        super().__init__("clevr_robot")
+        self.asked: list[str] = []
+
+    def vector(self, text, task_index):  # type: ignore[no-untyped-def]
+        self.asked.append(text)
+        return super().vector(text, task_index)
+
+
+def test_an_evaluation_told_other_phrasings_asks_their_vectors_and_scores_each_on_its_task() -> None:
+    phrasings = hard_phrasings("clevr_robot", "selection", "inverse")
+    config = RunConfig(env="clevr_robot", method="oracle", total_steps=1024)
+    provider = RecordingOracle()
+    make = lambda split, n: make_vec_env(config, provider, split, n, autoreset=False)  # noqa: E731
+    ids, told = [p.task_id for p in phrasings], [p.text for p in phrasings]
+    result = evaluate_split(FirstBallPolicy(), make, "all", ids, 2 * len(ids), seed=11, told=told)
+    assert sorted(provider.asked) == sorted(told * 2)  # only the phrasings told, never the env's own draws
+    assert len(result["successes"]) == 2 * len(ids) and result["success_rate"] == np.mean(result["successes"])
+    assert {t: r["episodes"] for t, r in result["per_task"].items()} == {t: 2 for t in ids}
+    # The oracle codes the task, not the words: told the env's own phrasings, the same episodes play out alike.
+    own = evaluate_split(FirstBallPolicy(), make, "all", ids, 2 * len(ids), seed=11, told=[None] * len(ids))
+    assert own["successes"] == result["successes"] and not set(provider.asked[-len(own["successes"]) :]) & set(told)
+    with pytest.raises(ValueError, match="one instruction per task id"):
+        evaluate_split(FirstBallPolicy(), make, "all", ids, 4, seed=11, told=told[:1])

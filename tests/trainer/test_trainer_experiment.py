@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from inclet.envs.instructions import instruction_texts, instructions
+from inclet.envs.instructions import hard_classes, hard_phrasings, instruction_texts, instructions
 from inclet.trainer.runs.experiment import Experiment
 from inclet.trainer.runs.experiment_results import plot_figure3
 from inclet.trainer.runs.folder import RunPaths
@@ -187,3 +187,37 @@ def test_experiment_on_an_open_declared_env_meets_held_out_missions_live(tmp_pat
     results = json.loads((out / "results.json").read_text())
     assert results["experiment"]["env"]["name"] == "go_to_side"
     assert status(out, "oracle-s0")["status"] == "SUCCEEDED" and set(results["methods"]) == {"oracle", "llm-rp"}
+
+
+def test_an_experiment_evaluates_its_policies_on_the_hard_phrasings_class_by_class(
+    tmp_path: Path, tiny_encoder_url: str
+) -> None:
+    out = tmp_path / "hard"
+    done = experiment("--out", str(out), "--methods", "oracle,inclet", "--seeds", "0", "--steps", "512",
+                      "--encoder-url", tiny_encoder_url, *SMALL, "--set", "eval_hard_part=selection",
+                      runs_dir=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    for run in ("oracle-s0", "inclet-s0"):
+        hard = json.loads((out / "runs" / run / "hard_phrasings.json").read_text())
+        assert hard["part"] == "selection" and list(hard["classes"]) == list(hard_classes("clevr_robot"))
+        for kind, result in hard["classes"].items():
+            told = [p.text for p in hard_phrasings("clevr_robot", "selection", kind)]
+            # eval_episodes=4 rounded up to one turn of the class's 8 phrasings, each scored on its own task
+            assert result["phrasings"] == told and result["episodes"] == len(result["successes"]) == 8
+            assert hard["own"][kind]["episodes"] == 8 and hard["own"][kind]["phrasings"] == [None] * 8
+        assert hard["all"]["episodes"] == 32 == hard["own_all"]["episodes"]
+    oracle = json.loads((out / "runs" / "oracle-s0" / "hard_phrasings.json").read_text())
+    # The oracle reads the task, not the words: the same episodes succeed whichever phrasing it is told.
+    assert all(oracle["classes"][k]["successes"] == oracle["own"][k]["successes"] for k in oracle["classes"])
+    results = json.loads((out / "results.json").read_text())
+    entry = results["methods"]["inclet"]["hard_phrasings"]
+    assert entry["part"] == "selection" and entry["classes"]["all"]["episodes"] == 32
+    markdown = (out / "results.md").read_text()
+    assert "## Hard phrasings (selection part)" in markdown
+    assert "| inclet | hard phrasings |" in markdown and "| inclet | own phrasings |" in markdown
+
+
+def test_a_one_hot_run_refuses_the_hard_phrasings(tmp_path: Path) -> None:
+    done = experiment("--out", str(tmp_path / "x"), "--methods", "onehot", "--seeds", "0", "--steps", "512",
+                      *SMALL, "--set", "eval_hard_part=selection", runs_dir=tmp_path)  # fmt: skip
+    assert done.returncode == 2 and "one-hot codes only" in done.stderr and "Traceback" not in done.stderr

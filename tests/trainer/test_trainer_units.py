@@ -17,9 +17,9 @@ from inclet.envs.instructions import task as ins_task
 from inclet.trainer.api.routes import RunRequest
 from inclet.trainer.cli import _overrides, build_parser
 from inclet.trainer.commands.main_job import main_config
+from inclet.trainer.outputs.intervals import wilson_interval
 from inclet.trainer.outputs.report import experiment_command
 from inclet.trainer.run.config import DEFAULT_PRESET, METHODS, PRESETS, RunConfig, merge_overrides
-from inclet.trainer.run.evaluation import wilson_interval
 from inclet.trainer.run.policy import InstructionFeatures
 from inclet.trainer.run.ppo import build_ppo
 from inclet.trainer.runs.experiment import Experiment, ExperimentSpec
@@ -163,6 +163,7 @@ def test_every_encoder_method_plus_onehot_and_oracle() -> None:
         "inclet-grounded-inner",
         "inclet-grounded-copy",
         "inclet-grounded-onepass",
+        "inclet-sentence",
         "sentence-rp",
     }
     assert set(METHODS) == paper | ours

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inclet.envs.instructions import novel_phrasings
+from inclet.envs.instructions import hard_classes, hard_phrasings, novel_phrasings
+from inclet.trainer.outputs.intervals import paired_difference
 from inclet.trainer.vectors.quality.scores import (
     centroid_accuracy,
     held_out_phrasing_accuracy,
@@ -84,7 +85,9 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
         assert (out / name).exists(), name
     results = json.loads((out / "results.json").read_text())
     kitchen = results["envs"]["franka_kitchen"]
-    assert kitchen["sizes"] == {"train": 40, "test": 20, "novel": len(novel_phrasings("franka_kitchen"))}
+    hard = {f"hard-{kind}": 8 for kind in hard_classes("franka_kitchen")}  # a third of each class's 24
+    assert kitchen["sizes"] == {"train": 40, "test": 20, "novel": len(novel_phrasings("franka_kitchen")), **hard}
+    assert results["hard_part"] == "selection"
     assert kitchen["chance"] == 0.25 and results["options"] == {"n": 2}
     for method in ("llm-rp", "inclet"):
         row = kitchen["methods"][method]
@@ -104,17 +107,25 @@ def test_evaluate_vectors_end_to_end(tmp_path: Path, tiny_encoder_url: str) -> N
     assert "| 1-NN train (held-out phrasings) |" in markdown and "| llm | 64 | 16 principal components |" in markdown
     # Each method's vectors are kept, one per instruction of every set, for later reads (vector_confusion.py).
     table = json.loads((out / "vectors" / "franka_kitchen" / "llm.json").read_text())
-    assert len(table) == 40 + 20 + len(novel_phrasings("franka_kitchen"))
+    assert len(table) == 40 + 20 + len(novel_phrasings("franka_kitchen")) + 32
     sets = instruction_sets("franka_kitchen")
     vectors = {s: np.array([table[i.text] for i in sentences]) for s, sentences in sets.items()}
     labels = {s: np.array([i.task_index for i in sentences]) for s, sentences in sets.items()}
     assert scores(vectors, labels, components=16) == {k: kitchen["methods"]["llm"][k] for k in
                                                       ("raw", "standardised", "components")}  # fmt: skip
     assert "## franka_kitchen, inclet" in (out / "demos.md").read_text()
+    # The hard split, class by class and pooled, with each phrasing's 1-NN hit kept for paired comparisons.
+    llm = kitchen["methods"]["llm"]
+    for scaling in ("raw", "standardised", "components"):
+        hits = llm["hits"][scaling]
+        assert set(hits) == {"test", "novel", *hard} and all(len(hits[s]) == n for s, n in hard.items())
+        assert llm[scaling]["1nn_hard-terse"] == np.mean(hits["hard-terse"])
+        assert llm[scaling]["1nn_hard"] == np.mean([h for s in hard for h in hits[s]])
+    assert "### The hard split, selection part" in markdown and "| llm | standardised |" in markdown
 
 
 @pytest.mark.parametrize(("args", "message"), [(["--methods", "gpt"], "method"), (["--envs", "atari"], "atari"),
-                                               (["--envs", "babyai_gotolocal"], "babyai_gotolocal has no novel"),
+                                               (["--hard-part", "all"], "--hard-part"),
                                                (["--set", "n=0"], "n"),
                                                (["--components", "72"], "at most 71 principal components"),
                                                (["--components", "-1"], "--components must be 0")])  # fmt: skip
@@ -123,3 +134,23 @@ def test_evaluate_vectors_rejects_bad_options(tmp_path: Path, args: list[str], m
                "--encoder-url", "http://127.0.0.1:9", *args]  # fmt: skip
     done = subprocess.run(command, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr
+
+
+def test_the_sets_hold_each_hard_class_of_the_part_asked_and_babyai_has_no_novel_set() -> None:
+    sets = instruction_sets("babyai_gotolocal")
+    assert list(sets) == ["train", "test", *(f"hard-{kind}" for kind in hard_classes("babyai_gotolocal"))]
+    selection = {p.text for p in hard_phrasings("babyai_gotolocal", "selection")}
+    assert {i.text for name, v in sets.items() if name.startswith("hard-") for i in v} == selection
+    evaluation = instruction_sets("clevr_robot", "evaluation")
+    assert all(len(evaluation[f"hard-{kind}"]) == 16 for kind in hard_classes("clevr_robot"))
+    assert list(instruction_sets("clevr_robot", "none")) == ["train", "test", "novel"]
+
+
+def test_a_paired_difference_and_its_interval() -> None:
+    better, worse = [1] * 40, [1] * 20 + [0] * 20
+    difference, low, high = paired_difference(better, worse)
+    assert difference == 0.5 and 0.3 < low < 0.5 < high < 0.7
+    assert paired_difference(better, worse) == (difference, low, high)  # the same pairs, the same interval
+    assert paired_difference(worse, worse) == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="equal, non-empty"):
+        paired_difference(better, worse[:5])

@@ -48,6 +48,8 @@ TRAITS: dict[str, MethodTraits] = {
     "inclet-grounded-copy": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # Not the paper's: that read from the states of the forwards that sampled the demos (one pass).
     "inclet-grounded-onepass": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
+    # Not the paper's: the copy demos imagined by the LLM, their terminal states read by the sentence embedder.
+    "inclet-sentence": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # The paper's baselines: the instruction alone, read by the LLM or a sentence encoder.
     "llm": MethodTraits("llm", embedding=True),
     "llm-rp": MethodTraits("llm", projected=True),

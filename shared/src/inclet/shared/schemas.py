@@ -43,7 +43,9 @@ class EncodeOptions(BaseModel):
             "at unit length), `inclet-grounded-copy` (not the paper's: that read over demos sampled with the "
             "instruction's own words made likelier; on a generator server, where it applies `logit_bias`), "
             "`inclet-grounded-onepass` (not the paper's: that read from the states of the forwards that sampled "
-            "the demos, without a second pass; in-process llama decoder only; the recommended one), `llm` "
+            "the demos, without a second pass; in-process llama decoder only; the recommended one), `inclet-sentence` "
+            "(not the paper's: the copy demos' terminal states read by the sentence embedder, with the "
+            "instruction's own sentence embedding; 384 dims), `llm` "
             "(final-layer state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence "
             "embedding), `sentence-rp` (not the paper's: `sentence` projected)."
         ),

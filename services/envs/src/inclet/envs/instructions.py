@@ -123,14 +123,23 @@ def instructions(env: str, split: Split = "all", task_id: str | None = None) -> 
     ]
 
 
+def has_novel_phrasings(env: str) -> bool:
+    """Whether ``env`` has phrasings in :func:`novel_phrasings`."""
+    return env in ENVS and env in _novel_file()
+
+
+@cache
+def _novel_file() -> dict:
+    return json.loads(resources.files("inclet.envs").joinpath("data", "novel_phrasings.json").read_text("utf-8"))
+
+
 @cache
 def novel_phrasings(env: str) -> tuple[Instruction, ...]:
     """Phrasings of every task of ``env`` written for this project, outside the paper's splits (``split`` is
     ``"novel"``): an evaluation set for task representations, never used for training."""
     if env not in ENVS:
         raise ValueError(f"unknown env {env!r}; expected one of {ENVS}")
-    text = resources.files("inclet.envs").joinpath("data", "novel_phrasings.json").read_text(encoding="utf-8")
-    phrasings = json.loads(text)
+    phrasings = _novel_file()
     if env not in phrasings:
         raise ValueError(f"{env} has no novel phrasings; those of {sorted(phrasings)} do")
     data = phrasings[env]
@@ -150,11 +159,20 @@ HARD_PREFIX = "hard-"
 
 
 @cache
+def _hard_file() -> dict:
+    text = resources.files("inclet.envs").joinpath("data", "hard_phrasings.json").read_text(encoding="utf-8")
+    return json.loads(text)
+
+
+def has_hard_phrasings(env: str) -> bool:
+    """Whether ``env`` (a name) has a split in :func:`hard_phrasings` (every built-in env has)."""
+    return env in ENVS and env in _hard_file()
+
+
 def _hard(env: str) -> dict:
     if env not in ENVS:
         raise ValueError(f"unknown env {env!r}; expected one of {ENVS}")
-    text = resources.files("inclet.envs").joinpath("data", "hard_phrasings.json").read_text(encoding="utf-8")
-    return json.loads(text)[env]
+    return _hard_file()[env]
 
 
 def hard_classes(env: str) -> tuple[str, ...]:

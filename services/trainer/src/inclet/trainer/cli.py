@@ -13,6 +13,7 @@ from inclet.shared.settings import load_settings
 from inclet.trainer.commands.usage import EXIT_USAGE, UsageError
 from inclet.trainer.run.config import DEFAULT_PRESET, METHODS, PRESETS
 from inclet.trainer.settings import TrainerSettings
+from inclet.trainer.vectors.quality.sets import HARD_PART_CHOICES
 
 # The main job's budget: an experiment's 1M steps, evaluated as often, in about 15 minutes on 2 cores, encoding
 # included (bench/main_job.md).
@@ -177,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
         commands,
         "evaluate-vectors",
         "Score an encoder's task vectors offline: 1-NN, nearest centroid, silhouette, PCA figures.",
-        "Every train, test and novel instruction of each env is encoded through a running encoder.",
+        "Every train, test and novel instruction of each env, and one part of its hard-phrasings split, is encoded "
+        "through a running encoder.",
     )
     vectors.add_argument("--out", type=Path, required=True, help="Folder for results.{json,md}, PCA figures, demos.")
     vectors.add_argument(
@@ -199,6 +201,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=components,
         help="Also score on the train vectors' first K principal components, as a `vector_components=K` policy "
         f"reads them (default: {components}, the {DEFAULT_PRESET} preset's read; 0: not).",
+    )
+    vectors.add_argument(
+        "--hard-part",
+        choices=HARD_PART_CHOICES,
+        default="selection",
+        help="The part of the frozen hard-phrasings split scored, class by class (default: selection, the part "
+        "levers are chosen on; evaluation: read once per configuration, after the choice; none: not scored).",
     )
     _add_set_option(vectors, "An encode option for every request, e.g. --set n=10 --set seed=1 (JSON values).")
 

@@ -38,8 +38,9 @@ class MethodSpec:
     imagination: Imagination | None
     # Which tokens' states: the demos' arrows (the paper), the mean over each demo's terminal-state tokens, or that
     # mean as the generator's own forwards computed it while sampling the demo (its prompt as the context; final
-    # layer only): no second pass over the extraction prompt.
-    read: Literal["arrow", "terminal", "generation"] = "arrow"
+    # layer only): no second pass over the extraction prompt. `sentence`: no LLM states at all; the sentence
+    # embedder reads each demo's terminal state and the instruction (the LLM only imagines).
+    read: Literal["arrow", "terminal", "generation", "sentence"] = "arrow"
     depth: float = 1.0  # layer as a share of the model's depth: 1.0 the final layer (after the final norm)
     fusion: Literal["mean", "last"] = "mean"
     projection: Literal["gaussian", "uniform"] | None = "gaussian"
@@ -99,6 +100,12 @@ METHODS: dict[str, MethodSpec] = {
         task_weight=0.25,
         task_depth=1 / 3,
         task_mix="unit",
+    ),
+    # Not the paper's: the LLM imagines, the sentence embedder reads. The mean embedding of the demos' terminal
+    # states and the instruction's own embedding, both at unit length, summed (task_weight 1: the two weigh alike):
+    # where the instruction's words do not name the end state, the demos' may (issue 52's hard split).
+    "inclet-sentence": MethodSpec(
+        GROUNDED_COPY, read="sentence", read_fallbacks=False, projection=None, task_weight=1.0, task_mix="unit"
     ),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),

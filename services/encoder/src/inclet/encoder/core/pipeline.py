@@ -189,6 +189,7 @@ class EncodingPipeline:
             method=options.method,
             spec=dataclasses.asdict(spec),
             model=[self.extractor.name, self.extractor.revision],
+            **({"embedder": SENTENCE_EMBEDDER} if spec.read == "sentence" else {}),
             demos=self.demos_key(text, options.n, options.seed, spec.imagination) if spec.imagination else None,
             k=options.k if spec.projection else None,
             projection_seed=options.projection_seed if spec.projection else None,
@@ -239,6 +240,10 @@ class EncodingPipeline:
                 fresh, _ = self._imagine(new, options.n, options.seed, spec.imagination)
                 known = {**known, **dict(zip(new, fresh, strict=True))}
                 imagined = [known[t] for t in texts]
+        if spec.read == "sentence":
+            with _timed(timings, "extract_s"):
+                theta = self._sentence_reads(texts, [demos for demos, _ in imagined], spec)
+            return [Encoded(v, demos, *stats) for v, (demos, stats) in zip(theta, imagined, strict=True)]
         with _timed(timings, "extract_s"):
             states = [
                 self.extract(t, demos, spec, layer, read)
@@ -292,6 +297,21 @@ class EncodingPipeline:
         # the task prefix comes before the demos, so a forward over it alone gives its states at another layer
         own = states[task_end] if task_layer == layer else self._task_state(text, spec)
         return self._mixed(per_demo, own, spec)
+
+    def _sentence_reads(self, texts: list[str], demos: list[list[prompts.DemoText]], spec: MethodSpec) -> np.ndarray:
+        """`read="sentence"`: per text, the unit mean of the sentence embeddings of its demos' terminal states plus
+        `task_weight` x its own embedding at unit length; every sentence in one embedder call."""
+        read = [d if spec.read_fallbacks else prompts.counted_demos(d) for d in demos]
+        terminals = [demo.terminal for text_demos in read for demo in text_demos]
+        embedded = self._sentence_embedder().embed([*texts, *terminals]).astype(np.float64)
+        own, rows = embedded[: len(texts)], embedded[len(texts) :]
+        out, start = [], 0
+        for i, text_demos in enumerate(read):
+            mine = rows[start : start + len(text_demos)]
+            start += len(text_demos)
+            mean = mine.mean(axis=0) if len(mine) else np.zeros(embedded.shape[1])
+            out.append(_unit(mean) + spec.task_weight * _unit(own[i]))
+        return np.stack(out).astype(np.float32)
 
     def _task_state(self, text: str, spec: MethodSpec) -> np.ndarray:
         """The instruction's state at its last token in the task prefix, at the spec's task layer: a forward over

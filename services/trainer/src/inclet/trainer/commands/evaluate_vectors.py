@@ -26,8 +26,7 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
         if bad_envs:
             raise ValueError(f"unknown envs {bad_envs}; expected some of {list(ENVS)}")
         for env in args.envs:
-            # Refused before any encoding: an env without novel phrasings has no such set.
-            train = instruction_sets(env)["train"]
+            train = instruction_sets(env, "none")["train"]
             if args.components >= len(train):
                 raise ValueError(f"--components {args.components}: {env} has {len(train)} train instructions, "
                                  f"so at most {len(train) - 1} principal components")  # fmt: skip
@@ -36,7 +35,7 @@ def evaluate_vectors_command(settings: TrainerSettings, args: argparse.Namespace
         return EXIT_USAGE
     try:
         with settings.encoder(args.encoder_url).client() as client:
-            results = evaluate(client, args.envs, methods, options, args.out, args.components or None)
+            results = evaluate(client, args.envs, methods, options, args.out, args.components or None, args.hard_part)
     except EncoderError as exc:
         print(f"the encoder failed: {exc}", file=sys.stderr)
         return 1

@@ -13,6 +13,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Fiel
 from inclet.client import EncodeOptions
 from inclet.envs import ENV_OF_ID
 from inclet.envs.declaration import EnvDeclaration, builtin, resolve
+from inclet.envs.instructions import ENVS, has_hard_phrasings
 from inclet.shared.methods import EMBEDDING_METHODS, METHOD_NAMES
 from inclet.shared.methods import LOCAL_METHODS as LOCAL_METHODS  # re-exported: the trainer's modules import it here
 from inclet.shared.schemas import EncodeRequest, default_n
@@ -227,6 +228,12 @@ class RunConfig(BaseModel):
         description="Greedy actions during evaluation. Off by default, as in the paper's code: a greedy policy "
         "repeats a push that moves nothing (a ball against a wall) until the episode ends.",
     )
+    eval_hard_part: Literal["none", "selection", "evaluation"] = Field(
+        "none",
+        description="At the end of training, also evaluate the policy told each phrasing of this part of the env's "
+        "frozen hard-phrasings split (`inclet.envs.instructions.hard_phrasings`), class by class, on the train "
+        "evaluation's seeds; written to `hard_phrasings.json`. `none`: not evaluated.",
+    )
     checkpoint_every: int = Field(50_000, ge=1, description="Steps between checkpoints (also saved on stop).")
     vector_scaling: VectorScaling = Field(
         "unit-norm",
@@ -314,6 +321,10 @@ class RunConfig(BaseModel):
             unknown = [t for t in self.tasks if t not in known]
             if unknown or not self.tasks:
                 raise ValueError(f"unknown tasks {unknown} for {self.env_name}; known: {sorted(known)}")
+        if self.eval_hard_part != "none" and not has_hard_phrasings(self.env_name):
+            raise ValueError(f"eval_hard_part: {self.env_name} has no hard-phrasings split; those of {list(ENVS)} do")
+        if self.eval_hard_part != "none" and self.method == "onehot":
+            raise ValueError("eval_hard_part: a one-hot codes only the env's own instruction strings, not others")
         if self.vector_components is not None and self.vector_scaling == "none":
             raise ValueError("vector_components projects standardised vectors: set a vector_scaling other than none")
         parsed_oracle = self.method == "oracle" and declaration.mission_parts

@@ -16,12 +16,14 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
-from inclet.envs.instructions import Split
+from inclet.envs.instructions import Split, hard_classes, hard_phrasings
+from inclet.trainer.outputs.intervals import wilson_interval
 from inclet.trainer.run.config import RunConfig
 from inclet.trainer.run.envs import make_vec_env
 from inclet.trainer.run.listener import RunListener
 from inclet.trainer.runs.folder import RunPaths, read_json, write_json
 from inclet.trainer.vectors.providers import VectorProvider, split_texts
+from inclet.trainer.vectors.wrappers import VecInstructionConditioned
 
 log = logging.getLogger("inclet.trainer")
 
@@ -64,16 +66,6 @@ class RandomPolicy:
         return np.array([self.action_space.sample() for _ in range(len(observation))]), None
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion (sane at 0 and n, unlike the normal one)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def summarise(successes: list[bool], returns: list[float]) -> dict[str, Any]:
     low, high = wilson_interval(sum(successes), len(successes))
     return {
@@ -94,12 +86,20 @@ def evaluate_split(
     *,
     seed: int,
     deterministic: bool = True,
+    told: list[str | None] | None = None,
 ) -> dict[str, Any]:
     """`episodes` episodes on instructions of `split`, side by side in one VecEnv of that many envs
     (`make_envs(split, episodes)`); tasks taken in turn so each gets an equal share; episode `e` is seeded
     `seed + e`. Each env's first episode counts (a VecEnv that runs its envs once stops stepping them). With no
-    `task_ids` (an env with open instructions) the env draws every episode's task itself, and none is reported."""
+    `task_ids` (an env with open instructions) the env draws every episode's task itself, and none is reported.
+    `told` (beside `task_ids`, in the same turn): the instruction episode `e`'s policy is told, `told[e % len]`, in
+    place of the phrasing its env drew for the task (None: that phrasing); the result then lists each episode's
+    success (`successes`)."""
     env = make_envs(split, episodes)
+    if told is not None:
+        if not isinstance(env, VecInstructionConditioned) or len(told) != len(task_ids):
+            raise ValueError("told: one instruction per task id, for an instruction-conditioned VecEnv")
+        env.told = [told[e % len(told)] for e in range(episodes)]
     env.seed(seed)
     env.set_options([{"task_id": task_ids[e % len(task_ids)]} if task_ids else {} for e in range(episodes)])
     returns = np.zeros(episodes)
@@ -123,6 +123,8 @@ def evaluate_split(
         task[0].append(bool(success[e]))
         task[1].append(float(returns[e]))
     result["per_task"] = {t: summarise(*per_task[t]) for t in task_ids if t in per_task}
+    if told is not None:
+        result["successes"] = success.astype(int).tolist()
     return result
 
 
@@ -179,6 +181,41 @@ class Evaluator:
         self.listener.evaluation(record)
         self.listener.stage("training")
         return record
+
+    def hard_phrasings(self, model: PPO) -> dict[str, Any]:
+        """The policy told each phrasing of the config's part of the env's hard split (`eval_hard_part`), class by
+        class: every phrasing of a class in turn, `eval_episodes` rounded up to a whole number of turns, on the
+        train evaluation's seeds, each episode scored on its phrasing's task. Beside each class, `own`: the same
+        episodes (tasks, seeds) told a phrasing of the env's own catalogue, as its env drew it, for a paired
+        comparison; `all`: every class pooled."""
+        env = self.config.env_name
+        ids = {t.id for t in self.config.declaration.select_tasks(self.config.tasks)}
+        out: dict[str, Any] = {"part": self.config.eval_hard_part, "classes": {}, "own": {}}
+        with self.provider.waiting_in("evaluations"), own_generators(EVAL_SEED_OFFSET + self.config.seed):
+            for kind in hard_classes(env):
+                phrasings = [p for p in hard_phrasings(env, self.config.eval_hard_part, kind) if p.task_id in ids]
+                self.provider.prefetch([p.text for p in phrasings])
+                self.provider.prefetch(split_texts(self.config, "all"))
+                episodes = math.ceil(self.config.eval_episodes / len(phrasings)) * len(phrasings)
+                for key, told in (("classes", [p.text for p in phrasings]), ("own", [None] * len(phrasings))):
+                    result = evaluate_split(
+                        model,
+                        lambda s, n: make_vec_env(self.config, self.provider, s, n, autoreset=False),
+                        "all",  # a task held out of the train split (BabyAI's pairs) has test phrasings only
+                        [p.task_id for p in phrasings],
+                        episodes,
+                        seed=EVAL_SEED_OFFSET + self.config.seed,
+                        deterministic=self.config.eval_deterministic,
+                        told=told,
+                    )
+                    out[key][kind] = {**result, "phrasings": told}
+        for key, name in (("classes", "all"), ("own", "own_all")):
+            successes = [s for r in out[key].values() for s in r["successes"]]
+            out[name] = summarise([bool(s) for s in successes], [])
+        told = ", ".join(f"{kind} {r['success_rate']:.2f}" for kind, r in out["classes"].items())
+        log.info("hard phrasings (%s part): %s; own phrasings, same episodes: %.2f", out["part"], told,
+                 out["own_all"]["success_rate"])  # fmt: skip
+        return out
 
     def _evaluate(self, model: PPO, split: Split) -> dict[str, Any]:
         self.provider.prefetch(split_texts(self.config, split))

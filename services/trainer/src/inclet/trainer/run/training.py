@@ -26,7 +26,7 @@ from inclet.trainer.run.evaluation import Evaluator
 from inclet.trainer.run.listener import RunListener
 from inclet.trainer.run.ppo import build_ppo, configure_torch, update_threads
 from inclet.trainer.run.record import environment_record
-from inclet.trainer.runs.folder import RunPaths, write_atomic, write_json
+from inclet.trainer.runs.folder import RunPaths, read_json, write_atomic, write_json
 from inclet.trainer.settings import TrainerSettings
 from inclet.trainer.vectors.connection import EncoderConnection
 from inclet.trainer.vectors.policy_input import policy_vectors
@@ -91,6 +91,8 @@ def train(
         steps = model.num_timesteps
         save_checkpoint(model, paths, steps, training_state(model))
         write_json(paths.final_evaluation, evaluator.record_at(model, steps))
+        if config.eval_hard_part != "none" and read_json(paths.hard_phrasings) is None:
+            write_json(paths.hard_phrasings, evaluator.hard_phrasings(model))
         write_atomic(paths.model, model.save)
         listener.progress(steps, config.total_steps, callback.steps_per_s() if remaining > 0 else 0.0)
         if isinstance(provider, EncoderVectors):

@@ -30,7 +30,7 @@ from inclet.trainer.run.config import (
     refuse_owned_fields,
 )
 from inclet.trainer.run.envs import check_env
-from inclet.trainer.runs.experiment_results import SPLITS, curve_and_final, plot_figure3, results_markdown
+from inclet.trainer.runs.experiment_results import SPLITS, curve_and_final, hard_final, plot_figure3, results_markdown
 from inclet.trainer.runs.folder import RunPaths, read_json, write_json
 from inclet.trainer.runs.ray_runs import FINISHED, RayRuns
 from inclet.trainer.runs.store import RunState, RunStore
@@ -269,12 +269,14 @@ class Experiment:
                         {"steps": r["steps"], **{s: {k: v for k, v in r[s].items() if k != "per_task"} for s in SPLITS}}
                         for r in records
                     ],
+                    "hard_phrasings": read_json(RunPaths(self.store.dir(run_id(method, seed))).hard_phrasings),
                 }
             )
         methods = {}
         for method in dict.fromkeys(self.spec.methods):
             finished = [r for r in runs if r["method"] == method and r["status"] == "SUCCEEDED"]
-            methods[method] = {"seeds": [r["seed"] for r in finished], **curve_and_final(finished)}
+            methods[method] = {"seeds": [r["seed"] for r in finished], **curve_and_final(finished),
+                               **hard_final(finished)}  # fmt: skip
         return {"experiment": self.spec.model_dump(mode="json"), "methods": methods, "runs": runs}
 
     def write_results(self) -> dict[str, Path]:

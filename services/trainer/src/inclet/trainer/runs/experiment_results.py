@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from inclet.trainer.outputs.intervals import wilson_interval
 from inclet.trainer.run.config import (
     env_label,
 )
@@ -48,6 +49,29 @@ def curve_and_final(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return {"curve": curve, "final": final}
 
 
+def hard_final(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Over the runs that evaluated the hard-phrasings split (`eval_hard_part`): per class and over all classes,
+    success mean +- std over seeds with the t-interval, and every episode pooled with its Wilson interval; told the
+    hard phrasings (`classes`) and, on the same episodes, the env's own (`own`)."""
+    done = [r["hard_phrasings"] for r in runs if r.get("hard_phrasings")]
+    if not done:
+        return {}
+    out: dict[str, Any] = {"part": done[0]["part"]}
+    for key in ("classes", "own"):
+        out[key] = {kind: _pooled([h[key][kind] for h in done]) for kind in done[0][key]}
+        out[key]["all"] = _pooled([{"success_rate": float(np.mean(s)), "successes": s} for s in
+                                   ([x for r in h[key].values() for x in r["successes"]] for h in done)])  # fmt: skip
+    return {"hard_phrasings": out}
+
+
+def _pooled(per_run: list[dict[str, Any]]) -> dict[str, Any]:
+    """One class's success over runs: mean +- std of the runs' rates, and every episode pooled (Wilson)."""
+    episodes = [s for r in per_run for s in r["successes"]]
+    low, high = wilson_interval(sum(episodes), len(episodes))
+    return {**mean_std_ci([r["success_rate"] for r in per_run]), "episodes": len(episodes),
+            "pooled": float(np.mean(episodes)), "pooled_ci": [low, high]}  # fmt: skip
+
+
 def _cell(stat: dict[str, Any]) -> str:
     if stat["mean"] is None:
         return "-"
@@ -72,6 +96,7 @@ def results_markdown(results: dict[str, Any]) -> str:
             f"| {method} | {len(entry['seeds'])}/{len(spec['seeds'])} | {final.get('steps', 0):,} | "
             f"{_cell(final['train'])} | {_cell(final['test'])} |"
         )
+    lines += _hard_lines(results["methods"])
     lines += ["", "![Figure 3: success vs steps](figure3.png)", "", "## Curves (mean over seeds)", ""]
     for method, entry in results["methods"].items():
         if entry["curve"]:
@@ -81,6 +106,29 @@ def results_markdown(results: dict[str, Any]) -> str:
             lines.append(f"- {method} (train/test): {points}")
     lines += ["", *wall_time_lines(results["runs"]), ""]
     return "\n".join(lines)
+
+
+def _hard_lines(methods: dict[str, Any]) -> list[str]:
+    """The hard-phrasings table, where runs evaluated it: per class, mean +- std over seeds (t-interval), and all
+    episodes pooled with the Wilson interval; each method told the hard phrasings, then its env's own phrasings on
+    the same episodes."""
+    hard = {m: e["hard_phrasings"] for m, e in methods.items() if e.get("hard_phrasings")}
+    if not hard:
+        return []
+    first = next(iter(hard.values()))
+    kinds = list(first["classes"])
+    lines = ["", f"## Hard phrasings ({first['part']} part): the policy told phrasings whose words do not name the "
+             "task", "", "Per class: success mean +- std over seeds, 95% CI of the mean; `all`: every class, and "
+             "its episodes pooled with the 95% Wilson interval. `own phrasings`: the same episodes (tasks, seeds) "
+             "told a phrasing of the env's own catalogue.", "",
+             f"| method | told | {' | '.join(kinds)} | all, pooled |", "|---" * (len(kinds) + 3) + "|"]  # fmt: skip
+    for method, entry in hard.items():
+        for key, told in (("classes", "hard phrasings"), ("own", "own phrasings")):
+            cells = " | ".join(_cell(entry[key][k]) for k in kinds)
+            pooled = entry[key]["all"]
+            low, high = pooled["pooled_ci"]
+            lines.append(f"| {method} | {told} | {cells} | {pooled['pooled']:.2f} [{low:.2f}, {high:.2f}] |")
+    return lines
 
 
 def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:

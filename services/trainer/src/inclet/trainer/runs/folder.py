@@ -46,6 +46,11 @@ class RunPaths:
         return self.root / "final_evaluation.json"
 
     @property
+    def hard_phrasings(self) -> Path:
+        """The policy's evaluation on the env's hard-phrasings split (`eval_hard_part`), class by class."""
+        return self.root / "hard_phrasings.json"
+
+    @property
     def model(self) -> Path:
         return self.root / "model.zip"
 

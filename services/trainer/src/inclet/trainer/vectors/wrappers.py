@@ -75,6 +75,9 @@ class VecInstructionConditioned(VecEnvWrapper):
         self._history = StateHistory(venv.num_envs, history, self.state_dim)
         self._vectors = np.zeros((venv.num_envs, provider.dim), dtype=np.float32)
         self.instructions: list[str | None] = [None] * venv.num_envs  # what each env's episode follows
+        # What each env's policy is told in place of its episode's own instruction (None: its own): an evaluation
+        # on phrasings outside the env's catalogue, its episodes' tasks fixed by their reset options.
+        self.told: list[str | None] = [None] * venv.num_envs
 
     def episode_state(self) -> dict[str, Any]:
         """What this wrapper holds of its envs' current episodes: their vectors, instructions and state histories."""
@@ -120,7 +123,8 @@ class VecInstructionConditioned(VecEnvWrapper):
                 self.provider.defer([self._reset_info(i)["instruction"] for i in cold])
                 for i in cold:
                     states[i] = self._restart(i)
-        episodes = [(i, self._reset_info(i)["instruction"], self._reset_info(i)["task_index"]) for i in indices]
+        episodes = [(i, self.told[i] or self._reset_info(i)["instruction"], self._reset_info(i)["task_index"])
+                    for i in indices]  # fmt: skip
         if episodes:
             self.provider.prefetch([text for _, text, _ in episodes])
         for i, text, task_index in episodes:

@@ -1,4 +1,4 @@
-"""Every instruction set of an env encoded through a running encoder, in batches, with the demos behind them."""
+"""Instruction sets encoded through a running encoder, in batches, with the demos behind them."""
 
 from collections.abc import Callable
 from dataclasses import asdict
@@ -7,13 +7,13 @@ from typing import Any
 import numpy as np
 
 from inclet.client import MAX_BATCH, EncodeOptions, EncoderClient
+from inclet.envs.instructions import Instruction
 from inclet.shared.schemas import DEMO_METHODS
-from inclet.trainer.vectors.quality.sets import instruction_sets
 
 
 def encode_sets(
     client: EncoderClient,
-    env: str,
+    sets: dict[str, list[Instruction]],
     method: str,
     options: dict[str, Any],
     on_batch: Callable[[int], None] = lambda encoded: None,
@@ -25,7 +25,7 @@ def encode_sets(
     parsed = total = 0
     with_demos = method in DEMO_METHODS
     request = EncodeOptions(method=method, return_demos=with_demos, **options)
-    for split, sentences in instruction_sets(env).items():
+    for split, sentences in sets.items():
         texts = [s.text for s in sentences]
         rows = []
         for start in range(0, len(texts), MAX_BATCH):

@@ -13,8 +13,8 @@ from inclet.trainer.run.config import DEFAULT_PRESET, PRESETS
 from inclet.trainer.runs.folder import write_json
 from inclet.trainer.vectors.quality.encode_sets import encode_sets
 from inclet.trainer.vectors.quality.report import demo_sample, plot_pca, results_markdown
-from inclet.trainer.vectors.quality.scores import scores
-from inclet.trainer.vectors.quality.sets import instruction_sets
+from inclet.trainer.vectors.quality.scores import one_nn_hits, scores
+from inclet.trainer.vectors.quality.sets import HardPart, instruction_sets
 
 # The paper's baselines and InCLET, and the recommended preset's method.
 DEFAULT_METHODS = ["sentence", "llm", "llm-rp", "inclet", PRESETS[DEFAULT_PRESET].method]
@@ -27,19 +27,21 @@ def evaluate(
     options: dict[str, Any],
     out: Path,
     components: int | None = None,
+    hard_part: HardPart = "selection",
 ) -> dict[str, Any]:
     """Encode, score and draw; writes `results.json`, `results.md`, `pca_<env>.png`, `demos.md` and each method's
     vector table (`vectors/<env>/<method>.json`, {instruction: vector}, as an experiment's) in `out`.
-    `components`: also score the vectors on the train vectors' first k principal components."""
+    `components`: also score the vectors on the train vectors' first k principal components. `hard_part`: the part
+    of the hard split scored, class by class (`instruction_sets`)."""
     out.mkdir(parents=True, exist_ok=True)
     info = client.info()
     results: dict[str, Any] = {"model": info.model, "revision": info.revision, "options": options,
-                               "components": components, "envs": {}}  # fmt: skip
+                               "components": components, "hard_part": hard_part, "envs": {}}  # fmt: skip
     demo_lines = [f"# Imagined demonstrations ({info.model})", ""]
-    total = len(methods) * sum(len(texts) for env in envs for texts in instruction_sets(env).values())
+    total = len(methods) * sum(len(texts) for env in envs for texts in instruction_sets(env, hard_part).values())
     bar = progress(total=total, unit="instr", desc="encoding instruction sets")
     for env in envs:
-        sets = instruction_sets(env)
+        sets = instruction_sets(env, hard_part)
         labels = {s: np.array([i.task_index for i in sentences]) for s, sentences in sets.items()}
         per_method: dict[str, Any] = {}
         embeddings: dict[str, dict[str, np.ndarray]] = {}
@@ -47,9 +49,10 @@ def evaluate(
         tables.mkdir(parents=True, exist_ok=True)
         for method in methods:
             bar.set_description(f"encoding {env} ({method})")
-            vectors, extra = encode_sets(client, env, method, options, bar.update)
+            vectors, extra = encode_sets(client, sets, method, options, bar.update)
             embeddings[method] = vectors
-            per_method[method] = {"dim": int(vectors["train"].shape[1]), **scores(vectors, labels, components)}
+            per_method[method] = {"dim": int(vectors["train"].shape[1]), **scores(vectors, labels, components),
+                                  "hits": one_nn_hits(vectors, labels, components)}  # fmt: skip
             write_json(tables / f"{method}.json", _vector_table(sets, vectors))
             if extra:
                 per_method[method]["parse_rate"] = extra["parse_rate"]

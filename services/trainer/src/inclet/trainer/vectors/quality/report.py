@@ -5,12 +5,13 @@ from typing import Any
 
 import numpy as np
 
-from inclet.envs.instructions import Instruction, tasks
+from inclet.envs.instructions import HARD_PREFIX, Instruction, tasks
+from inclet.trainer.outputs.intervals import wilson_interval
+from inclet.trainer.vectors.quality.scores import HARD_POOLED
 from inclet.trainer.vectors.quality.sets import SETS
 
 _MARKERS = {"train": "o", "test": "^", "novel": "s"}
-_COLUMNS = ("1nn_train_loo", "1nn_train_held_out", "1nn_test", "1nn_novel", "centroid_test", "centroid_novel",
-            "silhouette")  # fmt: skip
+_SCALINGS = ("raw", "standardised", "components")
 
 
 def demo_sample(env: str, method: str, sets: dict[str, list[Instruction]], demos: dict[str, Any]) -> list[str]:
@@ -28,27 +29,56 @@ def results_markdown(results: dict[str, Any]) -> str:
     k = results.get("components")
     lines = [f"# Task-representation quality: {results['model']}", "",
              f"Encoder options: {results['options'] or 'the encoder defaults'}. 1-NN and nearest-centroid task "
-             "accuracy of test / novel instructions against the train ones (cosine), and the silhouette of all "
-             "vectors by task; raw, standardised per dimension with train statistics"
+             "accuracy of the other sets against the train instructions (cosine), and the silhouette of the "
+             "catalogue's vectors by task; raw, standardised per dimension with train statistics"
              + (f", and on the standardised train vectors' first {k} principal components (as a "
                 f"`vector_components={k}` policy reads them)" if k else "")
              + ".", ""]  # fmt: skip
     for env, entry in results["envs"].items():
         sizes = entry["sizes"]
-        lines += [f"## {env} (train {sizes['train']}, test {sizes['test']}, novel {sizes['novel']}; "
-                  f"chance {entry['chance']:.3f})", "",
-                  "| method | dim | scaling | 1-NN train (leave-one-out) | 1-NN train (held-out phrasings) | "
-                  "1-NN test | 1-NN novel | centroid test | centroid novel | silhouette | demos parsed |",
-                  "|---" * 11 + "|"]  # fmt: skip
+        plain = [s for s in SETS[1:] if s in sizes]
+        hard = [s for s in sizes if s.startswith(HARD_PREFIX)]
+        columns = ["1nn_train_loo", "1nn_train_held_out", *(f"1nn_{s}" for s in plain),
+                   *(f"centroid_{s}" for s in plain), "silhouette"]  # fmt: skip
+        names = ["1-NN train (leave-one-out)", "1-NN train (held-out phrasings)", *(f"1-NN {s}" for s in plain),
+                 *(f"centroid {s}" for s in plain), "silhouette"]  # fmt: skip
+        counts = ", ".join(f"{s} {n}" for s, n in sizes.items())
+        lines += [f"## {env} ({counts}; chance {entry['chance']:.3f})", "",
+                  f"| method | dim | scaling | {' | '.join(names)} | demos parsed |",
+                  "|---" * (len(names) + 4) + "|"]  # fmt: skip
         for method, row in entry["methods"].items():
             parse = f"{row['parse_rate']:.2f}" if row.get("parse_rate") is not None else "-"
-            for scaling in ("raw", "standardised", "components"):
+            for scaling in _SCALINGS:
                 if scaling in row:
-                    scores = " | ".join(f"{row[scaling][key]:.2f}" for key in _COLUMNS)
-                    label = f"{k} principal components" if scaling == "components" else scaling
-                    lines.append(f"| {method} | {row['dim']} | {label} | {scores} | {parse} |")
+                    scores = " | ".join(f"{row[scaling][key]:.2f}" for key in columns)
+                    lines.append(f"| {method} | {row['dim']} | {_scaling_label(scaling, k)} | {scores} | {parse} |")
+        if hard:
+            lines += _hard_table(entry, hard, results.get("hard_part"), k)
         lines += ["", f"![PCA of the vectors](pca_{env}.png)", ""]
     return "\n".join(lines)
+
+
+def _hard_table(entry: dict[str, Any], hard: list[str], part: str | None, k: int | None) -> list[str]:
+    """The hard split's table: 1-NN per class, and over all classes with its 95% interval, then centroid."""
+    sizes = entry["sizes"]
+    total = sum(sizes[s] for s in hard)
+    classes = [s.removeprefix(HARD_PREFIX) for s in hard]
+    lines = ["", f"### The hard split, {part} part: 1-NN by class, all {total} with the 95% interval, centroid", "",
+             f"| method | scaling | {' | '.join(classes)} | all (1-NN) | all (centroid) |",
+             "|---" * (len(classes) + 4) + "|"]  # fmt: skip
+    for method, row in entry["methods"].items():
+        for scaling in _SCALINGS:
+            if scaling in row:
+                accuracy = row[scaling][f"1nn_{HARD_POOLED}"]
+                low, high = wilson_interval(round(accuracy * total), total)
+                cells = " | ".join(f"{row[scaling][f'1nn_{s}']:.2f}" for s in hard)
+                lines.append(f"| {method} | {_scaling_label(scaling, k)} | {cells} | {accuracy:.2f} "
+                             f"[{low:.2f}, {high:.2f}] | {row[scaling][f'centroid_{HARD_POOLED}']:.2f} |")  # fmt: skip
+    return lines
+
+
+def _scaling_label(scaling: str, k: int | None) -> str:
+    return f"{k} principal components" if scaling == "components" else scaling
 
 
 def plot_pca(
@@ -77,13 +107,14 @@ def plot_pca(
 
 def _pca_panel(ax: Any, env: str, vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> int:
     """Every set's vectors on their first two principal components; returns the number of tasks drawn."""
-    stacked = np.concatenate([vectors[s] for s in SETS])
+    plain = [s for s in SETS if s in vectors]  # the hard split is not drawn
+    stacked = np.concatenate([vectors[s] for s in plain])
     centred = stacked - stacked.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     points = centred @ vt[:2].T
     offset = 0
     used = set()
-    for split in SETS:
+    for split in plain:
         n = len(vectors[split])
         chunk, y = points[offset : offset + n], labels[split]
         offset += n

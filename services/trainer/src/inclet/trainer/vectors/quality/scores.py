@@ -1,10 +1,13 @@
 """Scores of task vectors by task: 1-NN (leave-one-out, held-out phrasings, against the train set), nearest centroid,
-silhouette."""
+silhouette; and which instruction of each set 1-NN places, for paired comparisons of two methods."""
 
 import numpy as np
 
 from inclet.client.standardization import Standardization
-from inclet.trainer.vectors.quality.sets import EVAL_SETS, SETS
+from inclet.envs.instructions import HARD_PREFIX
+from inclet.trainer.vectors.quality.sets import eval_sets
+
+HARD_POOLED = "hard"  # every class of the hard split together
 
 # CLEVR-Robot phrases each goal 9 ways: three folds hold out three templates each.
 SELECTION_FOLDS = 3
@@ -73,25 +76,54 @@ def silhouette(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(scores)) if scores else 0.0
 
 
-def scores(
-    vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray], components: int | None = None
-) -> dict[str, dict[str, float]]:
-    """Every score on raw and on train-standardised vectors (each set's vectors and task labels, by set name), and,
-    with `components` = k below the vectors' size, on their first k principal components (as a
-    `vector_components=k` policy reads them)."""
+def scaled(vectors: dict[str, np.ndarray], components: int | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Every set's vectors raw, standardised per dimension with the train set's statistics, and, with `components`
+    = k below the vectors' size, on the train vectors' first k principal components (as a `vector_components=k`
+    policy reads them), by scaling name."""
     scalings = {"raw": None, "standardised": Standardization.fit(vectors["train"])}
     if components is not None and components < vectors["train"].shape[1]:
         scalings["components"] = Standardization.fit(vectors["train"], components=components)
+    return {name: vectors if scale is None else {s: scale(x) for s, x in vectors.items()} for name, scale in
+            scalings.items()}  # fmt: skip
+
+
+def with_hard_pooled(sets: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The sets, and where there are hard classes (`hard-<class>`), all of them together as `hard`."""
+    hard = [x for name, x in sets.items() if name.startswith(HARD_PREFIX)]
+    return {**sets, HARD_POOLED: np.concatenate(hard)} if hard else sets
+
+
+def scores(
+    vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray], components: int | None = None
+) -> dict[str, dict[str, float]]:
+    """Every score of each scaling of `scaled` (each set's vectors and task labels, by set name; `train` first):
+    1-NN and nearest centroid of every other set against the train set, the hard classes also pooled."""
+    y = with_hard_pooled(labels)
     out: dict[str, dict[str, float]] = {}
-    for scaling, scale in scalings.items():
-        v = vectors if scale is None else {s: scale(x) for s, x in vectors.items()}
+    for scaling, v in scaled(vectors, components).items():
         row: dict[str, float] = {
             "1nn_train_loo": loo_accuracy(v["train"], labels["train"]),
             "1nn_train_held_out": held_out_phrasing_accuracy(v["train"], labels["train"]),
         }
-        for split in EVAL_SETS:
-            row[f"1nn_{split}"] = one_nn_accuracy(v["train"], labels["train"], v[split], labels[split])
-            row[f"centroid_{split}"] = centroid_accuracy(v["train"], labels["train"], v[split], labels[split])
-        row["silhouette"] = silhouette(np.concatenate([v[s] for s in SETS]), np.concatenate([labels[s] for s in SETS]))
+        v = with_hard_pooled(v)
+        for split in eval_sets(v):
+            row[f"1nn_{split}"] = one_nn_accuracy(v["train"], labels["train"], v[split], y[split])
+            row[f"centroid_{split}"] = centroid_accuracy(v["train"], labels["train"], v[split], y[split])
+        plain = [s for s in v if s != HARD_POOLED and not s.startswith(HARD_PREFIX)]  # as before the hard split
+        row["silhouette"] = silhouette(np.concatenate([v[s] for s in plain]), np.concatenate([y[s] for s in plain]))
         out[scaling] = row
     return out
+
+
+def one_nn_hits(
+    vectors: dict[str, np.ndarray], labels: dict[str, np.ndarray], components: int | None = None
+) -> dict[str, dict[str, list[int]]]:
+    """Per scaling and set scored against the train set: 1 where 1-NN places the instruction with its task, in
+    the set's order (the pairs a paired interval of two methods' difference needs)."""
+    return {
+        scaling: {
+            s: (one_nn_labels(v["train"], labels["train"], v[s]) == labels[s]).astype(int).tolist()
+            for s in eval_sets(v)
+        }  # fmt: skip
+        for scaling, v in scaled(vectors, components).items()
+    }

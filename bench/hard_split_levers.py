@@ -1,0 +1,141 @@
+"""Levers on the hard-phrasings split's selection part (issue 52): which reads of the LLM's imagined demos, by the
+sentence embedder, place phrasings whose words do not name the task?
+
+The demos are the chosen demos (`inclet-grounded-copy`'s, which `inclet-sentence` and the one-pass method share),
+fetched through a running encoder (`return_demos`; cached there once `evaluate-vectors` has encoded them). Every
+variant is then computed here from the same demos with the encoder's own sentence embedder (MiniLM), and scored by
+`evaluate-vectors`' scores, on the standardised vectors and on their first 16 principal components (as the policy
+reads them). Configurations are chosen on the train instructions' held-out phrasings and the selection part only;
+the evaluation part is never read here.
+
+    python bench/hard_split_levers.py --encoder-url http://127.0.0.1:8765 --seed 0
+    python bench/hard_split_levers.py --report      # the table of every row measured so far
+
+Rows go to `bench/results/hard_split/levers.jsonl` as they come; `levers.md` is the table.
+"""
+
+import argparse
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from inclet.client import MAX_BATCH, EncodeOptions, EncoderClient
+from inclet.encoder.backends.registry import load_sentence_embedder
+from inclet.encoder.core import prompts
+from inclet.envs.instructions import hard_classes
+from inclet.trainer.vectors.quality.scores import scores
+from inclet.trainer.vectors.quality.sets import instruction_sets
+
+OUT = Path(__file__).parent / "results" / "hard_split"
+ENVS = ("clevr_robot", "franka_kitchen", "babyai_gotolocal")
+DEMOS_OF = "inclet-grounded-copy"
+COMPONENTS = 16
+# Weight of the instruction's own embedding beside the demos' (both at unit length); inf: the instruction alone
+# (`sentence`), 0: the demos alone. `inclet-sentence` is w=1 on the terminal read.
+WEIGHTS = (0.0, 0.25, 0.5, 1.0, 2.0, float("inf"))
+READS = ("terminal", "both states")
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+
+
+def fetch_demos(client: EncoderClient, texts: list[str], seed: int) -> dict[str, list[prompts.DemoText]]:
+    """Each text's demos as the chosen method imagines them (the encoder's cache, or imagined now)."""
+    options = EncodeOptions(method=DEMOS_OF, seed=seed, return_demos=True)
+    out = {}
+    for start in range(0, len(texts), MAX_BATCH):
+        chunk = texts[start : start + MAX_BATCH]
+        for text, result in zip(chunk, client.encode_batch(chunk, options).results, strict=True):
+            out[text] = [prompts.DemoText(d.initial, d.terminal, d.parsed) for d in result.demos or []]
+    return out
+
+
+def variants(embed: Callable[[list[str]], np.ndarray], demos: dict[str, list[prompts.DemoText]]):
+    """{name: {text: vector}} of every read and weight."""
+    texts = list(demos)
+    own = dict(zip(texts, _unit(embed(texts)), strict=True))
+    lines = {
+        "terminal": {t: [d.terminal for d in prompts.counted_demos(ds)] for t, ds in demos.items()},
+        "both states": {t: [f"{d.initial} Then: {d.terminal}" for d in prompts.counted_demos(ds)] for t, ds in
+                        demos.items()},  # fmt: skip
+    }
+    out = {}
+    for read, per_text in lines.items():
+        flat = [s for t in texts for s in per_text[t]]
+        embedded = iter(embed(flat))
+        means = {t: _unit(np.mean([next(embedded) for _ in per_text[t]], axis=0)) for t in texts}
+        for w in WEIGHTS:
+            if w == float("inf"):
+                if read == READS[0]:
+                    out["the instruction alone (sentence)"] = own
+                continue
+            out[f"{read} read, w={w:g}"] = {t: means[t] + w * own[t] for t in texts}
+    return out
+
+
+def run(encoder_url: str, envs: list[str], seed: int) -> None:
+    minilm = load_sentence_embedder()
+    with EncoderClient(encoder_url) as client:
+        for env in envs:
+            sets = instruction_sets(env, "selection")
+            labels = {s: np.array([i.task_index for i in v]) for s, v in sets.items()}
+            demos = fetch_demos(client, list(dict.fromkeys(i.text for v in sets.values() for i in v)), seed)
+            for name, table in variants(lambda x: minilm.embed(x).astype(np.float64), demos).items():
+                vectors = {s: np.stack([table[i.text] for i in v]) for s, v in sets.items()}
+                row = {"env": env, "seed": seed, "lever": name, **scores(vectors, labels, COMPONENTS)}
+                OUT.mkdir(parents=True, exist_ok=True)
+                with (OUT / "levers.jsonl").open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                print(_line(row), flush=True)
+    report()
+
+
+def _line(row: dict) -> str:
+    c = row["components"]
+    return (f"{row['env']:<17} s{row['seed']} {row['lever']:<34} held-out {c['1nn_train_held_out']:.2f}  "
+            f"hard {c['1nn_hard']:.2f}  test {c.get('1nn_test', float('nan')):.2f}")  # fmt: skip
+
+
+def report() -> None:
+    rows = [json.loads(line) for line in (OUT / "levers.jsonl").read_text().splitlines()]
+    lines = ["# Levers on the hard split's selection part: the chosen demos read by the sentence embedder", "",
+             "1-NN against the train instructions on the first 16 principal components (as the policy reads them) "
+             "/ standardised. Chosen on held-out phrasings and the selection part; the evaluation part is not "
+             "read. `python bench/hard_split_levers.py --report`.", ""]  # fmt: skip
+    for env in dict.fromkeys(r["env"] for r in rows):
+        kinds = [k for k in hard_classes(env)]
+        lines += [f"## {env}", "", f"| lever | seed | held-out phrasings | test | {' | '.join(kinds)} | hard, all |",
+                  "|---" * (len(kinds) + 5) + "|"]  # fmt: skip
+        for r in (r for r in rows if r["env"] == env):
+            cells = [_pair(r, "1nn_train_held_out"), _pair(r, "1nn_test"),
+                     *(_pair(r, f"1nn_hard-{k}") for k in kinds), _pair(r, "1nn_hard")]  # fmt: skip
+            lines.append(f"| {r['lever']} | {r['seed']} | {' | '.join(cells)} |")
+        lines.append("")
+    (OUT / "levers.md").write_text("\n".join(lines))
+    print(f"wrote {OUT / 'levers.md'}")
+
+
+def _pair(row: dict, key: str) -> str:
+    if key not in row["components"]:
+        return "-"
+    return f"{row['components'][key]:.2f} / {row['standardised'][key]:.2f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--encoder-url", default="http://127.0.0.1:8765")
+    parser.add_argument("--envs", default=",".join(ENVS))
+    parser.add_argument("--seed", type=int, default=0, help="Generation seed of the demos.")
+    parser.add_argument("--report", action="store_true", help="Only write the table of the rows so far.")
+    args = parser.parse_args()
+    if args.report:
+        report()
+    else:
+        run(args.encoder_url, args.envs.split(","), args.seed)
+
+
+if __name__ == "__main__":
+    main()
