@@ -191,23 +191,25 @@ class Evaluator:
         env = self.config.env_name
         ids = {t.id for t in self.config.declaration.select_tasks(self.config.tasks)}
         out: dict[str, Any] = {"part": self.config.eval_hard_part, "classes": {}, "own": {}}
-        with self.provider.waiting_in("evaluations"), own_generators(EVAL_SEED_OFFSET + self.config.seed):
+        seed = EVAL_SEED_OFFSET + self.config.seed
+        with self.provider.waiting_in("evaluations"):
             for kind in hard_classes(env):
                 phrasings = [p for p in hard_phrasings(env, self.config.eval_hard_part, kind) if p.task_id in ids]
                 self.provider.prefetch([p.text for p in phrasings])
                 self.provider.prefetch(split_texts(self.config, "all"))
                 episodes = math.ceil(self.config.eval_episodes / len(phrasings)) * len(phrasings)
                 for key, told in (("classes", [p.text for p in phrasings]), ("own", [None] * len(phrasings))):
-                    result = evaluate_split(
-                        model,
-                        lambda s, n: make_vec_env(self.config, self.provider, s, n, autoreset=False),
-                        "all",  # a task held out of the train split (BabyAI's pairs) has test phrasings only
-                        [p.task_id for p in phrasings],
-                        episodes,
-                        seed=EVAL_SEED_OFFSET + self.config.seed,
-                        deterministic=self.config.eval_deterministic,
-                        told=told,
-                    )
+                    with own_generators(seed):  # the same action draws for both: a paired comparison
+                        result = evaluate_split(
+                            model,
+                            lambda s, n: make_vec_env(self.config, self.provider, s, n, autoreset=False),
+                            "all",  # a task held out of the train split (BabyAI's pairs) has test phrasings only
+                            [p.task_id for p in phrasings],
+                            episodes,
+                            seed=seed,
+                            deterministic=self.config.eval_deterministic,
+                            told=told,
+                        )
                     out[key][kind] = {**result, "phrasings": told}
         for key, name in (("classes", "all"), ("own", "own_all")):
             successes = [s for r in out[key].values() for s in r["successes"]]
