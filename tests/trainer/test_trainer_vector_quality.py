@@ -12,6 +12,7 @@ import pytest
 
 from inclet.envs.instructions import hard_classes, hard_phrasings, novel_phrasings
 from inclet.trainer.outputs.intervals import paired_difference
+from inclet.trainer.vectors.quality.report import hard_table
 from inclet.trainer.vectors.quality.scores import (
     centroid_accuracy,
     held_out_phrasing_accuracy,
@@ -154,3 +155,26 @@ def test_a_paired_difference_and_its_interval() -> None:
     assert paired_difference(worse, worse) == (0.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="equal, non-empty"):
         paired_difference(better, worse[:5])
+
+
+def test_the_hard_table_sets_each_method_against_sentence_on_the_same_phrasings() -> None:
+    hard = ["hard-inverse", "hard-terse"]
+    hits = {"sentence": {"hard-inverse": [1, 0, 0, 0], "hard-terse": [1, 1, 0, 0]},
+            "llm": {"hard-inverse": [1, 1, 1, 1], "hard-terse": [1, 1, 1, 0]}}  # fmt: skip
+
+    def row(method: str) -> dict:
+        h = hits[method]
+        scored = {f"1nn_{s}": float(np.mean(h[s])) for s in hard}
+        pooled = float(np.mean([x for s in hard for x in h[s]]))
+        return {"dim": 4, "standardised": {**scored, "1nn_hard": pooled, "centroid_hard": pooled},
+                "hits": {"standardised": h}}  # fmt: skip
+
+    entry = {"sizes": {"train": 8, **dict.fromkeys(hard, 4)}, "methods": {m: row(m) for m in hits}}
+    lines = hard_table(entry, hard, "selection", None)
+    assert lines[3].endswith("| all (1-NN) | all (centroid) | minus `sentence` |")
+    difference, low, high = paired_difference([1, 1, 1, 1, 1, 1, 1, 0], [1, 0, 0, 0, 1, 1, 0, 0])
+    assert difference == 0.5
+    assert "| llm | standardised | 1.00 | 0.75 | 0.88 [" in lines[6] and lines[6].endswith(
+        f"| {difference:+.2f} [{low:+.2f}, {high:+.2f}] |"
+    )
+    assert lines[5].endswith("| - |")  # sentence against itself: no difference

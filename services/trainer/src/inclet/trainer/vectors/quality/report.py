@@ -6,12 +6,13 @@ from typing import Any
 import numpy as np
 
 from inclet.envs.instructions import HARD_PREFIX, Instruction, tasks
-from inclet.trainer.outputs.intervals import wilson_interval
+from inclet.trainer.outputs.intervals import paired_difference, wilson_interval
 from inclet.trainer.vectors.quality.scores import HARD_POOLED
 from inclet.trainer.vectors.quality.sets import SETS
 
 _MARKERS = {"train": "o", "test": "^", "novel": "s"}
 _SCALINGS = ("raw", "standardised", "components")
+BASELINE = "sentence"  # the method the hard table compares each one with
 
 
 def demo_sample(env: str, method: str, sets: dict[str, list[Instruction]], demos: dict[str, Any]) -> list[str]:
@@ -53,27 +54,34 @@ def results_markdown(results: dict[str, Any]) -> str:
                     scores = " | ".join(f"{row[scaling][key]:.2f}" for key in columns)
                     lines.append(f"| {method} | {row['dim']} | {_scaling_label(scaling, k)} | {scores} | {parse} |")
         if hard:
-            lines += _hard_table(entry, hard, results.get("hard_part"), k)
+            lines += hard_table(entry, hard, results.get("hard_part"), k)
         lines += ["", f"![PCA of the vectors](pca_{env}.png)", ""]
     return "\n".join(lines)
 
 
-def _hard_table(entry: dict[str, Any], hard: list[str], part: str | None, k: int | None) -> list[str]:
-    """The hard split's table: 1-NN per class, and over all classes with its 95% interval, then centroid."""
+def hard_table(entry: dict[str, Any], hard: list[str], part: str | None, k: int | None) -> list[str]:
+    """The hard split's table: 1-NN per class, and over all classes with its 95% interval, then centroid, and
+    where `sentence` was measured, each method's 1-NN minus its on the same phrasings (paired, 95% interval)."""
     sizes = entry["sizes"]
     total = sum(sizes[s] for s in hard)
     classes = [s.removeprefix(HARD_PREFIX) for s in hard]
+    baseline = entry["methods"].get(BASELINE, {}).get("hits")
     lines = ["", f"### The hard split, {part} part: 1-NN by class, all {total} with the 95% interval, centroid", "",
-             f"| method | scaling | {' | '.join(classes)} | all (1-NN) | all (centroid) |",
-             "|---" * (len(classes) + 4) + "|"]  # fmt: skip
+             f"| method | scaling | {' | '.join(classes)} | all (1-NN) | all (centroid) | minus `{BASELINE}` |",
+             "|---" * (len(classes) + 5) + "|"]  # fmt: skip
     for method, row in entry["methods"].items():
         for scaling in _SCALINGS:
             if scaling in row:
                 accuracy = row[scaling][f"1nn_{HARD_POOLED}"]
                 low, high = wilson_interval(round(accuracy * total), total)
                 cells = " | ".join(f"{row[scaling][f'1nn_{s}']:.2f}" for s in hard)
+                versus = "-"
+                if baseline and method != BASELINE and "hits" in row:
+                    pooled = [[h for s in hard for h in hits[scaling][s]] for hits in (row["hits"], baseline)]
+                    versus = "{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_difference(*pooled))
                 lines.append(f"| {method} | {_scaling_label(scaling, k)} | {cells} | {accuracy:.2f} "
-                             f"[{low:.2f}, {high:.2f}] | {row[scaling][f'centroid_{HARD_POOLED}']:.2f} |")  # fmt: skip
+                             f"[{low:.2f}, {high:.2f}] | {row[scaling][f'centroid_{HARD_POOLED}']:.2f} | "
+                             f"{versus} |")  # fmt: skip
     return lines
 
 
