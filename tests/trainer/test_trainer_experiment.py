@@ -215,6 +215,9 @@ def test_an_experiment_evaluates_its_policies_on_the_hard_phrasings_class_by_cla
     markdown = (out / "results.md").read_text()
     assert "## Hard phrasings (selection part)" in markdown
     assert "| inclet | hard phrasings |" in markdown and "| inclet | own phrasings |" in markdown
+    # Paired, episode by episode: the oracle loses nothing to the hard phrasings; no sentence run to compare with.
+    oracle_row = next(line for line in markdown.splitlines() if line.startswith("| oracle | hard phrasings |"))
+    assert oracle_row.endswith("| +0.00 [+0.00, +0.00] | - |")
 
 
 def test_a_one_hot_run_refuses_the_hard_phrasings(tmp_path: Path) -> None:

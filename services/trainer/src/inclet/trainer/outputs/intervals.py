@@ -7,6 +7,8 @@ from collections.abc import Sequence
 import numpy as np
 
 BOOTSTRAP_DRAWS = 10_000
+# The method the result tables set every other one against: the cheap baseline InCLET has to beat.
+BASELINE = "sentence"
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

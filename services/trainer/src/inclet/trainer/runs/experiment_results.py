@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from inclet.trainer.outputs.intervals import wilson_interval
+from inclet.trainer.outputs.intervals import BASELINE, paired_difference, wilson_interval
 from inclet.trainer.run.config import (
     env_label,
 )
@@ -59,8 +59,9 @@ def hard_final(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {"part": done[0]["part"]}
     for key in ("classes", "own"):
         out[key] = {kind: _pooled([h[key][kind] for h in done]) for kind in done[0][key]}
-        out[key]["all"] = _pooled([{"success_rate": float(np.mean(s)), "successes": s} for s in
-                                   ([x for r in h[key].values() for x in r["successes"]] for h in done)])  # fmt: skip
+        per_run = [[x for r in h[key].values() for x in r["successes"]] for h in done]
+        out[key]["all"] = _pooled([{"success_rate": float(np.mean(s)), "successes": s} for s in per_run])
+        out[key]["all"]["successes"] = [x for s in per_run for x in s]  # run by run: the pairs of a difference
     return {"hard_phrasings": out}
 
 
@@ -121,14 +122,29 @@ def _hard_lines(methods: dict[str, Any]) -> list[str]:
              "task", "", "Per class: success mean +- std over seeds, 95% CI of the mean; `all`: every class, and "
              "its episodes pooled with the 95% Wilson interval. `own phrasings`: the same episodes (tasks, seeds) "
              "told a phrasing of the env's own catalogue.", "",
-             f"| method | told | {' | '.join(kinds)} | all, pooled |", "|---" * (len(kinds) + 3) + "|"]  # fmt: skip
+             f"The differences are paired, episode by episode (95% bootstrap interval): `minus own`, the hard "
+             f"phrasings' success minus the same episodes' told the env's own; `minus {BASELINE}`, a method's minus "
+             f"`{BASELINE}`'s on the same episodes.", "",
+             f"| method | told | {' | '.join(kinds)} | all, pooled | minus own | minus `{BASELINE}` |",
+             "|---" * (len(kinds) + 5) + "|"]  # fmt: skip
     for method, entry in hard.items():
         for key, told in (("classes", "hard phrasings"), ("own", "own phrasings")):
             cells = " | ".join(_cell(entry[key][k]) for k in kinds)
             pooled = entry[key]["all"]
             low, high = pooled["pooled_ci"]
-            lines.append(f"| {method} | {told} | {cells} | {pooled['pooled']:.2f} [{low:.2f}, {high:.2f}] |")
+            own = _difference(pooled, entry["own"]["all"]) if key == "classes" else "-"
+            versus = _difference(pooled, hard[BASELINE][key]["all"]) if BASELINE in hard and method != BASELINE else "-"
+            lines.append(f"| {method} | {told} | {cells} | {pooled['pooled']:.2f} [{low:.2f}, {high:.2f}] | {own} | "
+                         f"{versus} |")  # fmt: skip
     return lines
+
+
+def _difference(a: dict[str, Any], b: dict[str, Any]) -> str:
+    """`a`'s pooled success minus `b`'s over the same episodes, with its paired 95% interval; '-' where the
+    episodes differ (other seeds)."""
+    if len(a.get("successes", [])) != len(b.get("successes", [])) or not a.get("successes"):
+        return "-"
+    return "{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_difference(a["successes"], b["successes"]))
 
 
 def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:

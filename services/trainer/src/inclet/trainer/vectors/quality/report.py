@@ -6,13 +6,12 @@ from typing import Any
 import numpy as np
 
 from inclet.envs.instructions import HARD_PREFIX, Instruction, tasks
-from inclet.trainer.outputs.intervals import paired_difference, wilson_interval
+from inclet.trainer.outputs.intervals import BASELINE, paired_difference, wilson_interval
 from inclet.trainer.vectors.quality.scores import HARD_POOLED
 from inclet.trainer.vectors.quality.sets import SETS
 
 _MARKERS = {"train": "o", "test": "^", "novel": "s"}
 _SCALINGS = ("raw", "standardised", "components")
-BASELINE = "sentence"  # the method the hard table compares each one with
 
 
 def demo_sample(env: str, method: str, sets: dict[str, list[Instruction]], demos: dict[str, Any]) -> list[str]:
