@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inclet.envs.instructions import hard_classes, hard_phrasings, novel_phrasings
+from inclet.envs.instructions import hard_classes, hard_phrasings, novel_phrasings, tasks
 from inclet.trainer.outputs.intervals import paired_difference
-from inclet.trainer.vectors.quality.report import hard_table
+from inclet.trainer.vectors.quality.report import demo_sample, hard_table
 from inclet.trainer.vectors.quality.scores import (
     centroid_accuracy,
     held_out_phrasing_accuracy,
@@ -178,3 +178,13 @@ def test_the_hard_table_sets_each_method_against_sentence_on_the_same_phrasings(
         f"| {difference:+.2f} [{low:+.2f}, {high:+.2f}] |"
     )
     assert lines[5].endswith("| - |")  # sentence against itself: no difference
+
+
+def test_the_demo_sample_names_a_test_instruction_for_a_task_held_out_of_training() -> None:
+    sets = instruction_sets("babyai_gotolocal", "none")
+    held_out = {i.task_id for i in sets["test"]} - {i.task_id for i in sets["train"]}
+    assert held_out  # BabyAI holds colour-object pairs out of training
+    lines = demo_sample("babyai_gotolocal", "inclet", sets, {})
+    named = [line for line in lines if line.startswith("- **")]
+    assert len(named) == len(tasks("babyai_gotolocal"))
+    assert all(any(f"**{t}**" in line for line in named) for t in held_out)

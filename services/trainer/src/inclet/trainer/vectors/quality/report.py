@@ -15,10 +15,11 @@ _SCALINGS = ("raw", "standardised", "components")
 
 
 def demo_sample(env: str, method: str, sets: dict[str, list[Instruction]], demos: dict[str, Any]) -> list[str]:
-    """Markdown lines: three demos imagined for one train instruction of each task."""
+    """Markdown lines: three demos imagined for one instruction of each task, a train one where the task has one
+    (BabyAI holds some tasks out of training: a test one)."""
     lines = [f"## {env}, {method}", ""]
     for task in tasks(env):
-        text = next(s.text for s in sets["train"] if s.task_id == task.id)
+        text = next(s.text for name in ("train", "test") for s in sets.get(name, []) if s.task_id == task.id)
         lines.append(f"- **{task.id}** ({text!r}):")
         lines += [f"  - {d['initial']!r} -> {d['terminal']!r}" + ("" if d["parsed"] else " (raw)") for d in
                   demos.get(text, [])[:3]]  # fmt: skip
