@@ -1,5 +1,6 @@
 """Levers on the hard-phrasings split's selection part (issue 52): which reads of the LLM's imagined demos, by the
-sentence embedder, place phrasings whose words do not name the task?
+sentence embedder, place phrasings whose words do not name the task? And beside them, the LLM's own state at the
+instruction's last token (`llm`) with and without the trailing punctuation the hard phrasings have.
 
 The demos are the chosen demos (`inclet-grounded-copy`'s, which `inclet-sentence` and the one-pass method share),
 fetched through a running encoder (`return_demos`; cached there once `evaluate-vectors` has encoded them). Every
@@ -9,6 +10,7 @@ reads them). Configurations are chosen on the train instructions' held-out phras
 the evaluation part is never read here.
 
     python bench/hard_split_levers.py --encoder-url http://127.0.0.1:8765 --seed 0
+    python bench/hard_split_levers.py --only-punctuation   # only `llm` as written and without its final stop
     python bench/hard_split_levers.py --report      # the table of every row measured so far
 
 Rows go to `bench/results/hard_split/levers.jsonl` as they come; `levers.md` is the table.
@@ -59,8 +61,9 @@ def variants(embed: Callable[[list[str]], np.ndarray], demos: dict[str, list[pro
     own = dict(zip(texts, _unit(embed(texts)), strict=True))
     lines = {
         "terminal": {t: [d.terminal for d in prompts.counted_demos(ds)] for t, ds in demos.items()},
-        "both states": {t: [f"{d.initial} Then: {d.terminal}" for d in prompts.counted_demos(ds)] for t, ds in
-                        demos.items()},  # fmt: skip
+        "both states": {
+            t: [f"{d.initial} Then: {d.terminal}" for d in prompts.counted_demos(ds)] for t, ds in demos.items()
+        },  # fmt: skip
     }
     out = {}
     for read, per_text in lines.items():
@@ -76,14 +79,33 @@ def variants(embed: Callable[[list[str]], np.ndarray], demos: dict[str, list[pro
     return out
 
 
-def run(encoder_url: str, envs: list[str], seed: int) -> None:
+def unpunctuated(client: EncoderClient, texts: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """`llm` (the LLM's state at the instruction's last token) on each text as written and with its trailing
+    punctuation stripped: the hard phrasings end with a stop or a question mark, the catalogue's never do."""
+    out = {}
+    for name, form in (("llm, as written", str), ("llm, trailing punctuation stripped", _stripped)):
+        asked = [form(t) for t in texts]
+        chunks = (asked[start : start + MAX_BATCH] for start in range(0, len(asked), MAX_BATCH))
+        options = EncodeOptions(method="llm")
+        vectors = [r.vector for chunk in chunks for r in client.encode_batch(chunk, options).results]
+        out[name] = {t: np.asarray(v, dtype=np.float64) for t, v in zip(texts, vectors, strict=True)}
+    return out
+
+
+def _stripped(text: str) -> str:
+    return text.rstrip(" .?!")
+
+
+def run(encoder_url: str, envs: list[str], seed: int, only_punctuation: bool = False) -> None:
     minilm = load_sentence_embedder()
     with EncoderClient(encoder_url) as client:
         for env in envs:
             sets = instruction_sets(env, "selection")
             labels = {s: np.array([i.task_index for i in v]) for s, v in sets.items()}
-            demos = fetch_demos(client, list(dict.fromkeys(i.text for v in sets.values() for i in v)), seed)
-            for name, table in variants(lambda x: minilm.embed(x).astype(np.float64), demos).items():
+            texts = list(dict.fromkeys(i.text for v in sets.values() for i in v))
+            tables = {} if only_punctuation else variants(lambda x: minilm.embed(x).astype(np.float64),
+                                                          fetch_demos(client, texts, seed))  # fmt: skip
+            for name, table in {**tables, **unpunctuated(client, texts)}.items():
                 vectors = {s: np.stack([table[i.text] for i in v]) for s, v in sets.items()}
                 row = {"env": env, "seed": seed, "lever": name, **scores(vectors, labels, COMPONENTS)}
                 OUT.mkdir(parents=True, exist_ok=True)
@@ -130,11 +152,13 @@ def main() -> None:
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--seed", type=int, default=0, help="Generation seed of the demos.")
     parser.add_argument("--report", action="store_true", help="Only write the table of the rows so far.")
+    parser.add_argument("--only-punctuation", action="store_true", help="Only the `llm` rows, as written and "
+                        "with the trailing punctuation stripped.")  # fmt: skip
     args = parser.parse_args()
     if args.report:
         report()
     else:
-        run(args.encoder_url, args.envs.split(","), args.seed)
+        run(args.encoder_url, args.envs.split(","), args.seed, args.only_punctuation)
 
 
 if __name__ == "__main__":
