@@ -31,3 +31,8 @@ def paired_difference(a: Sequence[int], b: Sequence[int], seed: int = 0) -> tupl
     differences = (x[draws] - y[draws]).mean(axis=1)
     low, high = np.percentile(differences, [2.5, 97.5])
     return float(x.mean() - y.mean()), float(low), float(high)
+
+
+def difference_text(a: Sequence[int], b: Sequence[int]) -> str:
+    """`paired_difference(a, b)` as a table cell: `+0.12 [+0.03, +0.21]`."""
+    return "{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_difference(a, b))

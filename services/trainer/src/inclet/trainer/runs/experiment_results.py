@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from inclet.trainer.outputs.intervals import BASELINE, paired_difference, wilson_interval
+from inclet.trainer.outputs.intervals import BASELINE, difference_text, wilson_interval
 from inclet.trainer.run.config import (
     env_label,
 )
@@ -144,7 +144,7 @@ def _difference(a: dict[str, Any], b: dict[str, Any]) -> str:
     episodes differ (other seeds)."""
     if len(a.get("successes", [])) != len(b.get("successes", [])) or not a.get("successes"):
         return "-"
-    return "{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_difference(a["successes"], b["successes"]))
+    return difference_text(a["successes"], b["successes"])
 
 
 def wall_time_lines(runs: list[dict[str, Any]]) -> list[str]:

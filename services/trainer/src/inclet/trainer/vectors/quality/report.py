@@ -6,7 +6,7 @@ from typing import Any
 import numpy as np
 
 from inclet.envs.instructions import HARD_PREFIX, Instruction, tasks
-from inclet.trainer.outputs.intervals import BASELINE, paired_difference, wilson_interval
+from inclet.trainer.outputs.intervals import BASELINE, difference_text, wilson_interval
 from inclet.trainer.vectors.quality.scores import HARD_POOLED
 from inclet.trainer.vectors.quality.sets import SETS
 
@@ -78,7 +78,7 @@ def hard_table(entry: dict[str, Any], hard: list[str], part: str | None, k: int 
                 versus = "-"
                 if baseline and method != BASELINE and "hits" in row:
                     pooled = [[h for s in hard for h in hits[scaling][s]] for hits in (row["hits"], baseline)]
-                    versus = "{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_difference(*pooled))
+                    versus = difference_text(*pooled)
                 lines.append(f"| {method} | {_scaling_label(scaling, k)} | {cells} | {accuracy:.2f} "
                              f"[{low:.2f}, {high:.2f}] | {row[scaling][f'centroid_{HARD_POOLED}']:.2f} | "
                              f"{versus} |")  # fmt: skip
