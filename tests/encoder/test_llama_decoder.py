@@ -2,6 +2,7 @@
 row selection and the shared-prefix copy; it is chosen for Llamas only."""
 
 import copy
+import re
 import zlib
 
 import pytest
@@ -190,9 +191,13 @@ def test_states_kept_while_sampling_are_the_models_own_at_those_tokens(smollm2_l
         assert len(g.tokens) == len(g.token_ends) == len(g.states)
         assert smollm2_lm.tokenizer.decode(list(g.tokens)) == g.text.removeprefix(prompts.response_prefix(text))
         fed = ~np.isnan(g.states[:, 0])
-        # every sampled token but the last (written text goes in at once, its last token's state kept)
-        span = prompts.terminal_span(g.text)
-        assert span is not None
+        # every sampled token but the last (written text goes in at once, its last token's state kept); the span
+        # after the terminal label whether or not the sample parses, which depends on the host's kernels
+        labels = list(re.finditer(r"terminal\s+state[*_\s]*:", g.text, re.IGNORECASE))
+        assert labels, g.text  # the guide writes it where the model does not
+        start = labels[-1].end()
+        line_end = g.text.find("\n", start)
+        span = prompts.terminal_span(g.text) or (start, len(g.text) if line_end < 0 else line_end)
         assert all(fed[k] for k, end in enumerate(g.token_ends[:-1]) if span[0] < end <= span[1])
         with torch.inference_mode():
             ids = torch.tensor([prompt_ids + list(g.tokens)])
