@@ -11,7 +11,12 @@ the evaluation part is never read here.
 
     python bench/hard_split_levers.py --encoder-url http://127.0.0.1:8765 --seed 0
     python bench/hard_split_levers.py --only-punctuation   # only `llm` as written and without its final stop
+    python bench/hard_split_levers.py --methods inclet-restate-sentence   # registry methods, as the encoder reads
     python bench/hard_split_levers.py --report      # the table of every row measured so far
+
+`--methods` scores registry methods as the encoder computes them, each row named with the encoder's generator:
+against an encoder started with another model (`INCLET_ENCODER_MODEL=gemma3-270m`), the pairings of generator and
+reader (`inclet-sentence`: MiniLM reads; `inclet-grounded-copy`: the LLM's own states).
 
 Rows go to `bench/results/hard_split/levers.jsonl` as they come; `levers.md` is the table.
 """
@@ -84,28 +89,46 @@ def unpunctuated(client: EncoderClient, texts: list[str]) -> dict[str, dict[str,
     punctuation stripped: the hard phrasings end with a stop or a question mark, the catalogue's never do."""
     out = {}
     for name, form in (("llm, as written", str), ("llm, trailing punctuation stripped", _stripped)):
-        asked = [form(t) for t in texts]
-        chunks = (asked[start : start + MAX_BATCH] for start in range(0, len(asked), MAX_BATCH))
-        options = EncodeOptions(method="llm")
-        vectors = [r.vector for chunk in chunks for r in client.encode_batch(chunk, options).results]
-        out[name] = {t: np.asarray(v, dtype=np.float64) for t, v in zip(texts, vectors, strict=True)}
+        vectors = _encoded(client, [form(t) for t in texts], EncodeOptions(method="llm"))
+        out[name] = dict(zip(texts, vectors, strict=True))
     return out
+
+
+def _encoded(client: EncoderClient, texts: list[str], options: EncodeOptions) -> list[np.ndarray]:
+    chunks = (texts[start : start + MAX_BATCH] for start in range(0, len(texts), MAX_BATCH))
+    results = (r for chunk in chunks for r in client.encode_batch(chunk, options).results)
+    return [np.asarray(r.vector, dtype=np.float64) for r in results]
 
 
 def _stripped(text: str) -> str:
     return text.rstrip(" .?!")
 
 
-def run(encoder_url: str, envs: list[str], seed: int, only_punctuation: bool = False) -> None:
+def registry_methods(client: EncoderClient, texts: list[str], methods: list[str], seed: int):
+    """{"method (generator)": {text: vector}}: each method's vectors as the encoder computes them."""
+    generator = client.info().generator.split("/")[-1]
+    out = {}
+    for method in methods:
+        vectors = _encoded(client, texts, EncodeOptions(method=method, seed=seed))
+        out[f"{method} ({generator})"] = dict(zip(texts, vectors, strict=True))
+    return out
+
+
+def run(encoder_url: str, envs: list[str], seed: int, only_punctuation: bool = False, methods: list[str] = ()) -> None:
     minilm = load_sentence_embedder()
     with EncoderClient(encoder_url) as client:
         for env in envs:
             sets = instruction_sets(env, "selection")
             labels = {s: np.array([i.task_index for i in v]) for s, v in sets.items()}
             texts = list(dict.fromkeys(i.text for v in sets.values() for i in v))
-            tables = {} if only_punctuation else variants(lambda x: minilm.embed(x).astype(np.float64),
-                                                          fetch_demos(client, texts, seed))  # fmt: skip
-            for name, table in {**tables, **unpunctuated(client, texts)}.items():
+            if methods:
+                tables = registry_methods(client, texts, methods, seed)
+            elif only_punctuation:
+                tables = unpunctuated(client, texts)
+            else:
+                embed = lambda x: minilm.embed(x).astype(np.float64)  # noqa: E731
+                tables = {**variants(embed, fetch_demos(client, texts, seed)), **unpunctuated(client, texts)}
+            for name, table in tables.items():
                 vectors = {s: np.stack([table[i.text] for i in v]) for s, v in sets.items()}
                 row = {"env": env, "seed": seed, "lever": name, **scores(vectors, labels, COMPONENTS)}
                 OUT.mkdir(parents=True, exist_ok=True)
@@ -154,11 +177,14 @@ def main() -> None:
     parser.add_argument("--report", action="store_true", help="Only write the table of the rows so far.")
     parser.add_argument("--only-punctuation", action="store_true", help="Only the `llm` rows, as written and "
                         "with the trailing punctuation stripped.")  # fmt: skip
+    parser.add_argument("--methods", default="", help="Only these registry methods, comma-separated, as the "
+                        "encoder computes them.")  # fmt: skip
     args = parser.parse_args()
     if args.report:
         report()
     else:
-        run(args.encoder_url, args.envs.split(","), args.seed, args.only_punctuation)
+        methods = [m for m in args.methods.split(",") if m]
+        run(args.encoder_url, args.envs.split(","), args.seed, args.only_punctuation, methods)
 
 
 if __name__ == "__main__":

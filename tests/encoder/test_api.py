@@ -32,6 +32,7 @@ def test_health_ready_info(tiny_encoder_url):
         "inclet-grounded-copy": 10,
         "inclet-grounded-onepass": 10,
         "inclet-sentence": 10,
+        "inclet-restate-sentence": 10,
     }
 
 

@@ -469,6 +469,47 @@ def test_the_sentence_read_embeds_the_demos_terminal_states_and_the_instruction(
     )
 
 
+def _door_restated(text: str, sampled: int) -> bool | str:
+    """`_door_demo`, and for a restatement one line naming the door, after the model's first token."""
+    if text.startswith(prompts.RESTATEMENT_PREFIX):
+        return text.endswith("\n") or " open the sliding door all the way\n"
+    return _door_demo(text, sampled)
+
+
+def test_the_restated_read_averages_the_instruction_and_its_restatements(tiny_lm):
+    """`inclet-restate-sentence`: the LLM restates the instruction twice; each distinct restatement is imagined and
+    read as `inclet-sentence` reads the instruction, and the vector is the mean of the instruction's and theirs."""
+    from inclet.encoder.backends.registry import load_sentence_embedder
+
+    minilm = load_sentence_embedder()
+
+    def encoder() -> InstructionEncoder:
+        pipeline = EncodingPipeline(CountingLM(tiny_lm, guide=_door_restated), embedder_factory=lambda: minilm,
+                                    generation=GenerationConfig(max_new_tokens=120))  # fmt: skip
+        return InstructionEncoder(pipeline, TieredCache(MemoryCache()))
+
+    text = "Can you open the sliding door?"
+    restating = encoder()
+    ((restated, _),) = encode(restating, [text], EncodeOptions("inclet-restate-sentence", 3, 16, 0, 0))[0]
+    restatements = restating.pipeline.restate([text], 2, 0)[0]
+    assert restatements and all(r.endswith("open the sliding door all the way") for r in restatements)
+    # the same vectors through `inclet-sentence`, in one batch as the restated read imagines them
+    plain = [e for e, _ in encode(encoder(), [text, *restatements], EncodeOptions("inclet-sentence", 3, 16, 0, 0))[0]]
+    np.testing.assert_allclose(restated.vector, np.mean([e.vector for e in plain], axis=0), atol=1e-5)
+    assert restated.demos == plain[0].demos and not np.allclose(restated.vector, plain[0].vector, atol=1e-3)
+    # another seed restates anew
+    assert restating.pipeline.restate([text], 2, 1)[0] != restatements or len(restatements) == 1
+
+
+def test_restatements_that_say_nothing_or_echo_the_instruction_are_left_out(tiny_lm):
+    written = ["Plainly: Open the door.\nmore", "Plainly: \n", "Plainly: the instruction is to open it",
+               "Plainly: Open the door.", "Plainly: Shut the door"]  # fmt: skip
+    lm = CountingLM(tiny_lm, scripted=[(w, 4) for w in written])  # each text's 5 rows get these 5 completions
+    pipeline = EncodingPipeline(lm, embedder_factory=lambda: None)
+    restated = pipeline.restate(["Open the door.", "Shut it"], 5, 0)
+    assert restated == [["Shut the door"], ["Open the door.", "Shut the door"]]
+
+
 def test_the_onepass_read_needs_the_generator_to_be_the_extractor(tiny_lm, other_tiny_dir):
     from inclet.encoder.backends.base import SamplingUnsupported
 

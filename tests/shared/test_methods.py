@@ -45,6 +45,7 @@ def test_default_n_is_the_papers_five_and_ten_for_the_grounded_methods():
         "inclet-grounded-copy": 10,
         "inclet-grounded-onepass": 10,
         "inclet-sentence": 10,
+        "inclet-restate-sentence": 10,
     }
     assert default_n("llm") == DEFAULT_N == 5
 

@@ -164,6 +164,7 @@ def test_every_encoder_method_plus_onehot_and_oracle() -> None:
         "inclet-grounded-copy",
         "inclet-grounded-onepass",
         "inclet-sentence",
+        "inclet-restate-sentence",
         "sentence-rp",
     }
     assert set(METHODS) == paper | ours

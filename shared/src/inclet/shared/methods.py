@@ -50,6 +50,8 @@ TRAITS: dict[str, MethodTraits] = {
     "inclet-grounded-onepass": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # Not the paper's: the copy demos imagined by the LLM, their terminal states read by the sentence embedder.
     "inclet-sentence": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
+    # Not the paper's: that, averaged over the instruction and the LLM's plain restatements of it.
+    "inclet-restate-sentence": MethodTraits("llm", demos=True, embedding=True, default_n=GROUNDED_N),
     # The paper's baselines: the instruction alone, read by the LLM or a sentence encoder.
     "llm": MethodTraits("llm", embedding=True),
     "llm-rp": MethodTraits("llm", projected=True),

@@ -45,7 +45,8 @@ class EncodeOptions(BaseModel):
             "`inclet-grounded-onepass` (not the paper's: that read from the states of the forwards that sampled "
             "the demos, without a second pass; in-process llama decoder only; the recommended one), `inclet-sentence` "
             "(not the paper's: the copy demos' terminal states read by the sentence embedder, with the "
-            "instruction's own sentence embedding; 384 dims), `llm` "
+            "instruction's own sentence embedding; 384 dims), `inclet-restate-sentence` (not the paper's: that, "
+            "averaged over the instruction and two plain restatements of it by the LLM), `llm` "
             "(final-layer state of the instruction alone), `llm-rp` (`llm` projected), `sentence` (MiniLM sentence "
             "embedding), `sentence-rp` (not the paper's: `sentence` projected)."
         ),

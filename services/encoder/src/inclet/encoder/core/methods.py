@@ -57,6 +57,10 @@ class MethodSpec:
     # n are its samples that did not (off topic, unparsable). False: only the demos that counted are read (in the
     # extraction prompt and the fusion), the fallbacks only when none counted.
     read_fallbacks: bool = True
+    # Restatements r: the LLM first says the instruction again in plain words r times (sampled, one line each);
+    # each restatement that parses is imagined and read as the instruction is, and the vector is the mean over
+    # the instruction and its restatements. 0: none (the instruction alone is imagined).
+    restatements: int = 0
 
 
 PAPER = Imagination()
@@ -106,6 +110,17 @@ METHODS: dict[str, MethodSpec] = {
     # where the instruction's words do not name the end state, the demos' may (issue 52's hard split).
     "inclet-sentence": MethodSpec(
         GROUNDED_COPY, read="sentence", read_fallbacks=False, projection=None, task_weight=1.0, task_mix="unit"
+    ),
+    # Not the paper's: that, averaged over the instruction and two plain restatements of it by the LLM, each
+    # imagined and read alike (issue 52's restatement lever).
+    "inclet-restate-sentence": MethodSpec(
+        GROUNDED_COPY,
+        read="sentence",
+        read_fallbacks=False,
+        projection=None,
+        task_weight=1.0,
+        task_mix="unit",
+        restatements=2,
     ),
     "llm": MethodSpec(None, projection=None),
     "llm-rp": MethodSpec(None),

@@ -223,6 +223,52 @@ class EncodingPipeline:
             return [Encoded(v) for v in vectors]
 
         spec = METHODS[options.method]
+        if spec.restatements:
+            return self._run_restated(texts, spec, options, timings, known)
+        return self._run_spec(texts, spec, options, timings, known)
+
+    def _run_restated(
+        self, texts: list[str], spec: MethodSpec, options: EncodeOptions, timings: Timings, known: dict[str, "Imagined"]
+    ) -> list[Encoded]:
+        """`restatements`: each text and its restatements through the spec without them, in one batch; a text's
+        vector is the mean of theirs, its demos its own."""
+        with _timed(timings, "generate_s"):
+            restated = self.restate(texts, spec.restatements, options.seed)
+        flat = [r for rs in restated for r in rs]
+        inner = dataclasses.replace(spec, restatements=0)
+        encoded = self._run_spec([*texts, *flat], inner, options, timings, known)
+        out, start = [], len(texts)
+        for i, rs in enumerate(restated):
+            vectors = [encoded[i].vector] + [e.vector for e in encoded[start : start + len(rs)]]
+            start += len(rs)
+            out.append(dataclasses.replace(encoded[i], vector=np.mean(vectors, axis=0).astype(np.float32)))
+        return out
+
+    def restate(self, texts: list[str], r: int, seed: int) -> list[list[str]]:
+        """Per text: its distinct plain restatements by the generator, of r sampled (the text itself and those that
+        do not parse left out). Sample j of a text is seeded from (seed, text, j) alone, apart from its demos'."""
+        generations = self.generator.generate(
+            GenerationRequest(
+                [prompts.restatement_prompt(t) for t in texts for _ in range(r)],
+                [_sample_seed(seed, f"restate:{t}", j) for t in texts for j in range(r)],
+                max_new_tokens=self.generation.max_state_tokens + 4,
+                sampling=self.sampling(Imagination(sampling="focused")),
+                guide=prompts.LineGuide(self.generation.max_state_tokens),
+                response_prefix=prompts.RESTATEMENT_PREFIX,
+                prompt_head=prompts.restatement_head(),
+            )
+        )
+        self.metrics.generated_tokens.inc(sum(g.n_tokens for g in generations))
+        out = []
+        for i, text in enumerate(texts):
+            parsed = (prompts.parse_restatement(g.text) for g in generations[i * r : (i + 1) * r])
+            out.append([p for p in dict.fromkeys(parsed) if p is not None and p != text])
+        return out
+
+    def _run_spec(
+        self, texts: list[str], spec: MethodSpec, options: EncodeOptions, timings: Timings, known: dict[str, "Imagined"]
+    ) -> list[Encoded]:
+        """`run` for an LLM method's spec (without restatements)."""
         layer = layer_index(spec, self.extractor.num_layers)
         imagined: list[Imagined] = [([], (0, 0, 0))] * len(texts)
         sampled_states: list[np.ndarray | None] = [None] * len(texts)

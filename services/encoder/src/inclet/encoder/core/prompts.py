@@ -247,6 +247,45 @@ def fallback_demo(completion: str) -> DemoText:
     return DemoText(initial, terminal, parsed=False)
 
 
+# Not the paper's: the restatement step (issue 52). Before imagining, the model says the instruction again in plain
+# words, so that a wish, a terse form or an unusual verb may come back in the words the demos and the reader know.
+RESTATEMENT_TEMPLATE = (
+    "Say the following instruction again in plain, simple words, as one short sentence that names the objects and "
+    "what should be true when it is done.\n"
+    "The instruction is: {instruction}"
+)
+RESTATEMENT_PREFIX = "Plainly:"
+
+
+def restatement_prompt(instruction: str) -> str:
+    return RESTATEMENT_TEMPLATE.format(instruction=instruction)
+
+
+def restatement_head() -> str:
+    return RESTATEMENT_TEMPLATE.split("{instruction}")[0]
+
+
+@dataclass(frozen=True)
+class LineGuide:
+    """Keeps a sample to one line (a backend's `Guide`): it stops once a non-empty line is complete, or
+    `max_line_tokens` long."""
+
+    max_line_tokens: int = MAX_STATE_TOKENS
+
+    def __call__(self, completion: str, sampled: int) -> bool:
+        line, newline, _ = completion.removeprefix(RESTATEMENT_PREFIX).lstrip().partition("\n")
+        return (bool(newline) and bool(line.strip())) or sampled >= self.max_line_tokens
+
+
+def parse_restatement(completion: str) -> str | None:
+    """The restated instruction from a completion (its first line after the label), None when there is none or it
+    echoes the template back."""
+    text = _clean(completion.removeprefix(RESTATEMENT_PREFIX).strip().split("\n", 1)[0])
+    if not text or "instruction" in text.lower() or not content_words(text):
+        return None
+    return text
+
+
 @dataclass(frozen=True)
 class ExtractionText:
     """The extraction prompt, the character offset just past each demo's arrow, each demo's terminal state as a
