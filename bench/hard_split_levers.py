@@ -114,11 +114,18 @@ def registry_methods(client: EncoderClient, texts: list[str], methods: list[str]
     return out
 
 
-def run(encoder_url: str, envs: list[str], seed: int, only_punctuation: bool = False, methods: list[str] = ()) -> None:
+def run(
+    encoder_url: str,
+    envs: list[str],
+    seed: int,
+    only_punctuation: bool = False,
+    methods: list[str] = (),
+    without: tuple[str, ...] = (),
+) -> None:
     minilm = load_sentence_embedder()
     with EncoderClient(encoder_url) as client:
         for env in envs:
-            sets = instruction_sets(env, "selection")
+            sets = {name: v for name, v in instruction_sets(env, "selection").items() if name not in without}
             labels = {s: np.array([i.task_index for i in v]) for s, v in sets.items()}
             texts = list(dict.fromkeys(i.text for v in sets.values() for i in v))
             if methods:
@@ -179,12 +186,15 @@ def main() -> None:
                         "with the trailing punctuation stripped.")  # fmt: skip
     parser.add_argument("--methods", default="", help="Only these registry methods, comma-separated, as the "
                         "encoder computes them.")  # fmt: skip
+    parser.add_argument("--without", default="", help="Sets not to score, comma-separated (`test,novel`: only what "
+                        "the choice reads, for a slow generator).")  # fmt: skip
     args = parser.parse_args()
     if args.report:
         report()
     else:
         methods = [m for m in args.methods.split(",") if m]
-        run(args.encoder_url, args.envs.split(","), args.seed, args.only_punctuation, methods)
+        without = tuple(s for s in args.without.split(",") if s)
+        run(args.encoder_url, args.envs.split(","), args.seed, args.only_punctuation, methods, without)
 
 
 if __name__ == "__main__":
