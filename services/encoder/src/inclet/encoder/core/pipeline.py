@@ -253,7 +253,7 @@ class EncodingPipeline:
                 [_sample_seed(seed, f"restate:{t}", j) for t in texts for j in range(r)],
                 max_new_tokens=self.generation.max_state_tokens + 4,
                 sampling=self.sampling(Imagination(sampling="focused")),
-                guide=prompts.LineGuide(self.generation.max_state_tokens),
+                guide=prompts.RestatementGuide(self.generation.max_state_tokens),
                 response_prefix=prompts.RESTATEMENT_PREFIX,
                 prompt_head=prompts.restatement_head(),
             )

@@ -265,22 +265,28 @@ def restatement_head() -> str:
     return RESTATEMENT_TEMPLATE.split("{instruction}")[0]
 
 
+def _restated_line(completion: str) -> tuple[str, bool]:
+    """A restatement's first line after its label, and whether that line is complete."""
+    line, newline, _ = completion.removeprefix(RESTATEMENT_PREFIX).lstrip().partition("\n")
+    return line, bool(newline)
+
+
 @dataclass(frozen=True)
-class LineGuide:
-    """Keeps a sample to one line (a backend's `Guide`): it stops once a non-empty line is complete, or
-    `max_line_tokens` long."""
+class RestatementGuide:
+    """Keeps a restatement to one line (a backend's `Guide`): it stops once a non-empty line after the label is
+    complete, or `max_line_tokens` long."""
 
     max_line_tokens: int = MAX_STATE_TOKENS
 
     def __call__(self, completion: str, sampled: int) -> bool:
-        line, newline, _ = completion.removeprefix(RESTATEMENT_PREFIX).lstrip().partition("\n")
-        return (bool(newline) and bool(line.strip())) or sampled >= self.max_line_tokens
+        line, complete = _restated_line(completion)
+        return (complete and bool(line.strip())) or sampled >= self.max_line_tokens
 
 
 def parse_restatement(completion: str) -> str | None:
     """The restated instruction from a completion (its first line after the label), None when there is none or it
     echoes the template back."""
-    text = _clean(completion.removeprefix(RESTATEMENT_PREFIX).strip().split("\n", 1)[0])
+    text = _clean(_restated_line(completion)[0])
     if not text or "instruction" in text.lower() or not content_words(text):
         return None
     return text
